@@ -1,0 +1,34 @@
+# Entry points. Every target creates .venv and installs the project on first use.
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+export XLA_FLAGS ?= --xla_force_host_platform_device_count=2
+
+.PHONY: install test lint bench bench-env gif clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) (set PY=...)"; exit 1; }
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: bench-env
+
+bench-env: $(STAMP)
+	$(BIN)/python -m benchmarks.bench_env
+
+gif: $(STAMP)
+	$(BIN)/python -m envs_jax.render pursuit --out pursuit.gif
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,221 @@
+"""Throughput of the peer simulators our pure-JAX pursuit environment is compared against.
+
+Both peers are driven with uniform random actions on the CPU of this machine, with
+observations materialised every step. Each benchmark returns a dict with the keys
+``env_steps_per_s``, ``agent_steps_per_s``, ``seconds`` (wall time measured),
+``env_steps``, ``agent_steps`` and ``cpu_over_wall`` (process CPU time over wall time:
+about 1.0 means single-threaded, more means the engine used several cores).
+
+Run from the repository root::
+
+    python -m benchmarks.peers --seconds 5 --which all
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["magent2_pursuit", "main", "pettingzoo_sisl_pursuit"]
+
+# Constant-density MAgent2 configurations (map size, predators, prey): 40 agents per 10^4 cells.
+MAGENT2_SCALING: tuple[tuple[int, int, int], ...] = (
+    (100, 20, 20),
+    (316, 200, 200),
+    (1000, 2000, 2000),
+)
+
+
+def _result(
+    env_steps: int, agent_steps: int, wall: float, cpu: float
+) -> dict[str, float]:
+    """Pack raw counters into the common result dict."""
+    wall = max(wall, 1e-12)
+    return {
+        "env_steps_per_s": env_steps / wall,
+        "agent_steps_per_s": agent_steps / wall,
+        "seconds": wall,
+        "env_steps": env_steps,
+        "agent_steps": agent_steps,
+        "cpu_over_wall": cpu / wall,
+    }
+
+
+def magent2_pursuit(
+    map_size: int = 100,
+    n_predators: int = 20,
+    n_prey: int = 20,
+    walls_frac: float = 0.01,
+    max_steps: int = 300,
+    seconds: float = 10.0,
+    seed: int = 0,
+) -> dict:
+    """Time MAgent2's raw C++ GridWorld engine on its builtin ``pursuit`` config.
+
+    Each step fetches every group's observations, sets uniform random int32 actions for
+    every live agent, steps the engine, fetches rewards and clears the dead. The world is
+    reset (random walls covering ``walls_frac`` of the cells, then random predators and
+    prey) when the engine reports done or after ``max_steps`` steps; resets are inside the
+    timed loop. Agent-steps count the live agents that acted, summed over both groups.
+    """
+    try:
+        import magent2
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "magent2_pursuit needs the 'magent2' package (pip install magent2)"
+        ) from exc
+
+    rng = np.random.default_rng(seed)
+    env = magent2.GridWorld("pursuit", map_size=map_size)
+    env.set_seed(seed)
+    handles = env.get_handles()
+    counts = (n_predators, n_prey)
+    if len(handles) != len(counts):
+        raise RuntimeError(f"expected 2 groups in MAgent2 pursuit, got {len(handles)}")
+    n_actions = [int(env.get_action_space(h)[0]) for h in handles]
+    n_walls = int(map_size * map_size * walls_frac)
+
+    def reset() -> None:
+        env.reset()
+        if n_walls > 0:
+            env.add_walls(method="random", n=n_walls)
+        for handle, count in zip(handles, counts):
+            if count > 0:
+                env.add_agents(handle, method="random", n=count)
+
+    reset()
+    env_steps = agent_steps = frame = 0
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    while time.perf_counter() - t0 < seconds:
+        for handle in handles:
+            env.get_observation(handle)
+        for handle, n_act in zip(handles, n_actions):
+            n = env.get_num(handle)
+            agent_steps += n
+            env.set_action(handle, rng.integers(n_act, size=n, dtype=np.int32))
+        done = env.step()
+        for handle in handles:
+            env.get_reward(handle)
+        env.clear_dead()
+        env_steps += 1
+        frame += 1
+        if done or frame >= max_steps:
+            reset()
+            frame = 0
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    return _result(env_steps, agent_steps, wall, cpu)
+
+
+def pettingzoo_sisl_pursuit(
+    n_evaders: int = 20,
+    n_pursuers: int = 20,
+    max_cycles: int = 500,
+    seconds: float = 10.0,
+    seed: int = 0,
+) -> dict:
+    """Time PettingZoo SISL ``pursuit_v5.parallel_env`` (pure numpy/Python engine).
+
+    Configuration choice: 20 pursuers vs 20 evaders on the default 16x16 map (other
+    arguments at their defaults: obs_range 7, n_catch 2, the central rectangular
+    building of 63 cells, leaving 193 free cells). pursuit_v5 has no hard limit on
+    ``n_evaders``/``n_pursuers``; spawning only requires that agents of one group are not
+    on the same or adjacent cells (rejection sampling), which 20 per group on 193 free
+    cells satisfies easily, so the exact 20 vs 20 count is used. The map is much denser
+    than MAgent2's 100x100 (about 16% vs 0.4% of cells occupied). Only pursuers are
+    agents (evaders move by the built-in random controller), so agent-steps count the
+    pursuers that acted. Actions are sampled from each agent's seeded ``action_space``;
+    the observation dict returned by ``step`` (every agent's 7x7x3 view) counts as
+    materialised. The env resets when every agent is terminated or truncated (at the
+    latest after ``max_cycles`` cycles); resets are inside the timed loop.
+    """
+    try:
+        from pettingzoo.sisl import pursuit_v5
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "pettingzoo_sisl_pursuit needs 'pettingzoo[sisl]' (pip install 'pettingzoo[sisl]')"
+        ) from exc
+
+    env = pursuit_v5.parallel_env(
+        n_evaders=n_evaders, n_pursuers=n_pursuers, max_cycles=max_cycles
+    )
+    env.reset(seed=seed)
+    spaces = {agent: env.action_space(agent) for agent in env.possible_agents}
+    for i, agent in enumerate(env.possible_agents):
+        spaces[agent].seed(seed + i)
+
+    env_steps = agent_steps = 0
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    while time.perf_counter() - t0 < seconds:
+        actions = {agent: spaces[agent].sample() for agent in env.agents}
+        _obs, _rew, terms, truncs, _infos = env.step(actions)
+        env_steps += 1
+        agent_steps += len(actions)
+        if not env.agents or all(terms[a] or truncs[a] for a in terms):
+            env.reset()
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    env.close()
+    return _result(env_steps, agent_steps, wall, cpu)
+
+
+def _print_table(rows: list[dict[str, Any]]) -> None:
+    """Print one line per benchmark run."""
+    header = (
+        f"{'benchmark':<36} {'env-steps/s':>12} {'agent-steps/s':>14} {'cpu/wall':>9}"
+    )
+    print(header)
+    print("-" * len(header))
+    for row in rows:
+        print(
+            f"{row['name']:<36} {row['env_steps_per_s']:>12,.0f} "
+            f"{row['agent_steps_per_s']:>14,.0f} {row['cpu_over_wall']:>9.2f}"
+        )
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point: run the chosen peers, print a table and a JSON line."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--seconds", type=float, default=10.0, help="timed seconds per run"
+    )
+    parser.add_argument(
+        "--which", choices=("magent2", "pettingzoo", "all"), default="all"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--scaling",
+        action="store_true",
+        help="also run MAgent2 at constant density: map 316 200v200 and map 1000 2000v2000",
+    )
+    args = parser.parse_args(argv)
+
+    rows: list[dict[str, Any]] = []
+    if args.which in ("magent2", "all"):
+        configs = MAGENT2_SCALING if args.scaling else MAGENT2_SCALING[:1]
+        for map_size, n_pred, n_prey in configs:
+            res = magent2_pursuit(
+                map_size=map_size,
+                n_predators=n_pred,
+                n_prey=n_prey,
+                seconds=args.seconds,
+                seed=args.seed,
+            )
+            name = f"magent2 pursuit map{map_size} {n_pred}v{n_prey}"
+            rows.append({"name": name, **res})
+    if args.which in ("pettingzoo", "all"):
+        res = pettingzoo_sisl_pursuit(seconds=args.seconds, seed=args.seed)
+        rows.append({"name": "pettingzoo sisl pursuit_v5 16x16 20v20", **res})
+
+    _print_table(rows)
+    print(json.dumps({"peers": rows}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,441 @@
+"""The shared grid engine for MAgent-style worlds.
+
+Bodies are squares of ``width`` cells on a walled map; each slot of the agent axis
+belongs to one *group* (a contiguous range of slots sharing a :class:`BodyType`).
+The engine keeps a padded, flat *id map* (one small integer per cell: the slot id of
+the body covering it, ``WALL`` or ``EMPTY``) and offers pure functions for the steps
+of a MAgent turn: attacks, damage/hp/recovery/death, moves and egocentric views.
+
+Semantics (pinned by ``tests/test_grid.py`` and, where they coincide with MAgent,
+by ``tests/test_magent_parity.py`` against the magent2 package):
+
+* **Map.** An ``H x W`` map whose outer ring of cells is wall (so the interior is
+  ``(H-2) x (W-2)``), plus random obstacle cells. Cells beyond the map read as wall.
+* **Ranges** follow MAgent's ``CircleRange(radius, inner, parity)``: a square of side
+  ``2*floor(r) + parity`` around the eye, cell ``(i, j)`` inside when
+  ``inner - 1e-8 < |(j - c + d, i - c + d)| < r + 1e-8`` with ``c = floor(r)`` and
+  ``d = 0.5`` for even parity. Moves use ``(speed, 0, 1)`` (so speed 1 gives 5 moves,
+  1.5 gives 9, including "stay"), attacks ``(attack_range, width/2, width%2)`` (the
+  body is excluded), views ``(view_range, 0, width%2)``. Cells are numbered row-major.
+  The eye sits at ``pos + width // 2`` where ``pos`` is the body's top-left cell.
+* **Actions** are ``[moves | attacks]`` per body type, as in MAgent; "stay" is the
+  centre move (index 2 at speed 1, 4 at speed 1.5).
+* **Order of a step**: attacks (on pre-move positions), then damage and deaths, then
+  recovery (``step_recover``: positive heals up to max hp, negative starves), then
+  moves. As in MAgent an agent dies only when its hp drops *below* zero.
+* **Attacks are simultaneous** (deviation: MAgent resolves them one by one in a
+  random order and skips attackers killed earlier in the same step). Every attack
+  lands; the damage on a victim is the sum of its attackers' damage; every attacker
+  of a victim that dies this step is a killer and gains the victim type's
+  ``kill_supply``. An attack on an empty cell, a wall, or a group the attacker may not
+  attack is a *miss*.
+* **Moves are simultaneous** (deviation: MAgent moves agents one after another in
+  index order, so "follow the leader" works there when the leader comes first). A
+  move is a jump to ``pos + delta`` (cells in between are not checked, as in MAgent);
+  it is *legal* when every destination cell is in the map, not a wall, and empty or
+  the mover's own body *before anyone moves*. **Contested cells**: when legal moves
+  of several agents claim a common cell, the agent with the lowest slot index gets
+  it and the others stay where they are (MAgent also favours earlier agents). Swaps
+  and moves into a cell that is being vacated in the same step fail.
+* **Dead and inactive slots** are not on the map, cannot act and cannot be hit.
+
+Observations (``view``) are ``uint8`` with channels ``[wall, (presence, hp) for each
+group starting with the observer's own, the others in cyclic order]``, as MAgent's
+``group2channel``; presence is 255 and hp is ``round(255 * hp / max_hp)`` so a learner
+divides by 255 to get MAgent's values. Cells outside the view circle are zero in every
+channel; cells beyond the map are walls.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+Array = jax.Array
+
+_EPS = 1e-8
+
+
+def circle_offsets(radius: float, inner: float, parity: int) -> np.ndarray:
+    """Cells of MAgent's ``CircleRange`` as ``(dx, dy)`` offsets, row-major, ``[K, 2]``."""
+    c = int(math.floor(radius))
+    side = 2 * c + parity
+    d = 0.0 if parity else 0.5
+    cells = []
+    for i in range(side):
+        for j in range(side):
+            dist = math.hypot(j - c + d, i - c + d)
+            if inner - _EPS < dist < radius + _EPS:
+                cells.append((j - c, i - c))
+    return np.asarray(cells, dtype=np.int32).reshape(-1, 2)
+
+
+def view_window(radius: float, parity: int) -> tuple[int, np.ndarray]:
+    """Side of the square view and the boolean circle mask ``[side, side]``."""
+    c = int(math.floor(radius))
+    side = 2 * c + parity
+    d = 0.0 if parity else 0.5
+    ii, jj = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
+    dist = np.hypot(jj - c + d, ii - c + d)
+    return side, dist < radius + _EPS
+
+
+@dataclass(frozen=True)
+class BodyType:
+    """Static parameters of one kind of body (MAgent's agent type)."""
+
+    name: str
+    width: int = 1
+    hp: float = 1.0
+    speed: float = 1.0
+    view_range: float = 1.0
+    attack_range: float = 0.0
+    damage: float = 0.0
+    step_recover: float = 0.0
+    kill_supply: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in ("view_range", "attack_range", "speed", "damage"):
+            if getattr(self, f) < 0:
+                raise ValueError(f"{self.name}.{f} must be >= 0, got {getattr(self, f)}")
+        if self.width < 1:
+            raise ValueError(f"{self.name}.width must be >= 1, got {self.width}")
+        if self.hp <= 0:
+            raise ValueError(f"{self.name}.hp must be > 0, got {self.hp}")
+
+    @property
+    def moves(self) -> np.ndarray:
+        """Move deltas ``[M, 2]`` by action index (the centre cell is "stay")."""
+        return circle_offsets(self.speed, 0.0, 1)
+
+    @property
+    def attacks(self) -> np.ndarray:
+        """Attack cells ``[A, 2]`` as offsets from the eye, by attack index."""
+        if self.attack_range <= 0:
+            return np.zeros((0, 2), np.int32)
+        return circle_offsets(self.attack_range, self.width / 2, self.width % 2)
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.moves) + len(self.attacks)
+
+    @property
+    def noop(self) -> int:
+        """Index of the "stay" move."""
+        return int(np.flatnonzero((self.moves == 0).all(1))[0])
+
+    @property
+    def view_side(self) -> int:
+        return view_window(self.view_range, self.width % 2)[0]
+
+    @property
+    def body(self) -> np.ndarray:
+        """Cells of the body ``[width*width, 2]`` relative to ``pos``."""
+        w = self.width
+        return np.asarray([(x, y) for y in range(w) for x in range(w)], np.int32)
+
+
+@dataclass(frozen=True)
+class Group:
+    """A contiguous range of slots ``[start, start + size)`` sharing one body type."""
+
+    body: BodyType
+    start: int
+    size: int
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.size
+
+
+@struct.dataclass
+class Bodies:
+    """Dynamic state of every slot: the id map and the bodies on it."""
+
+    map: Array  # [Hp * Wp] slot id / WALL / EMPTY, flat and padded
+    pos: Array  # [N, 2] int32 (x, y) of the top-left body cell
+    hp: Array  # [N] float32
+    alive: Array  # [N] bool
+
+
+@struct.dataclass
+class Outcome:
+    """What happened during one engine step (inputs to a world's reward rules)."""
+
+    attacked: Array  # [N] bool: the slot chose an attack action
+    target: Array  # [N] int32: slot hit by the attack, -1 for none or a miss
+    hits: Array  # [N] int32: attacks received
+    killed: Array  # [N] bool: died this step (by attacks or starvation)
+    kills: Array  # [N] int32: victims this slot helped kill
+    moved: Array  # [N] bool: the body changed cell
+    blocked: Array  # [N] bool: a move was chosen but failed
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Static description of a grid world's geometry and bodies; methods are pure.
+
+    ``can_attack[g][h]`` says whether group ``g`` may hit group ``h`` (defaults to
+    "every other group").
+    """
+
+    height: int
+    width: int
+    groups: tuple[Group, ...]
+    can_attack: tuple[tuple[bool, ...], ...] | None = None
+    pad: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        if self.height < 3 or self.width < 3:
+            raise ValueError(f"map_size must be >= 3, got {self.height}x{self.width}")
+        reach = 1
+        for g in self.groups:
+            b = g.body
+            reach = max(reach, b.view_side + 1, 2 * int(math.ceil(b.speed)) + b.width,
+                        2 * int(math.ceil(b.attack_range)) + b.width)
+        object.__setattr__(self, "pad", reach)
+        if self.can_attack is None:
+            n = len(self.groups)
+            object.__setattr__(
+                self, "can_attack", tuple(tuple(g != h for h in range(n)) for g in range(n))
+            )
+
+    # ----- static tables ---------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return sum(g.size for g in self.groups)
+
+    @property
+    def wall(self) -> int:
+        return self.n
+
+    @property
+    def empty(self) -> int:
+        return self.n + 1
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype(np.uint8 if self.n + 2 <= 255 else np.int16 if self.n + 2 <= 32767 else np.int32)
+
+    @property
+    def stride(self) -> int:
+        return self.width + 2 * self.pad
+
+    @property
+    def cells(self) -> int:
+        return (self.height + 2 * self.pad) * self.stride
+
+    def _per_slot(self, fn, fill=0) -> np.ndarray:
+        rows = [fn(g.body) for g in self.groups]
+        k = max(len(r) for r in rows)
+        out = []
+        for g, r in zip(self.groups, rows):
+            r = np.asarray(r)
+            padded = np.full((k,) + r.shape[1:], fill, r.dtype) if len(r) < k else r
+            if len(r) < k:
+                padded[: len(r)] = r
+                if fill == "repeat":
+                    padded[len(r):] = r[0]
+            out.append(np.broadcast_to(padded, (g.size,) + padded.shape))
+        return np.concatenate(out)
+
+    def _tables(self) -> dict[str, np.ndarray]:
+        """Per-slot action tables: move delta, attack offset, is-attack, body cells."""
+        n_act = max(g.body.num_actions for g in self.groups)
+        move = np.zeros((self.n, n_act, 2), np.int32)
+        att = np.zeros((self.n, n_act, 2), np.int32)
+        is_att = np.zeros((self.n, n_act), bool)
+        is_move = np.zeros((self.n, n_act), bool)
+        wmax = max(g.body.width for g in self.groups)
+        body = np.zeros((self.n, wmax * wmax, 2), np.int32)
+        eye = np.zeros((self.n,), np.int32)
+        group = np.zeros((self.n,), np.int32)
+        dmg = np.zeros((self.n,), np.float32)
+        for gi, g in enumerate(self.groups):
+            b, s = g.body, slice(g.start, g.stop)
+            m, a = b.moves, b.attacks
+            move[s, : len(m)] = m
+            is_move[s, : len(m)] = (m != 0).any(1)
+            att[s, len(m): len(m) + len(a)] = a
+            is_att[s, len(m): len(m) + len(a)] = True
+            cells = b.body
+            body[s] = np.concatenate([cells, np.repeat(cells[:1], wmax * wmax - len(cells), 0)])
+            eye[s] = b.width // 2
+            group[s] = gi
+            dmg[s] = b.damage
+        return dict(move=move, att=att, is_att=is_att, is_move=is_move, body=body, eye=eye,
+                    group=group, dmg=dmg)
+
+    # ----- maps ------------------------------------------------------------------
+    def flat(self, xy: Array) -> Array:
+        """Flat padded-map index of ``(x, y)`` coordinates ``[..., 2]``."""
+        return (xy[..., 1] + self.pad) * self.stride + xy[..., 0] + self.pad
+
+    def base_map(self) -> np.ndarray:
+        """The padded map with border walls and nothing else (numpy constant)."""
+        hp, wp = self.height + 2 * self.pad, self.stride
+        m = np.full((hp, wp), self.wall, self.dtype)
+        m[self.pad + 1: self.pad + self.height - 1, self.pad + 1: self.pad + self.width - 1] = self.empty
+        return m.reshape(-1)
+
+    def add_walls(self, m: Array, xy: Array) -> Array:
+        """Write wall cells at ``xy [K, 2]`` (coordinates outside the map are ignored)."""
+        return m.at[self.flat(xy)].set(jnp.asarray(self.wall, m.dtype), mode="drop")
+
+    def random_walls(self, key: Array, n_walls: int) -> Array:
+        """``n_walls`` uniformly random interior cells (duplicates possible), ``[K, 2]``."""
+        lo = jnp.array([1, 1])
+        hi = jnp.array([self.width - 1, self.height - 1])
+        return jax.random.randint(key, (n_walls, 2), lo, hi, dtype=jnp.int32)
+
+    def body_cells(self, pos: Array) -> Array:
+        """Flat map indices of every slot's body cells ``[N, w*w]``."""
+        return self.flat(pos[:, None, :] + jnp.asarray(self._tables()["body"]))
+
+    def _drop(self, idx: Array, keep: Array) -> Array:
+        return jnp.where(keep[..., None], idx, self.cells)
+
+    def paint(self, m: Array, pos: Array, alive: Array) -> Array:
+        """Write every live body's slot id into the map."""
+        ids = jnp.broadcast_to(jnp.arange(self.n, dtype=m.dtype)[:, None], (self.n, self._tables()["body"].shape[1]))
+        return m.at[self._drop(self.body_cells(pos), alive)].set(ids, mode="drop")
+
+    def erase(self, m: Array, pos: Array, mask: Array) -> Array:
+        """Clear the cells of the bodies in ``mask``."""
+        return m.at[self._drop(self.body_cells(pos), mask)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
+
+    def spawn(self, key: Array, m: Array, active: Array) -> tuple[Array, Array]:
+        """Place the ``active`` bodies on random free cells without overlap.
+
+        Rounds of parallel rejection sampling: every unplaced body draws a cell, those
+        whose cells are free and uncontested are placed (lowest slot wins a contest).
+        Returns ``(map with bodies, pos)``; inactive slots get ``pos = (0, 0)``.
+        """
+        widths = jnp.asarray(np.concatenate([np.full(g.size, g.body.width) for g in self.groups]))
+        hi = jnp.stack([self.width - widths, self.height - widths], -1)
+        ids = jnp.arange(self.n, dtype=m.dtype)
+
+        def round_(carry):
+            key, m, pos, placed = carry
+            key, sub = jax.random.split(key)
+            cand = (jax.random.uniform(sub, (self.n, 2)) * (hi - 1)).astype(jnp.int32) + 1
+            cells = self.body_cells(cand)
+            want = ~placed
+            free = want & (m[cells] == self.empty).all(1)
+            claims = m.at[self._drop(cells, free)].min(jnp.broadcast_to(ids[:, None], cells.shape), mode="drop")
+            won = free & (claims[cells] == ids[:, None]).all(1)
+            m = m.at[self._drop(cells, won)].set(jnp.broadcast_to(ids[:, None], cells.shape), mode="drop")
+            pos = jnp.where(won[:, None], cand, pos)
+            return key, m, pos, placed | won
+
+        init = (key, m, jnp.zeros((self.n, 2), jnp.int32), ~active)
+        _, m, pos, _ = jax.lax.while_loop(lambda c: ~c[3].all(), round_, init)
+        return m, pos
+
+    # ----- one engine step -------------------------------------------------------
+    def step(self, state: Bodies, actions: Array) -> tuple[Bodies, Outcome]:
+        """Resolve one turn: attacks, damage and deaths, recovery, moves."""
+        t = self._tables()
+        n = self.n
+        slot = jnp.arange(n)
+        alive = state.alive
+        a = jnp.clip(actions.astype(jnp.int32), 0, t["move"].shape[1] - 1)
+        is_att = jnp.asarray(t["is_att"])[slot, a] & alive
+        is_move = jnp.asarray(t["is_move"])[slot, a] & alive
+        m = state.map
+
+        # attacks (pre-move positions)
+        eye = state.pos + jnp.asarray(t["eye"])[:, None]
+        cell = self.flat(eye + jnp.asarray(t["att"])[slot, a])
+        tid = m[jnp.where(is_att, cell, 0)].astype(jnp.int32)
+        group = jnp.asarray(t["group"])
+        allowed = jnp.asarray(np.array(self.can_attack, bool))
+        is_agent = tid < n
+        hit = is_att & is_agent & allowed[group, jnp.where(is_agent, group[jnp.minimum(tid, n - 1)], 0)]
+        target = jnp.where(hit, tid, -1)
+        tgt = jnp.where(hit, tid, n)
+        hits = jnp.zeros(n + 1, jnp.int32).at[tgt].add(1)[:n]
+        damage = jnp.zeros(n + 1, jnp.float32).at[tgt].add(jnp.asarray(t["dmg"]))[:n]
+
+        # damage, kills, recovery
+        max_hp = self._max_hp()
+        hp = state.hp - damage
+        slain = alive & (hp < 0)
+        killer = hit & slain[jnp.minimum(tgt, n - 1)]
+        kills = jnp.zeros(n + 1, jnp.int32).at[jnp.where(killer, slot, n)].add(1)[:n]
+        supply = jnp.zeros(n + 1, jnp.float32).at[jnp.where(killer, slot, n)].add(
+            self._per_group(lambda b: b.kill_supply)[jnp.minimum(tgt, n - 1)]
+        )[:n]
+        still = alive & ~slain
+        hp = jnp.where(still, jnp.minimum(hp + supply + self._per_group(lambda b: b.step_recover), max_hp), hp)
+        starved = still & (hp < 0)
+        killed = slain | starved
+        alive = alive & ~killed
+        m = self.erase(m, state.pos, killed)
+
+        # moves (simultaneous, lowest slot wins a contested cell)
+        dest = state.pos + jnp.asarray(t["move"])[slot, a]
+        mover = is_move & alive
+        cells = self.body_cells(dest)
+        legal = mover & ((m[cells] == self.empty) | (m[cells] == slot[:, None].astype(m.dtype))).all(1)
+        ids = jnp.broadcast_to(slot[:, None].astype(m.dtype), cells.shape)
+        claims = m.at[self._drop(cells, legal)].min(ids, mode="drop")
+        won = legal & (claims[cells] == ids).all(1)
+        m = self.erase(m, state.pos, won)
+        m = m.at[self._drop(cells, won)].set(ids, mode="drop")
+        pos = jnp.where(won[:, None], dest, state.pos)
+
+        out = Outcome(attacked=is_att, target=target, hits=hits, killed=killed, kills=kills,
+                      moved=won, blocked=mover & ~won)
+        return Bodies(map=m, pos=pos, hp=hp, alive=alive), out
+
+    def _per_group(self, fn) -> Array:
+        return jnp.asarray(np.concatenate([np.full(g.size, fn(g.body), np.float32) for g in self.groups]))
+
+    def _max_hp(self) -> Array:
+        return self._per_group(lambda b: b.hp)
+
+    def hp_is_constant(self, gi: int) -> bool:
+        """True when group ``gi``'s hp can never change (so its hp channel is static)."""
+        b = self.groups[gi].body
+        hurt = any(self.can_attack[g][gi] and self.groups[g].body.damage > 0 and self.groups[g].body.attacks.size
+                   for g in range(len(self.groups)))
+        return b.step_recover == 0 and not hurt
+
+    # ----- views -----------------------------------------------------------------
+    def view(self, state: Bodies, gi: int) -> Array:
+        """Egocentric views of group ``gi``'s slots, ``uint8 [size, V, V, C]``."""
+        g = self.groups[gi]
+        b = g.body
+        side, circle = view_window(b.view_range, b.width % 2)
+        c = int(math.floor(b.view_range))
+        ii, jj = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
+        deltas = ((ii - c) * self.stride + (jj - c)).reshape(-1)
+        eye = state.pos[g.start: g.stop] + b.width // 2
+        ids = state.map[self.flat(eye)[:, None] + jnp.asarray(deltas)]  # [n, V*V]
+        ids = jnp.where(jnp.asarray(circle.reshape(-1)), ids, jnp.asarray(self.empty, ids.dtype))
+        full = np.uint8(255)
+        chans = [jnp.where(ids == self.wall, full, np.uint8(0))]
+        hp255 = None
+        k = len(self.groups)
+        for off in range(k):
+            h = self.groups[(gi + off) % k]
+            present = (ids >= h.start) & (ids < h.stop)
+            chans.append(jnp.where(present, full, np.uint8(0)))
+            if self.hp_is_constant((gi + off) % k):
+                chans.append(chans[-1])
+            else:
+                if hp255 is None:
+                    level = jnp.round(255 * jnp.clip(state.hp / self._max_hp(), 0, 1)).astype(jnp.uint8)
+                    hp255 = jnp.concatenate([level, jnp.zeros(2, jnp.uint8)])
+                chans.append(jnp.where(present, hp255[ids.astype(jnp.int32)], np.uint8(0)))
+        obs = jnp.stack(chans, -1).reshape(g.size, side, side, len(chans))
+        return obs * state.alive[g.start: g.stop, None, None, None].astype(jnp.uint8)
+
+    def n_channels(self) -> int:
+        return 1 + 2 * len(self.groups)

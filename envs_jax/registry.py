@@ -1,0 +1,31 @@
+"""The list of worlds: ``make("pursuit", **overrides)`` and ``list_envs()``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from envs_jax.core import Env
+from envs_jax.pursuit import Pursuit
+
+_REGISTRY: dict[str, Callable[..., Env]] = {
+    "pursuit": Pursuit,
+}
+
+
+def make(name: str, **overrides) -> Env:
+    """Build a registered world with its defaults replaced by ``overrides``."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown environment {name!r}; registered: {', '.join(list_envs())}")
+    return _REGISTRY[name](**overrides)
+
+
+def list_envs() -> list[str]:
+    """Names of every registered world."""
+    return sorted(_REGISTRY)
+
+
+def register(name: str, factory: Callable[..., Env]) -> None:
+    """Add a world to the registry (for worlds defined outside this package)."""
+    if name in _REGISTRY:
+        raise ValueError(f"environment {name!r} is already registered")
+    _REGISTRY[name] = factory

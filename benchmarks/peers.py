@@ -83,7 +83,7 @@ def magent2_pursuit(
         env.reset()
         if n_walls > 0:
             env.add_walls(method="random", n=n_walls)
-        for handle, count in zip(handles, counts):
+        for handle, count in zip(handles, counts, strict=True):
             if count > 0:
                 env.add_agents(handle, method="random", n=count)
 
@@ -94,7 +94,7 @@ def magent2_pursuit(
     while time.perf_counter() - t0 < seconds:
         for handle in handles:
             env.get_observation(handle)
-        for handle, n_act in zip(handles, n_actions):
+        for handle, n_act in zip(handles, n_actions, strict=True):
             n = env.get_num(handle)
             agent_steps += n
             env.set_action(handle, rng.integers(n_act, size=n, dtype=np.int32))

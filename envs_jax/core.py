@@ -28,6 +28,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 Array = jax.Array
@@ -73,14 +74,27 @@ class Step:
 
 def agent_range(field: str, value: int | tuple[int, int], n_max: int) -> tuple[int, int]:
     """Validate an agent-count option (an int or an inclusive ``(lo, hi)`` range)."""
-    lo, hi = (value, value) if isinstance(value, int) else tuple(value)
-    if not (isinstance(lo, int) and isinstance(hi, int)):
+    pair = isinstance(value, tuple | list) and len(value) == 2
+    if not (is_int(value) or (pair and all(is_int(v) for v in value))):
         raise ValueError(f"{field} must be an int or a (lo, hi) pair of ints, got {value!r}")
+    lo, hi = (value, value) if is_int(value) else (int(value[0]), int(value[1]))
     if lo < 1 or hi < lo:
         raise ValueError(f"{field} must satisfy 1 <= lo <= hi, got {value!r}")
     if hi > n_max:
         raise ValueError(f"{field}={value!r} exceeds n_max={n_max}")
     return lo, hi
+
+
+def is_int(value: Any) -> bool:
+    """True for Python and numpy integers (not bools)."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)
+
+
+def check_int(field: str, value: Any, minimum: int) -> int:
+    """Validate an integer option with a lower bound."""
+    if not is_int(value) or value < minimum:
+        raise ValueError(f"{field} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 def draw_count(key: Array, lo: int, hi: int) -> Array:

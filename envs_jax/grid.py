@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import jax
 import jax.numpy as jnp
@@ -196,8 +197,8 @@ class Grid:
         reach = 1
         for g in self.groups:
             b = g.body
-            reach = max(reach, b.view_side + 1, 2 * int(math.ceil(b.speed)) + b.width,
-                        2 * int(math.ceil(b.attack_range)) + b.width)
+            reach = max(reach, int(math.floor(b.view_range)) + b.width, int(math.ceil(b.speed)) + b.width,
+                        int(math.ceil(b.attack_range)) + b.width)
         object.__setattr__(self, "pad", reach)
         if self.can_attack is None:
             n = len(self.groups)
@@ -228,48 +229,49 @@ class Grid:
 
     @property
     def cells(self) -> int:
-        return (self.height + 2 * self.pad) * self.stride
+        """Length of the flat map: padded map, then a block of empty "void" rows."""
+        return (self.height + 2 * self.pad + self._void_rows) * self.stride
 
-    def _per_slot(self, fn, fill=0) -> np.ndarray:
-        rows = [fn(g.body) for g in self.groups]
-        k = max(len(r) for r in rows)
-        out = []
-        for g, r in zip(self.groups, rows):
-            r = np.asarray(r)
-            padded = np.full((k,) + r.shape[1:], fill, r.dtype) if len(r) < k else r
-            if len(r) < k:
-                padded[: len(r)] = r
-                if fill == "repeat":
-                    padded[len(r):] = r[0]
-            out.append(np.broadcast_to(padded, (g.size,) + padded.shape))
-        return np.concatenate(out)
+    @property
+    def _void_rows(self) -> int:
+        return 2 * max(int(math.floor(g.body.view_range)) + 1 for g in self.groups) + 1
 
-    def _tables(self) -> dict[str, np.ndarray]:
-        """Per-slot action tables: move delta, attack offset, is-attack, body cells."""
+    @property
+    def void(self) -> int:
+        """Flat index whose view window is all empty: where dead observers look."""
+        return (self.height + 2 * self.pad + self._void_rows // 2) * self.stride + self.stride // 2
+
+    @cached_property
+    def tables(self) -> dict[str, np.ndarray]:
+        """Static per-slot tables: action -> move delta / attack offset, body cells, ..."""
         n_act = max(g.body.num_actions for g in self.groups)
         move = np.zeros((self.n, n_act, 2), np.int32)
         att = np.zeros((self.n, n_act, 2), np.int32)
         is_att = np.zeros((self.n, n_act), bool)
         is_move = np.zeros((self.n, n_act), bool)
-        wmax = max(g.body.width for g in self.groups)
-        body = np.zeros((self.n, wmax * wmax, 2), np.int32)
-        eye = np.zeros((self.n,), np.int32)
-        group = np.zeros((self.n,), np.int32)
-        dmg = np.zeros((self.n,), np.float32)
-        for gi, g in enumerate(self.groups):
+        owner, cell_off = [], []
+        f32 = lambda fn: np.concatenate([np.full(g.size, fn(g.body), np.float32) for g in self.groups])
+        for g in self.groups:
             b, s = g.body, slice(g.start, g.stop)
             m, a = b.moves, b.attacks
             move[s, : len(m)] = m
             is_move[s, : len(m)] = (m != 0).any(1)
             att[s, len(m): len(m) + len(a)] = a
             is_att[s, len(m): len(m) + len(a)] = True
-            cells = b.body
-            body[s] = np.concatenate([cells, np.repeat(cells[:1], wmax * wmax - len(cells), 0)])
-            eye[s] = b.width // 2
-            group[s] = gi
-            dmg[s] = b.damage
-        return dict(move=move, att=att, is_att=is_att, is_move=is_move, body=body, eye=eye,
-                    group=group, dmg=dmg)
+            owner.append(np.repeat(np.arange(g.start, g.stop), len(b.body)))
+            cell_off.append(np.tile(b.body, (g.size, 1)))
+        return dict(move=move, att=att, is_att=is_att, is_move=is_move,
+                    owner=np.concatenate(owner).astype(np.int32), cell_off=np.concatenate(cell_off),
+                    eye=np.concatenate([np.full(g.size, g.body.width // 2, np.int32) for g in self.groups]),
+                    group=np.concatenate([np.full(g.size, i, np.int32) for i, g in enumerate(self.groups)]),
+                    width=np.concatenate([np.full(g.size, g.body.width, np.int32) for g in self.groups]),
+                    damage=f32(lambda b: b.damage), max_hp=f32(lambda b: b.hp),
+                    recover=f32(lambda b: b.step_recover), supply=f32(lambda b: b.kill_supply))
+
+    @cached_property
+    def mortal(self) -> bool:
+        """Whether any body can ever lose hp (otherwise damage and death are skipped)."""
+        return any(not self.hp_is_constant(i) or g.body.step_recover < 0 for i, g in enumerate(self.groups))
 
     # ----- maps ------------------------------------------------------------------
     def flat(self, xy: Array) -> Array:
@@ -279,13 +281,20 @@ class Grid:
     def base_map(self) -> np.ndarray:
         """The padded map with border walls and nothing else (numpy constant)."""
         hp, wp = self.height + 2 * self.pad, self.stride
-        m = np.full((hp, wp), self.wall, self.dtype)
+        m = np.full((hp + self._void_rows, wp), self.wall, self.dtype)
         m[self.pad + 1: self.pad + self.height - 1, self.pad + 1: self.pad + self.width - 1] = self.empty
+        m[hp:] = self.empty
         return m.reshape(-1)
+
+    def unpad(self, m: Array) -> Array:
+        """The ``[height, width]`` map of cell codes without padding (numpy or jax)."""
+        p = self.pad
+        return m[: (self.height + 2 * p) * self.stride].reshape(-1, self.stride)[p: p + self.height, p: p + self.width]
 
     def add_walls(self, m: Array, xy: Array) -> Array:
         """Write wall cells at ``xy [K, 2]`` (coordinates outside the map are ignored)."""
-        return m.at[self.flat(xy)].set(jnp.asarray(self.wall, m.dtype), mode="drop")
+        inside = ((xy >= 0) & (xy < jnp.array([self.width, self.height]))).all(-1)
+        return m.at[jnp.where(inside, self.flat(xy), self.cells)].set(jnp.asarray(self.wall, m.dtype), mode="drop")
 
     def random_walls(self, key: Array, n_walls: int) -> Array:
         """``n_walls`` uniformly random interior cells (duplicates possible), ``[K, 2]``."""
@@ -293,21 +302,71 @@ class Grid:
         hi = jnp.array([self.width - 1, self.height - 1])
         return jax.random.randint(key, (n_walls, 2), lo, hi, dtype=jnp.int32)
 
-    def body_cells(self, pos: Array) -> Array:
-        """Flat map indices of every slot's body cells ``[N, w*w]``."""
-        return self.flat(pos[:, None, :] + jnp.asarray(self._tables()["body"]))
+    def cells_of(self, pos: Array) -> Array:
+        """Flat map index of every body cell, ``[K]`` (``tables["owner"]`` gives the slot)."""
+        t = self.tables
+        return self.flat(pos[t["owner"]] + t["cell_off"])
 
-    def _drop(self, idx: Array, keep: Array) -> Array:
-        return jnp.where(keep[..., None], idx, self.cells)
+    def body_cells(self, pos: Array) -> Array:
+        """Flat map indices of each slot's body cells, ``[N, wmax*wmax]`` (narrow bodies repeat a cell)."""
+        wmax = max(g.body.width for g in self.groups)
+        full = np.asarray([(x, y) for y in range(wmax) for x in range(wmax)], np.int32)
+        off = np.minimum(full[None], self.tables["width"][:, None, None] - 1)
+        return self.flat(pos[:, None, :] + off)
+
+    def all_cells(self, flags: Array) -> Array:
+        """Per-slot AND of a per-cell boolean ``[K] -> [N]``."""
+        out, k = [], 0
+        for g in self.groups:
+            w2 = g.body.width ** 2
+            out.append(flags[k: k + g.size * w2].reshape(g.size, w2).all(1))
+            k += g.size * w2
+        return jnp.concatenate(out)
+
+    def _scatter(self, m: Array, pos: Array, mask: Array, value: Array | int, op: str = "set") -> Array:
+        """Write ``value`` (per slot, or a constant) into the body cells of the slots in ``mask``."""
+        owner = self.tables["owner"]
+        idx = jnp.where(mask[owner], self.cells_of(pos), self.cells)
+        val = jnp.asarray(value, m.dtype)
+        val = val[owner] if val.ndim else val
+        return getattr(m.at[idx], op)(val, mode="drop")
 
     def paint(self, m: Array, pos: Array, alive: Array) -> Array:
         """Write every live body's slot id into the map."""
-        ids = jnp.broadcast_to(jnp.arange(self.n, dtype=m.dtype)[:, None], (self.n, self._tables()["body"].shape[1]))
-        return m.at[self._drop(self.body_cells(pos), alive)].set(ids, mode="drop")
+        return self._scatter(m, pos, alive, jnp.arange(self.n))
 
     def erase(self, m: Array, pos: Array, mask: Array) -> Array:
         """Clear the cells of the bodies in ``mask``."""
-        return m.at[self._drop(self.body_cells(pos), mask)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
+        return self._scatter(m, pos, mask, self.empty)
+
+    def _claim(self, m: Array, pos: Array, want: Array) -> Array:
+        """Which of the ``want`` slots get the cells at ``pos``: all free (or their own) and uncontested.
+
+        Contested cells go to the lowest slot, exactly as if slots claimed one after
+        another in index order: claims are a scatter-min of slot ids into the map (where
+        ``EMPTY`` is the largest code); a slot that is the lowest claimant of all its
+        cells wins, one that meets a winner on a cell loses, and the rest claim again
+        without the losers. Single-cell bodies settle in one round; wider bodies (a
+        loser may hold other cells) take a few.
+        """
+        ids = jnp.arange(self.n)
+        owner = self.tables["owner"]
+        own = owner.astype(m.dtype)
+        cells = self.cells_of(pos)
+        here = m[cells]
+        ok = want & self.all_cells((here == self.empty) | (here == own))
+
+        def round_(carry):
+            open_, won = carry
+            claims = self._scatter(m, pos, open_ | won, ids, "min")[cells].astype(jnp.int32)
+            won = won | (open_ & self.all_cells(claims == owner))
+            beaten = ~self.all_cells(~won[jnp.minimum(claims, self.n - 1)] | (claims == owner) | (claims >= self.n))
+            return open_ & ~won & ~beaten, won
+
+        first = round_((ok, jnp.zeros_like(ok)))
+        if all(g.body.width == 1 for g in self.groups):
+            return first[1]
+        return jax.lax.while_loop(lambda c: c[0].any(), round_, first)[1]
 
     def spawn(self, key: Array, m: Array, active: Array) -> tuple[Array, Array]:
         """Place the ``active`` bodies on random free cells without overlap.
@@ -316,22 +375,15 @@ class Grid:
         whose cells are free and uncontested are placed (lowest slot wins a contest).
         Returns ``(map with bodies, pos)``; inactive slots get ``pos = (0, 0)``.
         """
-        widths = jnp.asarray(np.concatenate([np.full(g.size, g.body.width) for g in self.groups]))
-        hi = jnp.stack([self.width - widths, self.height - widths], -1)
-        ids = jnp.arange(self.n, dtype=m.dtype)
+        width = jnp.asarray(self.tables["width"])
+        span = jnp.stack([self.width - 1 - width, self.height - 1 - width], -1)
 
         def round_(carry):
             key, m, pos, placed = carry
             key, sub = jax.random.split(key)
-            cand = (jax.random.uniform(sub, (self.n, 2)) * (hi - 1)).astype(jnp.int32) + 1
-            cells = self.body_cells(cand)
-            want = ~placed
-            free = want & (m[cells] == self.empty).all(1)
-            claims = m.at[self._drop(cells, free)].min(jnp.broadcast_to(ids[:, None], cells.shape), mode="drop")
-            won = free & (claims[cells] == ids[:, None]).all(1)
-            m = m.at[self._drop(cells, won)].set(jnp.broadcast_to(ids[:, None], cells.shape), mode="drop")
-            pos = jnp.where(won[:, None], cand, pos)
-            return key, m, pos, placed | won
+            cand = (jax.random.uniform(sub, (self.n, 2)) * span).astype(jnp.int32) + 1
+            won = self._claim(m, cand, ~placed)
+            return key, self.paint(m, cand, won), jnp.where(won[:, None], cand, pos), placed | won
 
         init = (key, m, jnp.zeros((self.n, 2), jnp.int32), ~active)
         _, m, pos, _ = jax.lax.while_loop(lambda c: ~c[3].all(), round_, init)
@@ -340,65 +392,50 @@ class Grid:
     # ----- one engine step -------------------------------------------------------
     def step(self, state: Bodies, actions: Array) -> tuple[Bodies, Outcome]:
         """Resolve one turn: attacks, damage and deaths, recovery, moves."""
-        t = self._tables()
+        t = {k: jnp.asarray(v) for k, v in self.tables.items()}
         n = self.n
         slot = jnp.arange(n)
         alive = state.alive
         a = jnp.clip(actions.astype(jnp.int32), 0, t["move"].shape[1] - 1)
-        is_att = jnp.asarray(t["is_att"])[slot, a] & alive
-        is_move = jnp.asarray(t["is_move"])[slot, a] & alive
+        is_att = t["is_att"][slot, a] & alive
+        is_move = t["is_move"][slot, a] & alive
         m = state.map
 
         # attacks (pre-move positions)
-        eye = state.pos + jnp.asarray(t["eye"])[:, None]
-        cell = self.flat(eye + jnp.asarray(t["att"])[slot, a])
+        cell = self.flat(state.pos + t["eye"][:, None] + t["att"][slot, a])
         tid = m[jnp.where(is_att, cell, 0)].astype(jnp.int32)
-        group = jnp.asarray(t["group"])
-        allowed = jnp.asarray(np.array(self.can_attack, bool))
+        group = t["group"]
         is_agent = tid < n
-        hit = is_att & is_agent & allowed[group, jnp.where(is_agent, group[jnp.minimum(tid, n - 1)], 0)]
+        allowed = jnp.asarray(np.array(self.can_attack, bool))[group, group[jnp.minimum(tid, n - 1)]]
+        hit = is_att & is_agent & allowed
         target = jnp.where(hit, tid, -1)
         tgt = jnp.where(hit, tid, n)
         hits = jnp.zeros(n + 1, jnp.int32).at[tgt].add(1)[:n]
-        damage = jnp.zeros(n + 1, jnp.float32).at[tgt].add(jnp.asarray(t["dmg"]))[:n]
 
-        # damage, kills, recovery
-        max_hp = self._max_hp()
-        hp = state.hp - damage
-        slain = alive & (hp < 0)
-        killer = hit & slain[jnp.minimum(tgt, n - 1)]
-        kills = jnp.zeros(n + 1, jnp.int32).at[jnp.where(killer, slot, n)].add(1)[:n]
-        supply = jnp.zeros(n + 1, jnp.float32).at[jnp.where(killer, slot, n)].add(
-            self._per_group(lambda b: b.kill_supply)[jnp.minimum(tgt, n - 1)]
-        )[:n]
-        still = alive & ~slain
-        hp = jnp.where(still, jnp.minimum(hp + supply + self._per_group(lambda b: b.step_recover), max_hp), hp)
-        starved = still & (hp < 0)
-        killed = slain | starved
-        alive = alive & ~killed
-        m = self.erase(m, state.pos, killed)
+        hp, killed, kills = state.hp, jnp.zeros(n, bool), jnp.zeros(n, jnp.int32)
+        if self.mortal:  # damage, kills, recovery
+            hp = hp - jnp.zeros(n + 1, jnp.float32).at[tgt].add(t["damage"])[:n]
+            slain = alive & (hp < 0)
+            killer = jnp.where(hit & slain[jnp.minimum(tgt, n - 1)], slot, n)
+            kills = jnp.zeros(n + 1, jnp.int32).at[killer].add(1)[:n]
+            supply = jnp.zeros(n + 1, jnp.float32).at[killer].add(t["supply"][jnp.minimum(tgt, n - 1)])[:n]
+            still = alive & ~slain
+            hp = jnp.minimum(hp + supply, t["max_hp"])  # kill supply is capped first, then recovery (as MAgent)
+            hp = jnp.where(still, jnp.minimum(hp + t["recover"], t["max_hp"]), hp)
+            killed = slain | (still & (hp < 0))
+            alive = alive & ~killed
+            m = self.erase(m, state.pos, killed)
 
-        # moves (simultaneous, lowest slot wins a contested cell)
-        dest = state.pos + jnp.asarray(t["move"])[slot, a]
+        # moves (simultaneous; the lowest slot wins a contested cell)
+        dest = state.pos + t["move"][slot, a]
         mover = is_move & alive
-        cells = self.body_cells(dest)
-        legal = mover & ((m[cells] == self.empty) | (m[cells] == slot[:, None].astype(m.dtype))).all(1)
-        ids = jnp.broadcast_to(slot[:, None].astype(m.dtype), cells.shape)
-        claims = m.at[self._drop(cells, legal)].min(ids, mode="drop")
-        won = legal & (claims[cells] == ids).all(1)
-        m = self.erase(m, state.pos, won)
-        m = m.at[self._drop(cells, won)].set(ids, mode="drop")
+        won = self._claim(m, dest, mover)
+        m = self._scatter(self.erase(m, state.pos, won), dest, won, slot)
         pos = jnp.where(won[:, None], dest, state.pos)
 
         out = Outcome(attacked=is_att, target=target, hits=hits, killed=killed, kills=kills,
                       moved=won, blocked=mover & ~won)
         return Bodies(map=m, pos=pos, hp=hp, alive=alive), out
-
-    def _per_group(self, fn) -> Array:
-        return jnp.asarray(np.concatenate([np.full(g.size, fn(g.body), np.float32) for g in self.groups]))
-
-    def _max_hp(self) -> Array:
-        return self._per_group(lambda b: b.hp)
 
     def hp_is_constant(self, gi: int) -> bool:
         """True when group ``gi``'s hp can never change (so its hp channel is static)."""
@@ -417,25 +454,27 @@ class Grid:
         ii, jj = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
         deltas = ((ii - c) * self.stride + (jj - c)).reshape(-1)
         eye = state.pos[g.start: g.stop] + b.width // 2
-        ids = state.map[self.flat(eye)[:, None] + jnp.asarray(deltas)]  # [n, V*V]
-        ids = jnp.where(jnp.asarray(circle.reshape(-1)), ids, jnp.asarray(self.empty, ids.dtype))
-        full = np.uint8(255)
-        chans = [jnp.where(ids == self.wall, full, np.uint8(0))]
-        hp255 = None
+        eye = jnp.where(state.alive[g.start: g.stop], self.flat(eye), self.void)
+        ids = state.map[eye[:, None] + jnp.asarray(deltas)]  # [n, V*V]
+        # a table maps each cell code to its channels (a gather is the fastest way on CPU)
+        see = circle.reshape(-1)
+        ids = jnp.where(see, ids, jnp.asarray(self.empty, ids.dtype))
+        table = np.zeros((self.n + 2, self.n_channels()), np.uint8)
+        table[self.wall, 0] = 255
         k = len(self.groups)
+        dynamic = []
         for off in range(k):
             h = self.groups[(gi + off) % k]
-            present = (ids >= h.start) & (ids < h.stop)
-            chans.append(jnp.where(present, full, np.uint8(0)))
-            if self.hp_is_constant((gi + off) % k):
-                chans.append(chans[-1])
-            else:
-                if hp255 is None:
-                    level = jnp.round(255 * jnp.clip(state.hp / self._max_hp(), 0, 1)).astype(jnp.uint8)
-                    hp255 = jnp.concatenate([level, jnp.zeros(2, jnp.uint8)])
-                chans.append(jnp.where(present, hp255[ids.astype(jnp.int32)], np.uint8(0)))
-        obs = jnp.stack(chans, -1).reshape(g.size, side, side, len(chans))
-        return obs * state.alive[g.start: g.stop, None, None, None].astype(jnp.uint8)
+            table[h.start: h.stop, 1 + 2 * off: 3 + 2 * off] = 255
+            if not self.hp_is_constant((gi + off) % k):
+                dynamic.append((h, 2 + 2 * off))
+        table = jnp.asarray(table)
+        if dynamic:
+            hp255 = jnp.round(255 * jnp.clip(state.hp / self.tables["max_hp"], 0, 1)).astype(jnp.uint8)
+            for h, ch in dynamic:
+                table = table.at[h.start: h.stop, ch].set(hp255[h.start: h.stop])
+        obs = table.at[ids].get(mode="promise_in_bounds")
+        return obs.reshape(g.size, side, side, table.shape[1])
 
     def n_channels(self) -> int:
         return 1 + 2 * len(self.groups)

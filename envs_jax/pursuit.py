@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, Step, View, agent_range, build_config, draw_count
+from envs_jax.core import Array, Step, View, agent_range, build_config, check_int, draw_count
 from envs_jax.grid import Bodies, BodyType, Grid, Group
 from envs_jax.wrappers import Opponent, TwoTeamEnv
 
@@ -73,8 +73,10 @@ class Pursuit(TwoTeamEnv):
 
     def __init__(self, **overrides):
         cfg = build_config(PursuitConfig, overrides, "pursuit")
-        if cfg.n_max < 1:
-            raise ValueError(f"n_max must be >= 1, got {cfg.n_max}")
+        for f, lo in (("map_size", 3), ("n_max", 1), ("max_steps", 1), ("wolf_width", 1)):
+            check_int(f, getattr(cfg, f), lo)
+        if cfg.n_max_sheep is not None:
+            check_int("n_max_sheep", cfg.n_max_sheep, 1)
         n_sheep_max = cfg.n_max if cfg.n_max_sheep is None else cfg.n_max_sheep
         self.wolf_range = agent_range("n_wolves", cfg.n_wolves, cfg.n_max)
         self.sheep_range = None if cfg.n_sheep is None else agent_range("n_sheep", cfg.n_sheep, n_sheep_max)
@@ -82,13 +84,9 @@ class Pursuit(TwoTeamEnv):
             raise ValueError(f"n_wolves={cfg.n_wolves!r} needs as many sheep but n_max_sheep={n_sheep_max}")
         if not 0 <= cfg.walls < 1:
             raise ValueError(f"walls must be a fraction in [0, 1), got {cfg.walls}")
-        if cfg.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {cfg.max_steps}")
         wolf = BodyType("wolf", width=cfg.wolf_width, view_range=cfg.wolf_view,
                         attack_range=cfg.wolf_attack, speed=cfg.wolf_speed)
         sheep = BodyType("sheep", view_range=cfg.sheep_view, speed=cfg.sheep_speed)
-        if cfg.map_size < 3:
-            raise ValueError(f"map_size must be >= 3, got {cfg.map_size}")
         interior = (cfg.map_size - 2) ** 2
         need = cfg.n_max * cfg.wolf_width**2 + n_sheep_max + cfg.walls * cfg.map_size**2
         if need > interior / 2:

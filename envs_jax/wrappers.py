@@ -33,6 +33,15 @@ class Wrapper(Env):
             raise AttributeError(name)
         return getattr(self.env, name)
 
+    # the protocol's static attributes have class-level defaults on Env, so forward them explicitly
+    name = property(lambda self: self.env.name)
+    n_max = property(lambda self: self.env.n_max)
+    obs_shape = property(lambda self: self.env.obs_shape)
+    obs_dtype = property(lambda self: self.env.obs_dtype)
+    obs_scale = property(lambda self: self.env.obs_scale)
+    num_actions = property(lambda self: self.env.num_actions)
+    state_shape = property(lambda self: self.env.state_shape)
+
     def init_state(self, key: Array) -> Any:
         return self.env.init_state(key)
 
@@ -59,6 +68,11 @@ def _select(pred: Array, a: Any, b: Any) -> Any:
 class AutoReset(Wrapper):
     """Reset inside ``step`` when an episode ends (``where``-based, vmap-safe).
 
+    The reset runs inside a ``lax.while_loop`` whose condition is "this episode is
+    over": under ``vmap`` the loop becomes "run while any episode of the batch is
+    over, keep the result where it is", i.e. a per-env ``where``, but the reset is
+    only computed on steps where some episode of the batch ends instead of on every
+    step (a plain ``where`` or ``lax.cond`` under ``vmap`` computes it every step).
     The returned time step carries the reward and done flags of the finished episode
     and the first observation of the next. With ``final_obs=True`` the last
     observation of the finished episode is also put in ``info["final_obs"]`` (for
@@ -73,8 +87,13 @@ class AutoReset(Wrapper):
         k_step, k_reset = jax.random.split(key)
         after, out = self.env.transition(k_step, state, actions)
         done = out.terminated | out.truncated
-        fresh = self.env.carry_over(after, self.env.init_state(k_reset))
-        nxt = _select(done, fresh, after)
+
+        def reset(carry):  # the key travels in the carry so XLA cannot hoist the reset out of the loop
+            _, key, old = carry
+            key, sub = jax.random.split(key)
+            return jnp.asarray(False), key, self.env.carry_over(old, self.env.init_state(sub))
+
+        _, _, nxt = jax.lax.while_loop(lambda c: c[0], reset, (done, k_reset, after))
         view = self.env.observe(nxt)
         if self.final_obs:
             out = out.replace(info={**out.info, "final_obs": self.env.observe(after).obs})
@@ -159,12 +178,18 @@ class Opponent:
         raise NotImplementedError
 
 
+def uniform_legal(key: Array, mask: Array) -> Array:
+    """One uniformly random legal action per row of ``mask [n, A]`` (one uniform per row)."""
+    count = mask.sum(-1)
+    k = (jax.random.uniform(key, count.shape) * count).astype(jnp.int32)
+    return jnp.argmax(jnp.cumsum(mask, -1) > k[:, None], -1).astype(jnp.int32)
+
+
 class RandomOpponent(Opponent):
     """Uniformly random legal actions."""
 
     def act(self, key: Array, params: Any, view: View, world: Any) -> Array:
-        logits = jnp.where(view.action_mask, 0.0, -jnp.inf)
-        return jax.random.categorical(key, logits).astype(jnp.int32)
+        return uniform_legal(key, view.action_mask)
 
 
 class ScriptedOpponent(Opponent):

@@ -1,0 +1,179 @@
+"""``make bench-env``: our pursuit against MAgent2's C++ engine and PettingZoo SISL.
+
+All in one run on this machine:
+
+* ours: Cooperative Pursuit at the paper's scale (map 100, 20 wolves and 20 sheep,
+  1% walls), auto-reset, the wolves' observations consumed by a linear Q policy
+  acting epsilon-greedily (so they are really materialised), random sheep; batches of
+  parallel envs sharded over the host devices (2 here, one per CPU core);
+* MAgent2's raw engine on the same settings with random actions (observations of
+  both groups fetched every step);
+* PettingZoo SISL ``pursuit_v5`` (numpy), random actions.
+
+Agent-steps count every body that acts (wolves and sheep), as MAgent2's figure does.
+Also measured: cost per agent-step at 40, 400 and 4000 agents at constant density,
+and our figure with the sheep observing too (scripted "flee" sheep read their views).
+Results go to ``benchmarks/results/env.json``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+import envs_jax  # noqa: E402
+from benchmarks import peers  # noqa: E402
+from envs_jax.wrappers import AutoReset  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results" / "env.json"
+SCALES = ((100, 20), (316, 200), (1000, 2000))  # (map, wolves = sheep): 40 bodies per 10^4 cells
+
+
+def _linear_policy(env, key):
+    """A linear Q-function over the flattened uint8 view, acting epsilon-greedily (eps 0.1)."""
+    w = jax.random.normal(key, (int(np.prod(env.obs_shape)), env.num_actions), jnp.float32) * 0.01
+
+    def act(key, ts):
+        q = ts.obs.reshape(ts.obs.shape[0], -1).astype(jnp.float32) @ w
+        q = jnp.where(ts.action_mask, q, -jnp.inf)
+        k1, k2 = jax.random.split(key)
+        explore = jax.random.uniform(k1, (q.shape[0],)) < 0.1
+        rand = jax.random.randint(k2, (q.shape[0],), 0, env.num_actions)
+        return jnp.where(explore, rand, jnp.argmax(q, -1))
+
+    return act
+
+
+def time_ours(batch: int, map_size: int = 100, n: int = 20, opponent: str = "random", steps: int = 100,
+              repeats: int = 3) -> dict:
+    """Agent-steps/s of our pursuit with a linear policy, ``batch`` envs over every host device."""
+    env = AutoReset(envs_jax.make("pursuit", map_size=map_size, n_max=n, n_wolves=n, opponent=opponent))
+    act = _linear_policy(env, jax.random.key(42))
+    mesh = jax.make_mesh((jax.device_count(),), ("env",))
+    spec = PartitionSpec("env")
+
+    def rollout(key, state, ts):
+        def body(carry, k):
+            state, ts = carry
+            k_act, k_env = jax.random.split(k)
+            state, ts = env.step(k_env, state, act(k_act, ts))
+            return (state, ts), ts.reward.sum()
+        (state, ts), rew = jax.lax.scan(body, (state, ts), jax.random.split(key, steps))
+        return state, ts, rew.sum()
+
+    def sharded(f):
+        return jax.jit(jax.shard_map(jax.vmap(f), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+
+    run, reset = sharded(rollout), sharded(env.reset)
+    keys = [jax.device_put(jax.random.split(jax.random.key(i), batch), NamedSharding(mesh, spec))
+            for i in range(repeats + 1)]
+    t0 = time.perf_counter()
+    state, ts = reset(keys[0])
+    state, ts, r = run(keys[0], state, ts)
+    jax.block_until_ready(r)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(repeats):
+        state, ts, r = run(keys[i + 1], state, ts)
+    jax.block_until_ready(r)
+    wall = time.perf_counter() - t0
+    env_steps = repeats * steps * batch
+    bodies = 2 * n
+    return {"batch": batch, "map": map_size, "agents": bodies, "opponent": opponent,
+            "env_steps_per_s": env_steps / wall, "agent_steps_per_s": env_steps * bodies / wall,
+            "us_per_agent_step": wall / (env_steps * bodies) * 1e6, "compile_plus_first_s": compile_s,
+            "seconds": wall}
+
+
+def _write(results: dict) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    os.replace(tmp, RESULTS)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run every measurement, print the table and ratios, write the JSON results."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batches", default="256,512,1024,2048", help="comma-separated env batch sizes to try")
+    p.add_argument("--seconds", type=float, default=10.0, help="wall time per peer measurement")
+    p.add_argument("--quick", action="store_true", help="one batch size, short peer runs, no scaling")
+    args = p.parse_args(argv)
+    con = Console()
+    batches = [256] if args.quick else [int(b) for b in args.batches.split(",")]
+    secs = 2.0 if args.quick else args.seconds
+
+    con.print(f"[bold]bench-env[/] on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+              f"jax {jax.__version__}, devices {jax.devices()}")
+    ours = []
+    for b in batches:
+        r = time_ours(b)
+        ours.append(r)
+        con.print(f"  ours batch {b:5d}: {r['agent_steps_per_s']:,.0f} agent-steps/s "
+                  f"({r['env_steps_per_s']:,.0f} env-steps/s; compile+first {r['compile_plus_first_s']:.1f}s)")
+    best = max(ours, key=lambda r: r["agent_steps_per_s"])
+    flee = time_ours(best["batch"], opponent="flee")
+    con.print(f"  ours, sheep observing too (flee): {flee['agent_steps_per_s']:,.0f} agent-steps/s")
+    mag = peers.magent2_pursuit(seconds=secs)
+    con.print(f"  MAgent2 raw engine: {mag['agent_steps_per_s']:,.0f} agent-steps/s")
+    pz = peers.pettingzoo_sisl_pursuit(seconds=secs)
+    con.print(f"  PettingZoo SISL pursuit_v5: {pz['agent_steps_per_s']:,.0f} agent-steps/s")
+
+    scaling = []
+    if not args.quick:
+        for (map_size, n), b in zip(SCALES, (best["batch"], max(best["batch"] // 10, 2), 2), strict=True):
+            r = time_ours(b, map_size=map_size, n=n, steps=50 if n > 200 else 100)
+            m = peers.magent2_pursuit(map_size=map_size, n_predators=n, n_prey=n, seconds=secs)
+            r["magent2_us_per_agent_step"] = 1e6 / m["agent_steps_per_s"]
+            scaling.append(r)
+
+    t = Table(title="agent-steps/s, pursuit map 100, 20 wolves + 20 sheep")
+    for col in ("simulator", "agent-steps/s", "env-steps/s", "ours / it"):
+        t.add_column(col, justify="right")
+    t.add_row(f"ours (batch {best['batch']}, linear policy)", f"{best['agent_steps_per_s']:,.0f}",
+              f"{best['env_steps_per_s']:,.0f}", "1.0")
+    t.add_row("ours, sheep observing (flee)", f"{flee['agent_steps_per_s']:,.0f}", f"{flee['env_steps_per_s']:,.0f}",
+              f"{best['agent_steps_per_s'] / flee['agent_steps_per_s']:.2f}")
+    t.add_row("MAgent2 raw C++ engine", f"{mag['agent_steps_per_s']:,.0f}", f"{mag['env_steps_per_s']:,.0f}",
+              f"{best['agent_steps_per_s'] / mag['agent_steps_per_s']:.1f}x (target 10x)")
+    t.add_row("PettingZoo SISL pursuit_v5", f"{pz['agent_steps_per_s']:,.0f}", f"{pz['env_steps_per_s']:,.0f}",
+              f"{best['agent_steps_per_s'] / pz['agent_steps_per_s']:,.0f}x (target 1000x)")
+    con.print(t)
+    if scaling:
+        s = Table(title="cost per agent-step at constant density (us)")
+        for col in ("agents", "map", "batch", "ours", "ours / ours@40", "MAgent2"):
+            s.add_column(col, justify="right")
+        for r in scaling:
+            s.add_row(str(r["agents"]), str(r["map"]), str(r["batch"]), f"{r['us_per_agent_step']:.4f}",
+                      f"{r['us_per_agent_step'] / scaling[0]['us_per_agent_step']:.2f}",
+                      f"{r['magent2_us_per_agent_step']:.3f}")
+        con.print(s)
+    results = {
+        "machine": {"processor": platform.processor(), "cores": os.cpu_count(), "jax": jax.__version__,
+                    "devices": [str(d) for d in jax.devices()]},
+        "ours": ours, "best": best, "ours_sheep_observing": flee, "magent2": mag, "pettingzoo_sisl": pz,
+        "ratio_magent2": best["agent_steps_per_s"] / mag["agent_steps_per_s"],
+        "ratio_pettingzoo": best["agent_steps_per_s"] / pz["agent_steps_per_s"],
+        "scaling": scaling,
+    }
+    _write(results)
+    con.print(f"wrote {RESULTS}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""Shared helpers for the environment tests (exposed as session fixtures).
+
+* ``jit_step(grid)``: one jitted ``grid.step`` per ``Grid`` (grids are hashable), so
+  every test on the same grid shares a single compilation;
+* ``make_bodies(grid, pos, hp=None, walls=())``: hand-painted :class:`Bodies` from a
+  ``{slot: (x, y)}`` dict (slots not listed are inactive);
+* ``actions(grid, {slot: action})``: an action vector where unlisted slots "stay";
+* ``cell(grid, bodies, x, y)``: the id-map code of one map cell;
+* ``codes(grid, m)``: the ``[height, width]`` codes of a flat map (read through ``grid.flat``);
+* ``sample_actions(key, mask)``: uniform legal actions;
+* ``tree_equal(a, b)``: bitwise equality of two pytrees.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs_jax.grid import Bodies, Grid
+
+
+@functools.cache
+def _jit_step(grid: Grid):
+    return jax.jit(grid.step)
+
+
+def _make_bodies(grid: Grid, pos: dict, hp: dict | None = None, walls=()) -> Bodies:
+    n = grid.n
+    p = np.zeros((n, 2), np.int32)
+    alive = np.zeros(n, bool)
+    for s, xy in pos.items():
+        p[s] = xy
+        alive[s] = True
+    max_hp = np.concatenate([np.full(g.size, g.body.hp, np.float32) for g in grid.groups])
+    h = max_hp.copy()
+    for s, v in (hp or {}).items():
+        h[s] = v
+    m = jnp.asarray(grid.base_map())
+    if len(walls):
+        m = grid.add_walls(m, jnp.asarray(np.asarray(walls, np.int32).reshape(-1, 2)))
+    m = grid.paint(m, jnp.asarray(p), jnp.asarray(alive))
+    # guard against typos in hand-built layouts: every body must own all of its cells
+    painted = _codes(grid, m)
+    for g in grid.groups:
+        for s in range(g.start, g.stop):
+            if alive[s]:
+                assert (painted == s).sum() == g.body.width ** 2, f"slot {s} overlaps a wall or another body"
+    return Bodies(map=m, pos=jnp.asarray(p), hp=jnp.asarray(h), alive=jnp.asarray(alive))
+
+
+def _codes(grid: Grid, m) -> np.ndarray:
+    ys, xs = np.meshgrid(np.arange(grid.height), np.arange(grid.width), indexing="ij")
+    return np.asarray(m)[np.asarray(grid.flat(np.stack([xs, ys], -1)))]
+
+
+def _actions(grid: Grid, chosen: dict | None = None) -> jnp.ndarray:
+    a = np.concatenate([np.full(g.size, g.body.noop, np.int32) for g in grid.groups])
+    for s, v in (chosen or {}).items():
+        a[s] = v
+    return jnp.asarray(a)
+
+
+def _cell(grid: Grid, bodies: Bodies, x: int, y: int) -> int:
+    return int(np.asarray(bodies.map)[int(grid.flat(np.array([x, y])))])
+
+
+def _sample_actions(key, mask):
+    return jax.random.categorical(key, jnp.where(mask, 0.0, -jnp.inf)).astype(jnp.int32)
+
+
+def _tree_equal(a, b) -> bool:
+    la, ta = jax.tree.flatten(a)
+    lb, tb = jax.tree.flatten(b)
+    if ta != tb:
+        return False
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
+
+
+@pytest.fixture(scope="session")
+def jit_step():
+    return _jit_step
+
+
+@pytest.fixture(scope="session")
+def make_bodies():
+    return _make_bodies
+
+
+@pytest.fixture(scope="session")
+def actions():
+    return _actions
+
+
+@pytest.fixture(scope="session")
+def cell():
+    return _cell
+
+
+@pytest.fixture(scope="session")
+def codes():
+    return _codes
+
+
+@pytest.fixture(scope="session")
+def sample_actions():
+    return _sample_actions
+
+
+@pytest.fixture(scope="session")
+def tree_equal():
+    return _tree_equal

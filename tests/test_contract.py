@@ -1,0 +1,295 @@
+"""The environment protocol, checked on every registered world (``envs_jax.list_envs()``).
+
+A new world is picked up automatically with its default config plus ``max_steps=5``
+(every world is expected to accept ``max_steps``). ``OVERRIDES`` shrinks a world to keep
+the suite fast and gives it inactive slots; ``COUNT_RANGE`` is the agent-count range
+those overrides draw from; ``NEVER_TERMINATES`` lists worlds whose episodes only end
+by truncation.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs_jax
+from envs_jax import AutoReset, EpisodeStats
+
+MAX_STEPS = 5
+OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8)}
+COUNT_RANGE = {"pursuit": (2, 5)}
+NEVER_TERMINATES = {"pursuit"}
+BATCH = 64
+
+
+def build(name, **extra):
+    return envs_jax.make(name, **{**OVERRIDES.get(name, {}), "max_steps": MAX_STEPS, **extra})
+
+
+@pytest.fixture(scope="module", params=envs_jax.list_envs())
+def world(request, sample_actions):
+    env = build(request.param)
+
+    def act_step(env_step):
+        def f(key, state, mask):
+            k_act, k_step = jax.random.split(key)
+            return env_step(k_step, state, sample_actions(k_act, mask))
+        return jax.jit(f)
+
+    auto = AutoReset(env, final_obs=True)
+    stats = EpisodeStats(AutoReset(env))
+    return SimpleNamespace(
+        name=request.param, env=env, reset=jax.jit(env.reset), step=jax.jit(env.step),
+        act_step=act_step(env.step), vreset=jax.jit(jax.vmap(env.reset)),
+        vstep=jax.jit(jax.vmap(env.step)), auto=auto, auto_step=act_step(auto.step),
+        stats=stats, stats_reset=jax.jit(stats.reset), stats_step=act_step(stats.step),
+    )
+
+
+def rollout(reset, act_step, key, n):
+    k0, *ks = jax.random.split(key, n + 1)
+    state, ts = reset(k0)
+    out = [(state, ts)]
+    for k in ks:
+        state, ts = act_step(k, state, ts.action_mask)
+        out.append((state, ts))
+    return out
+
+
+def counter(state):
+    """The world's step counter if it has one (``state.t`` or ``state.world.t``)."""
+    for path in (("world", "t"), ("t",), ("inner", "world", "t"), ("inner", "t")):
+        x = state
+        try:
+            for p in path:
+                x = getattr(x, p)
+            return int(x)
+        except AttributeError:
+            continue
+    return None
+
+
+def inactive_batch(world):
+    """A reset with some inactive slots (skips for worlds that always fill every slot)."""
+    keys = jax.random.split(jax.random.PRNGKey(7), BATCH)
+    _, ts = world.vreset(keys)
+    counts = np.asarray(ts.active).sum(1)
+    if counts.min() == world.env.n_max:
+        pytest.skip(f"{world.name}: every slot active in {BATCH} resets")
+    return keys[int(np.argmin(counts))]
+
+
+# ----------------------------------------------------------------------------- spaces
+def check_timestep(env, ts):
+    assert ts.obs.shape == (env.n_max, *env.obs_shape)
+    assert ts.obs.dtype == np.dtype(env.obs_dtype)
+    assert ts.reward.shape == (env.n_max,) and ts.reward.dtype == jnp.float32
+    assert ts.active.shape == (env.n_max,) and ts.active.dtype == jnp.bool_
+    assert ts.action_mask.shape == (env.n_max, env.num_actions) and ts.action_mask.dtype == jnp.bool_
+    assert ts.terminated.shape == () and ts.terminated.dtype == jnp.bool_
+    assert ts.truncated.shape == () and ts.truncated.dtype == jnp.bool_
+    if env.state_shape is None:
+        assert ts.state is None
+    else:
+        assert ts.state.shape == tuple(env.state_shape)
+
+
+def test_shapes_and_dtypes(world):
+    env = world.env
+    assert isinstance(env.obs_shape, tuple) and all(isinstance(d, int) for d in env.obs_shape)
+    assert env.n_max >= 1 and env.num_actions >= 1
+    state, ts = world.reset(jax.random.PRNGKey(0))
+    check_timestep(env, ts)
+    assert ts.active.any() and ts.action_mask[ts.active].any(1).all()
+    assert not ts.terminated and not ts.truncated and (ts.reward == 0).all()
+    state2, ts2 = world.step(jax.random.PRNGKey(1), state, jnp.zeros(env.n_max, jnp.int32))
+    check_timestep(env, ts2)
+    # reset and step return the same pytree structure (so lax.scan can carry them)
+    spec = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)
+    assert spec(ts2) == spec(ts) and spec(state2) == spec(state)
+    assert spec(env.info_spec()) == spec(ts2.info)
+
+
+def test_vmap_matches_single(world, tree_equal, sample_actions):
+    keys = jax.random.split(jax.random.PRNGKey(1), BATCH)
+    states, ts = world.vreset(keys)
+    assert ts.obs.shape == (BATCH, world.env.n_max, *world.env.obs_shape)
+    acts = jax.vmap(sample_actions)(jax.random.split(jax.random.PRNGKey(2), BATCH), ts.action_mask)
+    skeys = jax.random.split(jax.random.PRNGKey(3), BATCH)
+    states2, ts2 = world.vstep(skeys, states, acts)
+    check_timestep(world.env, jax.tree.map(lambda x: x[0], ts2))
+    for i in range(3):
+        s1, t1 = world.reset(keys[i])
+        assert tree_equal((s1, t1), jax.tree.map(lambda x, i=i: x[i], (states, ts)))
+        s2, t2 = world.step(skeys[i], s1, acts[i])
+        assert tree_equal((s2, t2), jax.tree.map(lambda x, i=i: x[i], (states2, ts2)))
+
+
+def test_autoreset_vmap_matches_single(world, tree_equal, sample_actions):
+    """Under vmap, AutoReset.step resets exactly the episodes of the batch that ended."""
+    env, auto = world.env, world.auto
+    step1 = jax.jit(auto.step)
+    vstep = jax.jit(jax.vmap(auto.step))
+    keys = jax.random.split(jax.random.PRNGKey(11), 4)
+    # stagger the episodes: env i has already done i steps, so they end at different batch steps
+    singles = []
+    for i in range(4):
+        s, t = world.reset(keys[i])
+        for k in range(i):
+            s, t = step1(jax.random.PRNGKey(50 + k), s, jnp.zeros(env.n_max, jnp.int32))
+        singles.append((s, t))
+    states = jax.tree.map(lambda *x: jnp.stack(x), *[s for s, _ in singles])
+    dones = []
+    for k in range(MAX_STEPS + 1):
+        masks = jnp.stack([t.action_mask for _, t in singles])
+        acts = jax.vmap(sample_actions)(jax.random.split(jax.random.PRNGKey(200 + k), 4), masks)
+        skeys = jax.random.split(jax.random.PRNGKey(300 + k), 4)
+        states, ts = vstep(skeys, states, acts)
+        singles = [step1(skeys[i], singles[i][0], acts[i]) for i in range(4)]
+        for i in range(4):
+            assert tree_equal(singles[i], jax.tree.map(lambda x, i=i: x[i], (states, ts))), (k, i)
+        dones.append(np.asarray(ts.done).tolist())
+    if world.name in NEVER_TERMINATES:
+        assert dones == [[k + i + 1 == MAX_STEPS for i in range(4)] for k in range(MAX_STEPS + 1)]
+
+
+# ----------------------------------------------------------------------------- inactive slots
+def test_inactive_slots(world, tree_equal):
+    env = world.env
+    key = inactive_batch(world)
+    steps = rollout(world.reset, world.act_step, key, 4)
+    never = ~np.any([np.asarray(ts.active) for _, ts in steps], axis=0)
+    assert never.any()
+    noop = None
+    for _, ts in steps:
+        assert (np.asarray(ts.obs)[never] == 0).all()
+        assert (np.asarray(ts.reward)[never] == 0).all()
+        mask = np.asarray(ts.action_mask)[never]
+        assert (mask.sum(1) == 1).all()  # only the no-op is allowed
+        idx = set(np.argmax(mask, 1).tolist())
+        assert len(idx) == 1 and (noop is None or idx == {noop})
+        noop = idx.pop()
+    # actions of inactive slots are ignored: same next state whatever they pick
+    rng = np.random.default_rng(0)
+    for k, (state, _) in enumerate(steps[:3]):
+        base = np.asarray(jax.random.randint(jax.random.PRNGKey(k), (env.n_max,), 0, env.num_actions))
+        a1, a2 = base.copy(), base.copy()
+        a1[never] = noop
+        a2[never] = rng.integers(0, env.num_actions, never.sum())
+        a2[np.flatnonzero(never)[0]] = env.num_actions - 1
+        skey = jax.random.PRNGKey(40 + k)
+        out1 = world.step(skey, state, jnp.asarray(a1, jnp.int32))
+        out2 = world.step(skey, state, jnp.asarray(a2, jnp.int32))
+        assert tree_equal(out1, out2), k
+
+
+def test_agent_counts_vary_across_a_batch(world):
+    _, ts = world.vreset(jax.random.split(jax.random.PRNGKey(5), BATCH))
+    counts = np.asarray(ts.active).sum(1)
+    lo, hi = COUNT_RANGE.get(world.name, (1, world.env.n_max))
+    assert counts.min() >= lo and counts.max() <= hi
+    if world.name in COUNT_RANGE:
+        assert len(set(counts.tolist())) > 1
+        assert counts.min() < hi and counts.max() > lo
+    # the active slots are the first ones of each team (no holes in the agent axis)
+    act = np.asarray(ts.active)
+    assert (np.sort(act, axis=1)[:, ::-1] == act).all()
+
+
+# ----------------------------------------------------------------------------- determinism
+def test_same_key_same_episode(world, tree_equal):
+    a = rollout(world.reset, world.act_step, jax.random.PRNGKey(21), 6)
+    b = rollout(world.reset, world.act_step, jax.random.PRNGKey(21), 6)
+    assert tree_equal(a, b)
+    c = rollout(world.reset, world.act_step, jax.random.PRNGKey(22), 6)
+    assert not tree_equal([ts.obs for _, ts in a], [ts.obs for _, ts in c])
+    assert not np.array_equal(np.asarray(a[0][1].obs), np.asarray(c[0][1].obs))
+
+
+# ----------------------------------------------------------------------------- episode ends
+def test_truncation_and_termination(world):
+    steps = rollout(world.reset, world.act_step, jax.random.PRNGKey(31), MAX_STEPS + 2)
+    for t, (_, ts) in enumerate(steps):
+        assert not (bool(ts.terminated) and bool(ts.truncated))
+        if world.name in NEVER_TERMINATES:
+            assert not bool(ts.terminated), t
+            assert bool(ts.truncated) == (t >= MAX_STEPS), t
+
+
+def test_autoreset_restarts_every_max_steps(world):
+    steps = rollout(world.reset, world.auto_step, jax.random.PRNGKey(41), 3 * MAX_STEPS + 1)[1:]
+    done = [bool(ts.done) for _, ts in steps]
+    if world.name in NEVER_TERMINATES:
+        assert done == [(k + 1) % MAX_STEPS == 0 for k in range(len(steps))]
+    t = [counter(state) for state, _ in steps]
+    if t[0] is not None:  # the world's step counter starts again at every reset
+        assert [tk == 0 for tk in t] == done
+        if world.name in NEVER_TERMINATES:
+            assert t == [(k + 1) % MAX_STEPS for k in range(len(steps))]
+    for _, ts in steps:
+        final = np.asarray(ts.info["final_obs"])
+        if bool(ts.done):  # the next episode's first observation is not the last one
+            assert final.shape == ts.obs.shape and not np.array_equal(final, np.asarray(ts.obs))
+        else:
+            np.testing.assert_array_equal(final, np.asarray(ts.obs))
+
+
+def test_autoreset_draws_a_new_episode(world):
+    steps = rollout(world.reset, world.auto_step, jax.random.PRNGKey(43), 2 * MAX_STEPS)
+    starts = [np.asarray(ts.obs) for _, ts in steps[1:] if bool(ts.done)]
+    assert starts
+    assert not np.array_equal(np.asarray(steps[0][1].obs), starts[0])
+
+
+def test_episode_stats(world):
+    env = world.env
+    key = jax.random.PRNGKey(51)
+    k0, *ks = jax.random.split(key, 2 * MAX_STEPS + 1)
+    state, ts = world.stats_reset(k0)
+    ep = ts.info["episode"]
+    assert not bool(ep["done"]) and int(ep["length"]) == 0
+    returns = np.zeros(env.n_max, np.float64)
+    present = np.asarray(ts.active).copy()
+    metrics = {k: 0.0 for k, v in ts.info.items() if k != "episode" and np.ndim(v) == 0}
+    reports = 0
+    for sk in ks:
+        state, ts = world.stats_step(sk, state, ts.action_mask)
+        returns += np.asarray(ts.reward)
+        for m in metrics:
+            metrics[m] += float(ts.info[m])
+        ep = jax.tree.map(np.asarray, ts.info["episode"])
+        if not bool(ts.done):
+            assert not ep["done"]
+            present |= np.asarray(ts.active)
+            continue
+        reports += 1
+        assert ep["done"]
+        if world.name in NEVER_TERMINATES:
+            assert int(ep["length"]) == MAX_STEPS
+        np.testing.assert_allclose(ep["return"], returns, rtol=1e-5, atol=1e-5)
+        assert int(ep["n_agents"]) == present.sum()
+        expect = returns[present].sum() / present.sum()
+        assert float(ep["mean_return"]) == pytest.approx(expect, rel=1e-5, abs=1e-5)
+        assert (returns[~present] == 0).all()
+        for m, v in metrics.items():
+            assert float(ep[m]) == pytest.approx(v, rel=1e-5, abs=1e-5), m
+        returns[:] = 0
+        present = np.asarray(ts.active).copy()
+        metrics = dict.fromkeys(metrics, 0.0)
+    if world.name in NEVER_TERMINATES:
+        assert reports == 2
+
+
+# ----------------------------------------------------------------------------- wrappers
+@pytest.mark.parametrize("attr", [
+    "n_max", "obs_shape", "num_actions", "obs_dtype", "state_shape",
+    "obs_scale", "name",
+])
+def test_wrappers_forward_the_spaces(world, attr):
+    env = world.env
+    for w in (AutoReset(env), EpisodeStats(AutoReset(env))):
+        assert getattr(w, attr) == getattr(env, attr), (type(w).__name__, attr)

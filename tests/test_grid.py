@@ -1,0 +1,455 @@
+"""The grid engine's rules (``envs_jax.grid``) on small hand-built scenarios.
+
+Every scenario builds a ``Grid``, paints bodies on ``base_map()`` (+ ``add_walls``),
+calls ``Grid.step`` once or a few times and checks positions, the id map, hp and the
+``Outcome`` flags against outcomes worked out by hand from the module docstring.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs_jax.grid import BodyType, Grid, Group, circle_offsets
+
+# --- bodies and grids shared by the tests (one compilation of ``step`` per grid) -------------
+# 1x1, speed 1 -> moves: 0 up (0,-1), 1 left, 2 stay, 3 right, 4 down;
+# attack range 1 -> attacks 5 up, 6 left, 7 right, 8 down (offsets from the eye).
+UP, LEFT, STAY, RIGHT, DOWN = 0, 1, 2, 3, 4
+A_UP, A_LEFT, A_RIGHT, A_DOWN = 5, 6, 7, 8
+
+FIGHTER = BodyType("fighter", hp=2, speed=1, view_range=3, attack_range=1, damage=1)
+TARGET = BodyType("target", hp=2, speed=1, view_range=2, attack_range=1, damage=1)
+DUEL = Grid(12, 12, (Group(FIGHTER, 0, 3), Group(TARGET, 3, 3)))  # slots 0-2 fighters, 3-5 targets
+
+DEER = BodyType("deer", hp=2, kill_supply=3, step_recover=0.5)
+TIGER = BodyType("tiger", hp=10, view_range=1, attack_range=1, damage=1, step_recover=-0.5)
+HUNT = Grid(12, 12, (Group(DEER, 0, 2), Group(TIGER, 2, 2)))  # slots 0-1 deer, 2-3 tigers
+
+WOLF = BodyType("wolf", width=2, hp=1, speed=1, view_range=5, attack_range=2)
+PECKER = BodyType("pecker", hp=1, speed=1, view_range=1, attack_range=1, damage=1)
+BIG = Grid(16, 16, (Group(WOLF, 0, 3), Group(PECKER, 3, 2)))  # slots 0-2 wolves, 3-4 peckers
+
+
+def run(jit_step, grid, bodies, acts):
+    nb, out = jit_step(grid)(bodies, acts)
+    return nb, jax.tree.map(np.asarray, out)
+
+
+def xy(bodies, slot):
+    return tuple(int(v) for v in np.asarray(bodies.pos)[slot])
+
+
+# ------------------------------------------------------------------------------- moves
+def test_move_into_free_cell(jit_step, make_bodies, actions, cell):
+    b = make_bodies(DUEL, {0: (3, 3)})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: RIGHT}))
+    assert xy(nb, 0) == (4, 3)
+    assert out.moved[0] and not out.blocked[0]
+    assert cell(DUEL, nb, 4, 3) == 0
+    assert cell(DUEL, nb, 3, 3) == DUEL.empty
+
+
+def test_move_deltas_by_action_index(jit_step, make_bodies, actions):
+    expect = {UP: (5, 4), LEFT: (4, 5), STAY: (5, 5), RIGHT: (6, 5), DOWN: (5, 6)}
+    for a, dest in expect.items():
+        nb, out = run(jit_step, DUEL, make_bodies(DUEL, {0: (5, 5)}), actions(DUEL, {0: a}))
+        assert xy(nb, 0) == dest, a
+        assert not out.blocked[0]
+        assert bool(out.moved[0]) == (a != STAY)  # "stay" is not a move: neither moved nor blocked
+
+
+def test_move_into_border_wall_is_blocked(jit_step, make_bodies, actions, cell):
+    b = make_bodies(DUEL, {0: (1, 1)})
+    for a in (UP, LEFT):
+        nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: a}))
+        assert xy(nb, 0) == (1, 1)
+        assert out.blocked[0] and not out.moved[0]
+        assert cell(DUEL, nb, 1, 1) == 0
+
+
+def test_move_into_interior_wall_is_blocked(jit_step, make_bodies, actions, cell):
+    b = make_bodies(DUEL, {0: (3, 3)}, walls=[(4, 3)])
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: RIGHT}))
+    assert xy(nb, 0) == (3, 3) and out.blocked[0]
+    assert cell(DUEL, nb, 4, 3) == DUEL.wall
+
+
+def test_move_into_standing_body_is_blocked(jit_step, make_bodies, actions):
+    b = make_bodies(DUEL, {0: (3, 3), 4: (4, 3)})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: RIGHT}))
+    assert xy(nb, 0) == (3, 3) and xy(nb, 4) == (4, 3)
+    assert out.blocked[0] and not out.blocked[4]
+
+
+@pytest.mark.parametrize("low_from_left", [True, False])
+def test_contested_cell_goes_to_lowest_slot(jit_step, make_bodies, actions, cell, low_from_left):
+    # slots 1 and 4 both jump into (4, 3); slot 1 wins whichever side it comes from
+    lo, hi = ((3, 3), (5, 3)) if low_from_left else ((5, 3), (3, 3))
+    a_lo, a_hi = (RIGHT, LEFT) if low_from_left else (LEFT, RIGHT)
+    b = make_bodies(DUEL, {1: lo, 4: hi})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {1: a_lo, 4: a_hi}))
+    assert xy(nb, 1) == (4, 3) and xy(nb, 4) == hi
+    assert out.moved[1] and not out.blocked[1]
+    assert out.blocked[4] and not out.moved[4]
+    assert cell(DUEL, nb, 4, 3) == 1 and cell(DUEL, nb, *hi) == 4 and cell(DUEL, nb, *lo) == DUEL.empty
+
+
+def test_swap_fails(jit_step, make_bodies, actions):
+    b = make_bodies(DUEL, {0: (3, 3), 1: (4, 3)})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: RIGHT, 1: LEFT}))
+    assert xy(nb, 0) == (3, 3) and xy(nb, 1) == (4, 3)
+    assert out.blocked[0] and out.blocked[1]
+
+
+def test_move_into_cell_being_vacated_fails(jit_step, make_bodies, actions):
+    # slot 0 follows slot 1 to the right: the leader moves, the follower is blocked
+    b = make_bodies(DUEL, {0: (3, 3), 1: (4, 3)})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: RIGHT, 1: RIGHT}))
+    assert xy(nb, 1) == (5, 3) and xy(nb, 0) == (3, 3)
+    assert out.blocked[0] and out.moved[1]
+
+
+def test_2x2_move_blocked_by_a_single_wall_cell(jit_step, make_bodies, actions):
+    b = make_bodies(BIG, {0: (5, 5)}, walls=[(7, 6)])  # the body's new column would be x = 7
+    nb, out = run(jit_step, BIG, b, actions(BIG, {0: 3}))
+    assert xy(nb, 0) == (5, 5) and out.blocked[0]
+    nb, out = run(jit_step, BIG, b, actions(BIG, {0: 4}))  # down is free
+    assert xy(nb, 0) == (5, 6) and out.moved[0]
+
+
+def test_claim_of_a_failed_mover_does_not_block(jit_step, make_bodies, actions):
+    # wolf 0 moves down onto (6,4),(7,4); wolf 1 moves right onto (6,4),(6,5) and loses (6,4);
+    # wolf 2 moves left onto (6,5),(6,6): only wolf 1 wanted (6,5), and wolf 1 does not move.
+    b = make_bodies(BIG, {0: (6, 2), 1: (4, 4), 2: (7, 5)})
+    nb, out = run(jit_step, BIG, b, actions(BIG, {0: 4, 1: 3, 2: 1}))
+    assert xy(nb, 0) == (6, 3) and xy(nb, 1) == (4, 4)
+    assert xy(nb, 2) == (6, 5), "magent2 0.3.4 moves wolf 2 to (6, 5) on this layout"
+
+
+# ------------------------------------------------------------------------------- attacks
+def test_attack_in_range_hits(jit_step, make_bodies, actions):
+    b = make_bodies(DUEL, {0: (3, 3), 3: (4, 3)})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT}))
+    assert out.attacked[0] and out.target[0] == 3
+    assert out.hits[3] == 1 and out.hits.sum() == 1
+    assert float(nb.hp[3]) == 1.0 and float(nb.hp[0]) == 2.0
+    assert not out.moved[0] and xy(nb, 0) == (3, 3)
+
+
+@pytest.mark.parametrize("act,victim", [(A_UP, (3, 2)), (A_LEFT, (2, 3)), (A_RIGHT, (4, 3)), (A_DOWN, (3, 4))])
+def test_attack_offsets(jit_step, make_bodies, actions, act, victim):
+    nb, out = run(jit_step, DUEL, make_bodies(DUEL, {0: (3, 3), 3: victim}), actions(DUEL, {0: act}))
+    assert out.target[0] == 3
+
+
+def test_attack_out_of_range_misses(jit_step, make_bodies, actions):
+    # range 1 has no diagonal cells: no attack action reaches (4, 4) from (3, 3), nor (5, 3)
+    b = make_bodies(DUEL, {0: (3, 3), 3: (4, 4), 4: (5, 3)})
+    for act in (A_UP, A_LEFT, A_RIGHT, A_DOWN):
+        nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: act}))
+        assert out.attacked[0] and out.target[0] == -1
+        assert out.hits.sum() == 0
+        np.testing.assert_array_equal(np.asarray(nb.hp), np.asarray(b.hp))
+
+
+def test_attack_on_empty_cell_and_wall_is_a_miss(jit_step, make_bodies, actions):
+    b = make_bodies(DUEL, {0: (1, 1)})
+    for act in (A_UP, A_RIGHT):  # wall above, empty cell to the right
+        nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: act}))
+        assert out.attacked[0] and out.target[0] == -1 and out.hits.sum() == 0
+
+
+def test_same_group_cannot_be_hit(jit_step, make_bodies, actions):
+    b = make_bodies(DUEL, {0: (3, 3), 1: (4, 3)})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT}))
+    assert out.attacked[0] and out.target[0] == -1 and out.hits[1] == 0
+    assert float(nb.hp[1]) == 2.0
+
+
+def test_can_attack_table_is_respected(jit_step, make_bodies, actions):
+    # fighters may hit targets but targets may not hit fighters
+    grid = Grid(12, 12, DUEL.groups, can_attack=((False, True), (False, False)))
+    b = make_bodies(grid, {0: (3, 3), 3: (4, 3)})
+    nb, out = run(jit_step, grid, b, actions(grid, {0: A_RIGHT, 3: A_LEFT}))
+    assert out.target[0] == 3 and out.target[3] == -1
+    assert float(nb.hp[3]) == 1.0 and float(nb.hp[0]) == 2.0
+
+
+def test_attacks_are_simultaneous_and_use_pre_move_positions(jit_step, make_bodies, actions):
+    # both attack each other; the target also tries to step away: the hit still lands
+    b = make_bodies(DUEL, {0: (3, 3), 3: (4, 3)})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT, 3: A_LEFT}))
+    assert out.target[0] == 3 and out.target[3] == 0
+    assert float(nb.hp[0]) == 1.0 and float(nb.hp[3]) == 1.0
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT, 3: RIGHT}))
+    assert out.target[0] == 3 and xy(nb, 3) == (5, 3)
+
+
+def test_damage_adds_up_over_attackers(jit_step, make_bodies, actions):
+    b = make_bodies(DUEL, {0: (3, 3), 1: (5, 3), 3: (4, 3)}, hp={3: 1.0})
+    nb, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT, 1: A_LEFT}))
+    assert out.hits[3] == 2
+    assert out.killed[3] and not bool(nb.alive[3])
+    # every attacker of a victim that dies is a killer
+    assert out.kills[0] == 1 and out.kills[1] == 1
+
+
+# ------------------------------------------------------------------------------- hp and death
+def test_death_only_below_zero_hp(jit_step, make_bodies, actions, cell):
+    """hp 2, damage 1: alive at hp 1 and hp 0, dead on the 3rd hit (hp -1 < 0)."""
+    b = make_bodies(DUEL, {0: (3, 3), 3: (4, 3)})
+    expect = [(1.0, True), (0.0, True), (-1.0, False)]
+    for k, (hp, alive) in enumerate(expect):
+        b, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT}))
+        assert float(b.hp[3]) == hp, k
+        assert bool(b.alive[3]) == alive and bool(out.killed[3]) == (not alive), k
+        assert out.kills[0] == (0 if alive else 1)
+    assert cell(DUEL, b, 4, 3) == DUEL.empty  # the dead body left the map
+    assert cell(DUEL, b, 3, 3) == 0
+
+
+def test_dead_bodies_cannot_act_or_be_hit(jit_step, make_bodies, actions, cell):
+    b = make_bodies(DUEL, {0: (3, 3), 3: (4, 3)}, hp={3: 0.0})
+    b, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT}))
+    assert not bool(b.alive[3])
+    # the dead target tries to hit the fighter and to move: nothing happens
+    b2, out = run(jit_step, DUEL, b, actions(DUEL, {3: A_LEFT}))
+    assert not out.attacked[3] and out.target[3] == -1 and out.hits[0] == 0
+    assert float(b2.hp[0]) == 2.0
+    b2, out = run(jit_step, DUEL, b, actions(DUEL, {3: DOWN}))
+    assert not out.moved[3] and not out.blocked[3] and xy(b2, 3) == (4, 3)
+    assert cell(DUEL, b2, 4, 4) == DUEL.empty and cell(DUEL, b2, 4, 3) == DUEL.empty
+    # its old cell is empty: attacking it is a miss, and another body may move in
+    b2, out = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT}))
+    assert out.target[0] == -1 and out.hits[3] == 0
+    b2, out = run(jit_step, DUEL, b, actions(DUEL, {0: RIGHT}))
+    assert xy(b2, 0) == (4, 3) and cell(DUEL, b2, 4, 3) == 0
+
+
+def test_inactive_slots_cannot_act(jit_step, make_bodies, actions, codes):
+    b = make_bodies(DUEL, {0: (3, 3)})  # slots 1-5 never painted
+    nb, out = run(jit_step, DUEL, b, jnp.full(DUEL.n, A_LEFT, jnp.int32))
+    assert out.attacked.tolist() == [True] + [False] * 5
+    nb, out = run(jit_step, DUEL, b, jnp.full(DUEL.n, DOWN, jnp.int32))
+    assert out.moved.tolist() == [True] + [False] * 5
+    assert (codes(DUEL, nb.map) < DUEL.n).sum() == 1
+
+
+def test_positive_recovery_heals_up_to_max_hp(jit_step, make_bodies, actions):
+    b = make_bodies(HUNT, {0: (3, 3), 1: (6, 6)}, hp={0: 1.8, 1: 1.0})
+    nb, _ = run(jit_step, HUNT, b, actions(HUNT))
+    np.testing.assert_allclose(np.asarray(nb.hp)[:2], [2.0, 1.5], rtol=1e-6)
+
+
+def test_negative_recovery_starves_to_death(jit_step, make_bodies, actions, cell):
+    b = make_bodies(HUNT, {2: (3, 3)}, hp={2: 1.0})
+    seen = []
+    for _ in range(3):
+        b, out = run(jit_step, HUNT, b, actions(HUNT))
+        seen.append((float(b.hp[2]), bool(b.alive[2]), bool(out.killed[2])))
+    assert seen == [(0.5, True, False), (0.0, True, False), (-0.5, False, True)]
+    assert cell(HUNT, b, 3, 3) == HUNT.empty
+
+
+def test_kill_supply_feeds_the_killer(jit_step, make_bodies, actions, cell):
+    # tiger at hp 5 kills a deer at hp 0: 5 + kill_supply 3 + step_recover -0.5 = 7.5
+    b = make_bodies(HUNT, {0: (4, 3), 2: (3, 3)}, hp={0: 0.0, 2: 5.0})
+    nb, out = run(jit_step, HUNT, b, actions(HUNT, {2: A_RIGHT}))
+    assert out.killed[0] and out.kills[2] == 1 and out.target[2] == 0
+    assert float(nb.hp[2]) == pytest.approx(7.5)
+    assert cell(HUNT, nb, 4, 3) == HUNT.empty
+    # a tiger hitting a survivor gains nothing
+    b = make_bodies(HUNT, {0: (4, 3), 2: (3, 3)}, hp={0: 2.0, 2: 5.0})
+    nb, out = run(jit_step, HUNT, b, actions(HUNT, {2: A_RIGHT}))
+    assert not out.killed[0] and out.kills[2] == 0
+    assert float(nb.hp[2]) == pytest.approx(4.5) and float(nb.hp[0]) == pytest.approx(1.5)
+
+
+def test_kill_supply_is_capped_before_step_recover(jit_step, make_bodies, actions):
+    # tiger at hp 9 (max 10) kills a deer: MAgent gives min(9 + 3, 10) - 0.5 = 9.5
+    b = make_bodies(HUNT, {0: (4, 3), 2: (3, 3)}, hp={0: 0.0, 2: 9.0})
+    nb, out = run(jit_step, HUNT, b, actions(HUNT, {2: A_RIGHT}))
+    assert out.killed[0]
+    assert float(nb.hp[2]) == pytest.approx(9.5)
+
+
+# ------------------------------------------------------------------------------- 2x2 bodies
+def test_2x2_body_cells(make_bodies, cell):
+    b = make_bodies(BIG, {0: (5, 5)})
+    cells = {(x, y) for x in range(16) for y in range(16) if cell(BIG, b, x, y) == 0}
+    assert cells == {(5, 5), (6, 5), (5, 6), (6, 6)}
+    idx = set(np.asarray(BIG.body_cells(jnp.asarray([[5, 5]] * BIG.n)))[0].tolist())
+    assert idx == {int(BIG.flat(np.array(c))) for c in cells}
+
+
+def test_2x2_attack_cells_are_the_8_edge_neighbours():
+    eye = np.array([5, 5]) + WOLF.width // 2
+    cells = {tuple(int(v) for v in eye + o) for o in WOLF.attacks}
+    assert len(WOLF.attacks) == 8
+    assert cells == {(4, 5), (4, 6), (7, 5), (7, 6), (5, 4), (6, 4), (5, 7), (6, 7)}
+    assert WOLF.num_actions == 5 + 8
+
+
+def test_2x2_attacks_hit_by_index(jit_step, make_bodies, actions):
+    eye = np.array([5, 5]) + 1
+    for k, off in enumerate(WOLF.attacks):
+        victim = tuple(int(v) for v in eye + off)
+        b = make_bodies(BIG, {0: (5, 5), 3: victim})
+        _, out = run(jit_step, BIG, b, actions(BIG, {0: len(WOLF.moves) + k}))
+        assert out.target[0] == 3, (k, victim)
+        # every other attack index misses
+        other = len(WOLF.moves) + (k + 1) % 8
+        _, out = run(jit_step, BIG, b, actions(BIG, {0: other}))
+        assert out.target[0] == -1
+
+
+def test_every_cell_of_a_2x2_body_can_be_hit(jit_step, make_bodies, actions):
+    # a pecker below the wolf's lower-right cell hits the wolf (hp 1 survives damage 1 at hp 0)
+    for victim_cell, pecker, act in [((6, 6), (6, 7), A_UP), ((5, 5), (4, 5), A_RIGHT), ((6, 5), (7, 5), A_LEFT)]:
+        b = make_bodies(BIG, {0: (5, 5), 3: pecker})
+        nb, out = run(jit_step, BIG, b, actions(BIG, {3: act}))
+        assert out.target[3] == 0, victim_cell
+        assert float(nb.hp[0]) == 0.0
+
+
+def test_view_window_side():
+    assert WOLF.view_side == 10  # view 5, even width: 2 * 5 + 0
+    assert BodyType("b", view_range=5).view_side == 11
+    assert BodyType("b", view_range=4).view_side == 9
+    assert BodyType("b", view_range=1).view_side == 3
+    assert BodyType("b", width=2, view_range=4).view_side == 8
+
+
+# ------------------------------------------------------------------------------- ranges
+@pytest.mark.parametrize("speed,count,noop", [(1, 5, 2), (1.5, 9, 4), (2, 13, 6), (3, 29, 14)])
+def test_move_counts_and_stay_index(speed, count, noop):
+    b = BodyType("b", speed=speed)
+    assert len(b.moves) == count
+    assert b.noop == noop and tuple(b.moves[noop]) == (0, 0)
+    assert (np.hypot(*b.moves.T) < speed + 1e-6).all()
+
+
+def test_circle_offsets_are_row_major():
+    off = circle_offsets(1.5, 0, 1)
+    keys = [(dy, dx) for dx, dy in off.tolist()]
+    assert keys == sorted(keys) and len(off) == 9
+
+
+# ------------------------------------------------------------------------------- views
+def reference_view(grid: Grid, bodies, gi: int, codes) -> np.ndarray:
+    """Straightforward numpy version of the documented observation."""
+    g = grid.groups[gi]
+    b = g.body
+    c = int(math.floor(b.view_range))
+    parity = b.width % 2
+    side, d = 2 * c + parity, (0.0 if parity else 0.5)
+    k = len(grid.groups)
+    order = [(gi + o) % k for o in range(k)]
+    m = codes(grid, bodies.map)
+    pos, hp, alive = np.asarray(bodies.pos), np.asarray(bodies.hp), np.asarray(bodies.alive)
+    out = np.zeros((g.size, side, side, 1 + 2 * k), np.uint8)
+    for s in range(g.start, g.stop):
+        if not alive[s]:
+            continue
+        ex, ey = pos[s] + b.width // 2
+        for i in range(side):
+            for j in range(side):
+                if math.hypot(j - c + d, i - c + d) >= b.view_range + 1e-8:
+                    continue
+                x, y = ex + j - c, ey + i - c
+                if not (0 <= x < grid.width and 0 <= y < grid.height):
+                    out[s - g.start, i, j, 0] = 255
+                    continue
+                code = int(m[y, x])
+                if code == grid.wall:
+                    out[s - g.start, i, j, 0] = 255
+                elif code < grid.n:
+                    h = next(q for q, grp in enumerate(grid.groups) if grp.start <= code < grp.stop)
+                    ch = 1 + 2 * order.index(h)
+                    out[s - g.start, i, j, ch] = 255
+                    out[s - g.start, i, j, ch + 1] = np.round(255 * np.clip(hp[code] / grid.groups[h].body.hp, 0, 1))
+    return out
+
+
+@pytest.fixture(scope="module")
+def views():
+    return {(id(gr), gi): jax.jit(lambda bd, gr=gr, gi=gi: gr.view(bd, gi)) for gr in (DUEL, BIG) for gi in (0, 1)}
+
+
+def test_view_channels_by_hand(make_bodies, views, codes):
+    # fighter 0 at (1, 1) next to the border, view 3 (side 7, eye at (3, 3) of the window)
+    b = make_bodies(DUEL, {0: (1, 1), 1: (2, 1), 3: (1, 3), 4: (6, 6)}, hp={1: 1.0, 3: 0.5}, walls=[(3, 2)])
+    obs = np.asarray(views[(id(DUEL), 0)](b))
+    assert obs.shape == (3, 7, 7, 5) and obs.dtype == np.uint8
+    o = obs[0]
+    assert o[3, 3, 1] == 255 and o[3, 3, 2] == 255  # itself, full hp, own group first
+    assert o[3, 4, 1] == 255 and o[3, 4, 2] == 128  # fighter 1 at dx=+1, hp 1 of 2 -> round(127.5)
+    assert o[5, 3, 3] == 255 and o[5, 3, 4] == 64  # target 3 at dy=+2, hp 0.5 of 2 -> round(63.75)
+    assert o[5, 3, 1] == 0 and o[3, 4, 3] == 0  # groups do not leak into each other's channels
+    assert o[4, 5, 0] == 255  # the interior wall at (3, 2)
+    assert o[3, 2, 0] == 255 and o[2, 3, 0] == 255  # border ring x = 0 and y = 0
+    assert o[3, 0, 0] == 255 and o[0, 3, 0] == 255  # beyond the map (x = -2, y = -2) reads as wall
+    assert (o[0, 0] == 0).all() and (o[6, 6] == 0).all()  # corners lie outside the circle (dist 4.24 > 3)
+    assert o[..., 3].sum() == 255  # target 4 at (6, 6) is at dx=5: out of view
+    assert (obs[2] == 0).all()  # inactive slot: all zero
+    # the target's view puts targets first
+    t = np.asarray(views[(id(DUEL), 1)](b))
+    assert t.shape == (3, 5, 5, 5)
+    assert t[0, 2, 2, 1] == 255 and t[0, 2, 2, 2] == 64
+    assert t[0, 0, 2, 3] == 255 and t[0, 0, 2, 4] == 255  # fighter 0 at dy=-2 in the fighters' channels
+    np.testing.assert_array_equal(obs, reference_view(DUEL, b, 0, codes))
+    np.testing.assert_array_equal(t, reference_view(DUEL, b, 1, codes))
+
+
+def test_view_of_2x2_body_matches_reference(make_bodies, views, codes):
+    b = make_bodies(BIG, {0: (1, 1), 1: (6, 5), 2: (9, 9), 3: (5, 3), 4: (13, 13)}, hp={1: 0.0},
+                    walls=[(3, 6), (8, 2), (14, 7)])
+    obs = np.asarray(views[(id(BIG), 0)](b))
+    assert obs.shape == (3, 10, 10, 5)
+    assert obs[0, 4:6, 4:6, 1].tolist() == [[255, 255], [255, 255]]  # own 2x2 body at the centre
+    np.testing.assert_array_equal(obs, reference_view(BIG, b, 0, codes))
+    np.testing.assert_array_equal(np.asarray(views[(id(BIG), 1)](b)), reference_view(BIG, b, 1, codes))
+
+
+def test_dead_body_sees_nothing(jit_step, make_bodies, actions, views):
+    b = make_bodies(DUEL, {0: (3, 3), 3: (4, 3)}, hp={3: 0.0})
+    nb, _ = run(jit_step, DUEL, b, actions(DUEL, {0: A_RIGHT}))
+    t = np.asarray(views[(id(DUEL), 1)](nb))
+    assert (t[0] == 0).all()
+    o = np.asarray(views[(id(DUEL), 0)](nb))
+    assert o[0, ..., 3].sum() == 0  # and the fighter no longer sees it
+
+
+# ------------------------------------------------------------------------------- spawn
+CROWD = Grid(12, 12, (Group(WOLF, 0, 8), Group(PECKER, 8, 24)))
+
+
+def test_spawn_crowded_map_no_overlap(codes):
+    active = np.ones(CROWD.n, bool)
+    active[[6, 7, 29, 30, 31]] = False
+    walls = np.array([[2, 2], [5, 7], [9, 3], [4, 10], [10, 10]], np.int32)
+    base = CROWD.add_walls(jnp.asarray(CROWD.base_map()), jnp.asarray(walls))
+    spawn = jax.jit(jax.vmap(lambda k: CROWD.spawn(k, base, jnp.asarray(active))))
+    maps, pos = spawn(jax.random.split(jax.random.PRNGKey(0), 64))
+    pos = np.asarray(pos)
+    before = codes(CROWD, base)
+    assert (before == CROWD.wall).sum() == 4 * 11 + 5
+    widths = np.array([g.body.width for g in CROWD.groups for _ in range(g.size)])
+    assert len({tuple(p.ravel()) for p in pos}) == 64  # different keys give different layouts
+    for m, p in zip(maps, pos, strict=True):
+        m = codes(CROWD, m)
+        assert ((m == CROWD.wall) == (before == CROWD.wall)).all()  # walls untouched, nobody on them
+        for s in range(CROWD.n):
+            if not active[s]:
+                assert (m == s).sum() == 0 and tuple(p[s]) == (0, 0)
+                continue
+            w = widths[s]
+            x, y = p[s]
+            assert 1 <= x and x + w <= CROWD.width - 1 and 1 <= y and y + w <= CROWD.height - 1
+            assert (m[y: y + w, x: x + w] == s).all() and (m == s).sum() == w * w
+        assert (m < CROWD.n).sum() == int((widths ** 2 * active).sum())

@@ -1,0 +1,216 @@
+"""Cooperative Pursuit's rules on hand-crafted layouts (small map, no random walls).
+
+A state comes from ``env.reset`` with ``state.world.bodies`` replaced by hand-painted
+bodies; the sheep are driven by fixed actions through ``env.transition_teams``.
+Wolves are 2x2 with attack range 2: their 8 attack cells are edge-adjacent to the body
+(``attack(wolf, cell)`` picks the action), sheep are 1x1 with speed 1.5 (9 moves).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs_jax import AutoReset, PolicyOpponent, make
+
+SMALL = dict(map_size=12, n_wolves=4, n_max=4, n_sheep=1, n_max_sheep=2, walls=0.0, max_steps=50)
+N_WOLF = 4
+WOLF_STAY = 2
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make("pursuit", **SMALL)
+
+
+@pytest.fixture(scope="module")
+def teams(env):
+    return jax.jit(env.transition_teams)
+
+
+@pytest.fixture(scope="module")
+def base(env):
+    return env.reset(jax.random.PRNGKey(0))[0]
+
+
+def craft(env, base, wolves, sheep):
+    """``base`` (a Match) with wolves and sheep at the given top-left cells."""
+    g = env.grid
+    w0, s0 = g.groups
+    pos = np.zeros((g.n, 2), np.int32)
+    alive = np.zeros(g.n, bool)
+    pos[: len(wolves)] = wolves
+    alive[: len(wolves)] = True
+    pos[s0.start: s0.start + len(sheep)] = sheep
+    alive[s0.start: s0.start + len(sheep)] = True
+    m = g.paint(jnp.asarray(g.base_map()), jnp.asarray(pos), jnp.asarray(alive))
+    painted = np.asarray(m)
+    assert (painted < g.n).sum() == 4 * len(wolves) + len(sheep), "overlapping hand-built layout"
+    bodies = base.world.bodies.replace(map=m.astype(base.world.bodies.map.dtype), pos=jnp.asarray(pos),
+                                       hp=jnp.ones(g.n, jnp.float32), alive=jnp.asarray(alive))
+    world = base.world.replace(bodies=bodies, n_wolves=jnp.asarray(len(wolves), jnp.int32),
+                               n_sheep=jnp.asarray(len(sheep), jnp.int32), t=jnp.zeros((), jnp.int32))
+    return base.replace(world=world)
+
+
+def attack(env, wolf_pos, target):
+    """The wolf action that attacks cell ``target`` from a body at ``wolf_pos``."""
+    body = env.grid.groups[0].body
+    off = tuple(int(v) for v in np.asarray(target) - np.asarray(wolf_pos) - body.width // 2)
+    k = [tuple(o) for o in body.attacks.tolist()].index(off)
+    return len(body.moves) + k
+
+
+def wolf_actions(chosen):
+    a = np.full(N_WOLF, WOLF_STAY, np.int32)
+    for s, v in chosen.items():
+        a[s] = v
+    return jnp.asarray(a)
+
+
+def sheep_actions(env, a0):
+    sheep = env.grid.groups[1]
+    a = np.full(sheep.size, sheep.body.noop, np.int32)
+    a[0] = a0
+    return jnp.asarray(a)
+
+
+def step(env, teams, state, wolves, sheep_a=None):
+    sa = sheep_actions(env, env.grid.groups[1].body.noop if sheep_a is None else sheep_a)
+    world, out = teams(jax.random.PRNGKey(1), state.world, wolf_actions(wolves), sa)
+    return world, jax.tree.map(np.asarray, out)
+
+
+def test_miss_costs_the_attack_penalty(env, teams, base):
+    s = craft(env, base, [(3, 3), (7, 7)], [(9, 2)])
+    world, out = step(env, teams, s, {0: attack(env, (3, 3), (2, 3))})  # empty cell left of the body
+    np.testing.assert_allclose(out.reward, [-0.2, 0, 0, 0], atol=1e-6)
+    assert out.info["misses"] == 1 and out.info["hits"] == 0
+    assert out.info["sheep_reward"] == 0
+    assert out.reward.dtype == np.float32
+
+
+def test_attack_on_wall_or_wolf_is_a_miss(env, teams, base):
+    s = craft(env, base, [(1, 1), (3, 1)], [(9, 9)])
+    world, out = step(env, teams, s, {0: attack(env, (1, 1), (0, 1)), 1: attack(env, (3, 1), (2, 1))})
+    np.testing.assert_allclose(out.reward[:2], [-0.2, -0.2], atol=1e-6)
+    assert out.info["misses"] == 2 and out.info["hits"] == 0
+
+
+def test_hit_on_sheep_nets_08(env, teams, base):
+    s = craft(env, base, [(3, 3), (7, 7)], [(5, 3)])
+    world, out = step(env, teams, s, {0: attack(env, (3, 3), (5, 3))})
+    np.testing.assert_allclose(out.reward, [0.8, 0, 0, 0], atol=1e-6)
+    assert out.info["hits"] == 1 and out.info["misses"] == 0
+    assert out.info["sheep_reward"] == pytest.approx(-1.0)
+    # wolves do no damage: the sheep is still there at full hp
+    sheep = env.grid.groups[1].start
+    assert bool(world.bodies.alive[sheep]) and float(world.bodies.hp[sheep]) == 1.0
+    assert not bool(out.terminated) and not bool(out.truncated)
+
+
+def test_two_wolves_tag_the_same_sheep(env, teams, base):
+    s = craft(env, base, [(3, 3), (6, 3)], [(5, 3)])
+    a = {0: attack(env, (3, 3), (5, 3)), 1: attack(env, (6, 3), (5, 3))}
+    assert a == {0: 5 + 3, 1: 5 + 2}  # the indices magent2 uses for this layout
+    world, out = step(env, teams, s, a)
+    np.testing.assert_allclose(out.reward, [0.8, 0.8, 0, 0], atol=1e-6)
+    assert out.info["hits"] == 2
+    assert out.info["sheep_reward"] == pytest.approx(-2.0)  # one sheep, hit twice
+
+
+def test_inactive_wolf_gets_no_reward(env, teams, base):
+    s = craft(env, base, [(3, 3)], [(5, 3)])  # wolves 1-3 inactive; they "attack" anyway
+    world, out = step(env, teams, s, {0: attack(env, (3, 3), (5, 3)), 1: 6, 2: 7, 3: 12})
+    np.testing.assert_allclose(out.reward, [0.8, 0, 0, 0], atol=1e-6)
+    assert out.info["misses"] == 0
+
+
+def test_surrounded_sheep_cannot_move(env, teams, base):
+    # four 2x2 wolves in a pinwheel cover all 8 neighbours of the sheep at (5, 5)
+    wolves = [(4, 3), (6, 4), (5, 6), (3, 5)]
+    s = craft(env, base, wolves, [(5, 5)])
+    sheep = env.grid.groups[1]
+    assert sheep.body.num_actions == 9
+    for a in range(sheep.body.num_actions):
+        world, _ = step(env, teams, s, {}, a)
+        assert tuple(np.asarray(world.bodies.pos)[sheep.start]) == (5, 5), a
+        np.testing.assert_array_equal(np.asarray(world.bodies.pos)[:4], wolves)
+    # control: without the right-hand wolf the sheep escapes to the right
+    s = craft(env, base, [(4, 3), (5, 6), (3, 5)], [(5, 5)])
+    right = [tuple(m) for m in sheep.body.moves.tolist()].index((1, 0))
+    world, _ = step(env, teams, s, {}, right)
+    assert tuple(np.asarray(world.bodies.pos)[sheep.start]) == (6, 5)
+
+
+def test_wolves_are_slower_than_sheep(env, teams, base):
+    wolf, sheep = (g.body for g in env.grid.groups)
+    assert len(sheep.moves) == 9 and sheep.num_actions == 9
+    assert len(wolf.moves) == 5 and len(wolf.attacks) == 8 and env.num_actions == 13
+    assert max(np.abs(wolf.moves).sum(1)) == 1  # no diagonal steps
+    assert env.observe_team(base.world, 1).action_mask.shape == (2, 9)
+    assert env.obs_shape == (10, 10, 5)
+    # the sheep steps diagonally, the wolf cannot reach the diagonal cell in one step
+    s = craft(env, base, [(2, 2)], [(6, 6)])
+    diag = [tuple(m) for m in sheep.moves.tolist()].index((1, 1))
+    world, _ = step(env, teams, s, {}, diag)
+    assert tuple(np.asarray(world.bodies.pos)[env.grid.groups[1].start]) == (7, 7)
+    reach = set()
+    for a in range(len(wolf.moves)):
+        world, _ = step(env, teams, s, {0: a})
+        reach.add(tuple(np.asarray(world.bodies.pos)[0]))
+    assert reach == {(2, 1), (1, 2), (2, 2), (3, 2), (2, 3)}
+
+
+def test_action_mask(env, base):
+    s = craft(env, base, [(3, 3), (7, 7)], [(5, 3)])
+    view = env.observe(s)
+    mask = np.asarray(view.action_mask)
+    assert mask[:2].all()
+    assert (mask[2:].sum(1) == 1).all() and mask[2:, WOLF_STAY].all()
+    assert env.grid.groups[0].body.noop == WOLF_STAY
+    assert np.asarray(view.active).tolist() == [True, True, False, False]
+    assert (np.asarray(view.obs)[2:] == 0).all() and (np.asarray(view.obs)[:2] > 0).any()
+
+
+# ----------------------------------------------------------------------------- opponents
+@pytest.mark.parametrize("wolf_at,expect", [((3, 5), (7, 7)), ((8, 5), (5, 7))])
+def test_flee_moves_away_from_wolves_in_view(base, wolf_at, expect):
+    env = make("pursuit", **SMALL, opponent="flee")
+    s = craft(env, base, [wolf_at], [(6, 6)])
+    step_fn = jax.jit(env.transition)
+    eye = np.asarray(wolf_at) + 1
+    sheep = env.grid.groups[1].start
+    for k in range(4):
+        nxt, _ = step_fn(jax.random.PRNGKey(k), s, wolf_actions({}))
+        p = np.asarray(nxt.world.bodies.pos)[sheep]
+        assert tuple(p) == expect, k
+        assert np.hypot(*(p - eye)) > np.hypot(*(np.array([6, 6]) - eye))
+
+
+def test_policy_opponent_params_survive_autoreset():
+    sheep_stay, sheep_down = 4, 7  # speed-1.5 moves: index 4 is (0, 0), index 7 is (0, 1)
+
+    def apply_fn(params, obs, mask, key):
+        return jnp.full(obs.shape[0], params["move"], jnp.int32)
+
+    cfg = {**SMALL, "n_sheep": 2, "max_steps": 3}
+    env = AutoReset(make("pursuit", **cfg, opponent=PolicyOpponent(apply_fn, {"move": jnp.int32(sheep_stay)})))
+    step_fn = jax.jit(env.step)
+    state, ts = env.reset(jax.random.PRNGKey(3))
+    assert int(state.opponent["move"]) == sheep_stay
+    state = state.replace(opponent={"move": jnp.int32(sheep_down)})
+    sl = slice(env.grid.groups[1].start, env.grid.groups[1].stop)
+    dones, moved_down = [], []
+    for k in range(7):
+        before = np.asarray(state.world.bodies.pos)[sl]
+        state, ts = step_fn(jax.random.PRNGKey(100 + k), state, jnp.full(N_WOLF, WOLF_STAY, jnp.int32))
+        dones.append(bool(ts.done))
+        assert int(state.opponent["move"]) == sheep_down, k
+        if k == 3:  # first step of the second episode: the new params still drive the sheep
+            d = np.asarray(state.world.bodies.pos)[sl] - before
+            moved_down = [tuple(v) for v in d]
+    assert dones == [False, False, True, False, False, True, False]
+    assert set(moved_down) <= {(0, 0), (0, 1)} and (0, 1) in moved_down

@@ -44,12 +44,12 @@ SCALES = ((100, 20), (316, 200), (1000, 2000))  # (map, wolves = sheep): 40 bodi
 
 
 def _linear_policy(env, key):
-    """A linear Q-function over the flattened uint8 view, acting epsilon-greedily (eps 0.1)."""
-    w = jax.random.normal(key, (int(np.prod(env.obs_shape)), env.num_actions), jnp.float32) * 0.01
+    """A linear Q-function over the flattened uint8 view (bf16 matmul), acting epsilon-greedily (eps 0.1)."""
+    w = (jax.random.normal(key, (int(np.prod(env.obs_shape)), env.num_actions)) * 0.01).astype(jnp.bfloat16)
 
     def act(key, ts):
-        q = ts.obs.reshape(ts.obs.shape[0], -1).astype(jnp.float32) @ w
-        q = jnp.where(ts.action_mask, q, -jnp.inf)
+        x = ts.obs.reshape(ts.obs.shape[0], -1).astype(jnp.bfloat16)  # 0 and 255 are exact in bf16
+        q = jnp.where(ts.action_mask, jnp.dot(x, w, preferred_element_type=jnp.float32), -jnp.inf)
         k1, k2 = jax.random.split(key)
         explore = jax.random.uniform(k1, (q.shape[0],)) < 0.1
         rand = jax.random.randint(k2, (q.shape[0],), 0, env.num_actions)
@@ -58,11 +58,22 @@ def _linear_policy(env, key):
     return act
 
 
+def _random_policy(env, key):
+    def act(key, ts):
+        return jax.random.randint(key, (env.n_max,), 0, env.num_actions)
+    return act
+
+
 def time_ours(batch: int, map_size: int = 100, n: int = 20, opponent: str = "random", steps: int = 100,
-              repeats: int = 3) -> dict:
-    """Agent-steps/s of our pursuit with a linear policy, ``batch`` envs over every host device."""
-    env = AutoReset(envs_jax.make("pursuit", map_size=map_size, n_max=n, n_wolves=n, opponent=opponent))
-    act = _linear_policy(env, jax.random.key(42))
+              repeats: int = 3, policy: str = "linear", auto_reset: bool = True, observe: bool = True) -> dict:
+    """Agent-steps/s of our pursuit with a linear policy, ``batch`` envs over every host device.
+
+    ``policy="random"``, ``auto_reset=False`` and ``observe=False`` switch parts off for the profile.
+    """
+    env = envs_jax.make("pursuit", map_size=map_size, n_max=n, n_wolves=n, opponent=opponent)
+    if auto_reset:
+        env = AutoReset(env)
+    act = (_linear_policy if policy == "linear" else _random_policy)(env, jax.random.key(42))
     mesh = jax.make_mesh((jax.device_count(),), ("env",))
     spec = PartitionSpec("env")
 
@@ -70,7 +81,8 @@ def time_ours(batch: int, map_size: int = 100, n: int = 20, opponent: str = "ran
         def body(carry, k):
             state, ts = carry
             k_act, k_env = jax.random.split(k)
-            state, ts = env.step(k_env, state, act(k_act, ts))
+            state, new = env.step(k_env, state, act(k_act, ts))
+            ts = new if observe else new.replace(obs=ts.obs)  # observe=False lets XLA drop the views
             return (state, ts), ts.reward.sum()
         (state, ts), rew = jax.lax.scan(body, (state, ts), jax.random.split(key, steps))
         return state, ts, rew.sum()
@@ -111,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batches", default="256,512,1024,2048", help="comma-separated env batch sizes to try")
     p.add_argument("--seconds", type=float, default=10.0, help="wall time per peer measurement")
-    p.add_argument("--quick", action="store_true", help="one batch size, short peer runs, no scaling")
+    p.add_argument("--quick", action="store_true", help="one batch size, short peer runs, no scaling or profile")
     args = p.parse_args(argv)
     con = Console()
     batches = [256] if args.quick else [int(b) for b in args.batches.split(",")]
@@ -135,11 +147,22 @@ def main(argv: list[str] | None = None) -> dict:
 
     scaling = []
     if not args.quick:
-        for (map_size, n), b in zip(SCALES, (best["batch"], max(best["batch"] // 10, 2), 2), strict=True):
+        for (map_size, n), b in zip(SCALES, (best["batch"], max(best["batch"] // 20 * 2, 2), 2), strict=True):
             r = time_ours(b, map_size=map_size, n=n, steps=50 if n > 200 else 100)
             m = peers.magent2_pursuit(map_size=map_size, n_predators=n, n_prey=n, seconds=secs)
             r["magent2_us_per_agent_step"] = 1e6 / m["agent_steps_per_s"]
             scaling.append(r)
+
+    profile = []
+    if not args.quick:  # where the time goes: switch parts on one at a time
+        for label, kw in (("engine step, random actions, no views", dict(policy="random", auto_reset=False,
+                                                                           observe=False)),
+                          ("+ wolves' views", dict(policy="random", auto_reset=False)),
+                          ("+ linear policy on the views", dict(auto_reset=False)),
+                          ("+ auto-reset (the full benchmark)", {})):
+            r = time_ours(best["batch"], **kw)
+            profile.append({"part": label, "us_per_env_step_per_core":
+                            jax.device_count() * 1e6 / r["env_steps_per_s"], **r})
 
     t = Table(title="agent-steps/s, pursuit map 100, 20 wolves + 20 sheep")
     for col in ("simulator", "agent-steps/s", "env-steps/s", "ours / it"):
@@ -162,13 +185,23 @@ def main(argv: list[str] | None = None) -> dict:
                       f"{r['us_per_agent_step'] / scaling[0]['us_per_agent_step']:.2f}",
                       f"{r['magent2_us_per_agent_step']:.3f}")
         con.print(s)
+    if profile:
+        pt = Table(title=f"where the time goes (batch {best['batch']}, us per env-step per core)")
+        for col in ("configuration", "us", "added"):
+            pt.add_column(col, justify="right")
+        prev = 0.0
+        for r in profile:
+            us = r["us_per_env_step_per_core"]
+            pt.add_row(r["part"], f"{us:.2f}", f"{us - prev:+.2f}")
+            prev = us
+        con.print(pt)
     results = {
         "machine": {"processor": platform.processor(), "cores": os.cpu_count(), "jax": jax.__version__,
                     "devices": [str(d) for d in jax.devices()]},
         "ours": ours, "best": best, "ours_sheep_observing": flee, "magent2": mag, "pettingzoo_sisl": pz,
         "ratio_magent2": best["agent_steps_per_s"] / mag["agent_steps_per_s"],
         "ratio_pettingzoo": best["agent_steps_per_s"] / pz["agent_steps_per_s"],
-        "scaling": scaling,
+        "scaling": scaling, "profile": profile,
     }
     _write(results)
     con.print(f"wrote {RESULTS}")

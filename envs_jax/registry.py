@@ -5,10 +5,15 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from envs_jax.core import Env
+from envs_jax.goal import Goal
+from envs_jax.matrix import MatrixGame, TwoStepGame
 from envs_jax.pursuit import Pursuit
 
 _REGISTRY: dict[str, Callable[..., Env]] = {
     "pursuit": Pursuit,
+    "matrix": MatrixGame,
+    "two_step": TwoStepGame,
+    "goal": Goal,
 }
 
 

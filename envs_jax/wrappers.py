@@ -74,14 +74,16 @@ class AutoReset(Wrapper):
     only computed on steps where some episode of the batch ends instead of on every
     step (a plain ``where`` or ``lax.cond`` under ``vmap`` computes it every step).
     The returned time step carries the reward and done flags of the finished episode
-    and the first observation of the next. With ``final_obs=True`` the last
-    observation of the finished episode is also put in ``info["final_obs"]`` (for
-    bootstrapping truncated episodes); it costs a second observation per step.
+    and the first observation of the next. With ``final=True``, ``info["final"]`` is
+    the :class:`View` (obs, active, action mask, global state) of the state the step
+    reached before any reset, i.e. the last view of a finished episode, for
+    bootstrapping truncated episodes; it is only computed on steps where an episode
+    ends (otherwise it equals the time step's own view).
     """
 
-    def __init__(self, env: Env, final_obs: bool = False):
+    def __init__(self, env: Env, final: bool = False):
         super().__init__(env)
-        self.final_obs = final_obs
+        self.final = final
 
     def step(self, key: Array, state: Any, actions: Array) -> tuple[Any, TimeStep]:
         k_step, k_reset = jax.random.split(key)
@@ -89,20 +91,25 @@ class AutoReset(Wrapper):
         done = out.terminated | out.truncated
 
         def reset(carry):  # the key travels in the carry so XLA cannot hoist the reset out of the loop
-            _, key, old = carry
+            _, key, old, _ = carry
             key, sub = jax.random.split(key)
-            return jnp.asarray(False), key, self.env.carry_over(old, self.env.init_state(sub))
+            last = self.env.observe(old) if self.final else None
+            return jnp.asarray(False), key, self.env.carry_over(old, self.env.init_state(sub)), last
 
-        _, _, nxt = jax.lax.while_loop(lambda c: c[0], reset, (done, k_reset, after))
+        blank = None
+        if self.final:
+            blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(self.env.observe, after))
+        _, _, nxt, last = jax.lax.while_loop(lambda c: c[0], reset, (done, k_reset, after, blank))
         view = self.env.observe(nxt)
-        if self.final_obs:
-            out = out.replace(info={**out.info, "final_obs": self.env.observe(after).obs})
+        if self.final:
+            out = out.replace(info={**out.info, "final": _select(done, last, view)})
         return nxt, self._timestep(view, out)
 
     def info_spec(self) -> dict:
         spec = self.env.info_spec()
-        if self.final_obs:
-            spec = {**spec, "final_obs": jnp.zeros((self.n_max, *self.obs_shape), self.obs_dtype)}
+        if self.final:
+            view = jax.eval_shape(self.env.observe, jax.eval_shape(self.env.init_state, jax.random.key(0)))
+            spec = {**spec, "final": jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), view)}
         return spec
 
 
@@ -130,7 +137,7 @@ class EpisodeStats(Wrapper):
 
     @staticmethod
     def _scalars(info: dict) -> dict:
-        return {k: v for k, v in info.items() if k != "episode" and jnp.ndim(v) == 0}
+        return {k: v for k, v in info.items() if k != "episode" and getattr(v, "ndim", None) == 0}
 
     def reset(self, key: Array) -> tuple[StatsState, TimeStep]:
         inner, ts = self.env.reset(key)

@@ -4,7 +4,9 @@ A new world is picked up automatically with its default config plus ``max_steps=
 (every world is expected to accept ``max_steps``). ``OVERRIDES`` shrinks a world to keep
 the suite fast and gives it inactive slots; ``COUNT_RANGE`` is the agent-count range
 those overrides draw from; ``NEVER_TERMINATES`` lists worlds whose episodes only end
-by truncation.
+by truncation; ``FIXED_START`` lists worlds without randomness (every episode starts in the
+same state and the key changes nothing), where "another key, another episode" becomes
+"another key, the same episode".
 """
 
 from __future__ import annotations
@@ -20,9 +22,10 @@ import envs_jax
 from envs_jax import AutoReset, EpisodeStats
 
 MAX_STEPS = 5
-OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8)}
-COUNT_RANGE = {"pursuit": (2, 5)}
+OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8), "goal": dict(n_agents=(1, 2), n_max=3)}
+COUNT_RANGE = {"pursuit": (2, 5), "goal": (1, 2)}
 NEVER_TERMINATES = {"pursuit"}
+FIXED_START = {"matrix", "two_step"}
 BATCH = 64
 
 
@@ -40,7 +43,7 @@ def world(request, sample_actions):
             return env_step(k_step, state, sample_actions(k_act, mask))
         return jax.jit(f)
 
-    auto = AutoReset(env, final_obs=True)
+    auto = AutoReset(env, final=True)
     stats = EpisodeStats(AutoReset(env))
     return SimpleNamespace(
         name=request.param, env=env, reset=jax.jit(env.reset), step=jax.jit(env.step),
@@ -205,6 +208,13 @@ def test_same_key_same_episode(world, tree_equal):
     a = rollout(world.reset, world.act_step, jax.random.PRNGKey(21), 6)
     b = rollout(world.reset, world.act_step, jax.random.PRNGKey(21), 6)
     assert tree_equal(a, b)
+    if world.name in FIXED_START:  # the key changes nothing: same start, same step for the same actions
+        state, _ = a[0]
+        assert tree_equal(a[0], world.reset(jax.random.PRNGKey(22)))
+        acts = jnp.ones(world.env.n_max, jnp.int32)
+        assert tree_equal(world.step(jax.random.PRNGKey(1), state, acts),
+                          world.step(jax.random.PRNGKey(2), state, acts))
+        return
     c = rollout(world.reset, world.act_step, jax.random.PRNGKey(22), 6)
     assert not tree_equal([ts.obs for _, ts in a], [ts.obs for _, ts in c])
     assert not np.array_equal(np.asarray(a[0][1].obs), np.asarray(c[0][1].obs))
@@ -231,7 +241,7 @@ def test_autoreset_restarts_every_max_steps(world):
         if world.name in NEVER_TERMINATES:
             assert t == [(k + 1) % MAX_STEPS for k in range(len(steps))]
     for _, ts in steps:
-        final = np.asarray(ts.info["final_obs"])
+        final = np.asarray(ts.info["final"].obs)
         if bool(ts.done):  # the next episode's first observation is not the last one
             assert final.shape == ts.obs.shape and not np.array_equal(final, np.asarray(ts.obs))
         else:
@@ -242,7 +252,10 @@ def test_autoreset_draws_a_new_episode(world):
     steps = rollout(world.reset, world.auto_step, jax.random.PRNGKey(43), 2 * MAX_STEPS)
     starts = [np.asarray(ts.obs) for _, ts in steps[1:] if bool(ts.done)]
     assert starts
-    assert not np.array_equal(np.asarray(steps[0][1].obs), starts[0])
+    if world.name in FIXED_START:
+        np.testing.assert_array_equal(np.asarray(steps[0][1].obs), starts[0])
+    else:
+        assert not np.array_equal(np.asarray(steps[0][1].obs), starts[0])
 
 
 def test_episode_stats(world):

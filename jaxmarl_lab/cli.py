@@ -1,0 +1,147 @@
+"""Command line: train, evaluate and render.
+
+    python -m jaxmarl_lab train --env pursuit --algo qmix --seeds 4 --set lr=5e-4
+    python -m jaxmarl_lab eval --checkpoint runs/pursuit_qmix --episodes 64 --gif wolves.gif
+
+``train`` shows a progress bar, writes per-seed metrics (CSV and JSONL), orbax
+checkpoints and ``results.json`` under ``--out`` (default ``runs/<env>_<algo>``);
+``--resume`` continues a killed run from its last checkpoint with the same result.
+``eval`` restores the last checkpoint of a run and reports the greedy per-agent return
+of every seed, optionally on other world settings (``--env-set n_wolves=(8,20)``), and
+can render a GIF of seed 0's greedy policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+import envs_jax
+from jaxmarl_lab import checkpoint
+from jaxmarl_lab.config import learner_config, parse_overrides
+from jaxmarl_lab.learners.value import ALGOS, ValueConfig, make_train
+from jaxmarl_lab.logging import write_json
+from jaxmarl_lab.runner import run
+from jaxmarl_lab.sweep import seed_keys
+
+
+def _build(env_name: str, algo: str, learner: dict, world: dict):
+    env = envs_jax.make(env_name, **world)
+    return env, make_train(learner_config(env_name, algo, learner), env)
+
+
+def _evaluate(trainer, state, episodes: int, env, seeds: int, key: int = 12345) -> np.ndarray:
+    """Greedy mean per-agent return of every seed's parameters, ``[S]``."""
+    fn = jax.jit(jax.vmap(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean()))
+    return np.asarray(fn(state.params, jax.vmap(jax.random.key)(np.arange(seeds) + key)))
+
+
+def _table(title: str, returns: np.ndarray) -> Table:
+    t = Table(title=title)
+    t.add_column("seed", justify="right")
+    t.add_column("greedy mean return per agent", justify="right")
+    for i, r in enumerate(returns):
+        t.add_row(str(i), f"{r:.3f}")
+    t.add_row("mean +- std", f"{returns.mean():.3f} +- {returns.std():.3f}")
+    return t
+
+
+def train(args: argparse.Namespace) -> dict:
+    con = Console()
+    learner, world = parse_overrides(args.set), parse_overrides(args.env_set)
+    env, trainer = _build(args.env, args.algo, learner, world)
+    out = Path(args.out or f"runs/{args.env}_{args.algo}")
+    cfg: ValueConfig = trainer.config
+    meta = {"env": args.env, "algo": args.algo, "env_overrides": world, "learner": cfg.to_dict(),
+            "seeds": args.seeds, "base_seed": args.seed}
+    out.mkdir(parents=True, exist_ok=True)
+    chunk = args.chunk or max(1, trainer.num_updates // 20)
+    con.print(f"[bold]{args.algo}[/] on [bold]{args.env}[/] {env!r}: {trainer.num_updates} updates of "
+              f"{trainer.steps_per_update} env-steps, {args.seeds} seed(s), chunks of {chunk} -> {out}")
+    state, metrics = run(trainer, seed_keys(args.seeds, args.seed), chunk=chunk, out_dir=out,
+                         checkpoint_every=args.checkpoint_every, resume=args.resume, progress=not args.no_progress,
+                         config=meta)
+    returns = _evaluate(trainer, state, args.eval_episodes, env, args.seeds)
+    con.print(_table(f"{args.algo} on {args.env}: greedy evaluation ({args.eval_episodes} episodes per seed)",
+                     returns))
+    results = {**meta, "greedy_return": returns.tolist(), "greedy_return_mean": float(returns.mean()),
+               "final_train_return": np.asarray(metrics["return"])[:, -1].tolist()}
+    write_json(out / "results.json", results)
+    (out / "run.json").write_text(json.dumps(meta, indent=2))
+    return results
+
+
+def evaluate(args: argparse.Namespace) -> dict:
+    con = Console()
+    run_dir = Path(args.checkpoint)
+    meta_path = run_dir / "run.json"
+    if not meta_path.exists():
+        raise SystemExit(f"{run_dir} is not a training run directory (no run.json)")
+    meta = json.loads(meta_path.read_text())
+    learner = {k: v for k, v in meta["learner"].items() if k != "algo"}
+    env_train, trainer = _build(meta["env"], meta["algo"], learner, meta["env_overrides"])
+    keys = seed_keys(meta["seeds"], meta["base_seed"])
+    like = jax.eval_shape(jax.vmap(trainer.init), keys)
+    state, info = checkpoint.restore(run_dir / "checkpoints", like=like)
+    env = envs_jax.make(meta["env"], **{**meta["env_overrides"], **parse_overrides(args.env_set)})
+    returns = _evaluate(trainer, state, args.episodes, env, meta["seeds"])
+    con.print(_table(f"{meta['algo']} on {meta['env']} {parse_overrides(args.env_set) or ''}", returns))
+    out = {"run": str(run_dir), "env_overrides": parse_overrides(args.env_set), "greedy_return": returns.tolist(),
+           "greedy_return_mean": float(returns.mean()), "checkpoint_meta": info}
+    if args.gif:
+        from envs_jax.render import frame, rollout, save_gif
+
+        params = jax.tree.map(lambda x: x[0], state.params)
+
+        def policy(key, ts):
+            return trainer.act(params, jax.tree.map(lambda x: x[None], ts), key, 0.0)[0]
+
+        states = rollout(env, jax.random.key(args.seed), args.steps, policy=policy)
+        n = save_gif([frame(env, s, cell=args.cell) for s in states], args.gif)
+        con.print(f"wrote {args.gif}: {n} frames")
+        out["gif"] = args.gif
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m jaxmarl_lab", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train seeds of a learner on a world")
+    t.add_argument("--env", required=True, choices=envs_jax.list_envs())
+    t.add_argument("--algo", required=True, choices=ALGOS)
+    t.add_argument("--seeds", type=int, default=1)
+    t.add_argument("--seed", type=int, default=0, help="first seed")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="learner option (repeatable)")
+    t.add_argument("--env-set", action="append", metavar="KEY=VALUE", help="world option (repeatable)")
+    t.add_argument("--out", help="run directory (default runs/<env>_<algo>)")
+    t.add_argument("--chunk", type=int, default=0, help="updates per jitted chunk (default: 1/20 of the run)")
+    t.add_argument("--checkpoint-every", type=int, default=5, help="chunks between checkpoints")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--eval-episodes", type=int, default=32)
+    e = sub.add_parser("eval", help="evaluate the last checkpoint of a run")
+    e.add_argument("--checkpoint", required=True, help="run directory written by train")
+    e.add_argument("--episodes", type=int, default=32)
+    e.add_argument("--env-set", action="append", metavar="KEY=VALUE", help="world option for evaluation")
+    e.add_argument("--gif", help="also render seed 0's greedy policy to this GIF")
+    e.add_argument("--steps", type=int, default=100, help="GIF length")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--cell", type=int, default=4)
+    args = p.parse_args(argv)
+    try:
+        return train(args) if args.command == "train" else evaluate(args)
+    except ValueError as err:
+        raise SystemExit(f"error: {err}") from None
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    sys.exit(0 if main() else 1)

@@ -1,0 +1,52 @@
+"""Typed configs, per-paper presets and ``key=value`` overrides from the command line.
+
+    cfg = learner_config("pursuit", "qmix", {"lr": 1e-3})   # preset of the world, then overrides
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+from typing import Any
+
+from jaxmarl_lab.learners.value import ALGOS as VALUE_ALGOS
+from jaxmarl_lab.learners.value import ValueConfig
+
+# Learner settings per world (the papers' where they state them, scaled to 2 CPU cores).
+PRESETS: dict[str, dict[str, Any]] = {
+    # GCTDE-UDAN, Cooperative Pursuit: 300-step episodes, ~1400 episodes per run (SPEC section 1)
+    "pursuit": dict(num_envs=8, rollout_len=10, total_steps=420_000, buffer_size=20_000, batch_size=32,
+                    learning_starts=5_000, eps_steps=150_000, target_update=200, lr=5e-4, torso="cnn"),
+    "matrix": dict(num_envs=32, rollout_len=1, total_steps=20_000, buffer_size=2_000, batch_size=64,
+                   learning_starts=256, eps_steps=10_000, target_update=20, lr=1e-3, gamma=0.0, torso="mlp"),
+    "two_step": dict(num_envs=32, rollout_len=2, total_steps=40_000, buffer_size=4_000, batch_size=64,
+                     learning_starts=512, eps_steps=20_000, target_update=20, lr=1e-3, gamma=1.0, torso="mlp"),
+    "goal": dict(num_envs=16, rollout_len=4, total_steps=60_000, buffer_size=10_000, batch_size=64,
+                 learning_starts=1_000, eps_steps=30_000, target_update=50, lr=1e-3, gamma=0.95, torso="mlp"),
+}
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, Any]:
+    """``["lr=5e-4", "torso=cnn"]`` -> ``{"lr": 0.0005, "torso": "cnn"}`` (Python literals, else strings)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k.strip()] = v
+    return out
+
+
+def learner_config(env_name: str, algo: str, overrides: dict[str, Any] | None = None) -> ValueConfig:
+    """The preset of ``env_name`` for ``algo`` with ``overrides`` applied; unknown keys raise ``ValueError``."""
+    if algo not in VALUE_ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; available: {', '.join(VALUE_ALGOS)}")
+    known = {f.name for f in dataclasses.fields(ValueConfig)}
+    overrides = dict(overrides or {})
+    bad = sorted(set(overrides) - known)
+    if bad:
+        raise ValueError(f"unknown learner option(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
+    return ValueConfig(**{**PRESETS.get(env_name, {}), **overrides, "algo": algo})

@@ -1,0 +1,1 @@
+"""Learners, one module per family: losses plus ``make_train``."""

@@ -1,0 +1,336 @@
+"""The value-based family on one core: independent DQN / Double DQN, VDN, QMIX and the
+takeout paper's centralised manager DQN.
+
+``make_train(config, env)`` returns a :class:`ValueTrainer` with pure ``init(key)`` and
+``update(state)``; ``trainer.train(key)`` is the whole run as one ``lax.scan``, so
+``jax.jit(jax.vmap(trainer.train))(keys)`` trains many seeds in one call, and the host
+loop (:mod:`jaxmarl_lab.runner`) runs the same ``update`` in jitted chunks.
+
+One update = a rollout of ``rollout_len`` steps in ``num_envs`` parallel envs with
+epsilon-greedy acting, the transitions added to a flashbax item buffer (observations
+kept in the world's dtype, ``uint8`` for grids), then ``grad_steps`` gradient steps on
+sampled batches and a target update (hard every ``target_update`` updates when it is
+> 1, soft with ``tau = target_update`` when <= 1).
+
+Losses (all masked by ``active``: a slot that did not act contributes nothing, a slot
+that left the episode is not bootstrapped):
+
+* ``dqn``: per-agent TD error ``r_i + g (1 - term) Q'_i(o'_i, a*) - Q_i(o_i, a_i)``;
+  ``a*`` from the online network (double Q) or the target network;
+* ``vdn``: ``Q_tot = sum_i Q_i`` against ``sum_i r_i + g (1 - term) sum_i Q'_i``;
+* ``qmix``: ``Q_tot = mixer(Q, s)`` (pymarl's monotonic mixer); ``s`` is the world's
+  global state, or the masked mean of the agents' observations when it has none;
+* ``manager``: one network sees every agent's view (``ManagerQ``) and its target is
+  the sum of the agents' Qs (takeout paper, eqs. 11-12).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import flashbax as fbx
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs_jax.core import Env
+from envs_jax.wrappers import AutoReset, EpisodeStats
+from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, vdn_mix
+
+ALGOS = ("dqn", "vdn", "qmix", "manager")
+
+
+@dataclass(frozen=True)
+class ValueConfig:
+    """Hyperparameters of the value-based learners (pymarl-like defaults)."""
+
+    algo: str = "qmix"
+    num_envs: int = 8
+    rollout_len: int = 8
+    total_steps: int = 100_000  # env-steps summed over the parallel envs
+    buffer_size: int = 20_000  # transitions
+    batch_size: int = 32
+    grad_steps: int = 1  # gradient steps per update
+    learning_starts: int = 1_000  # env-steps before learning
+    gamma: float = 0.99
+    lr: float = 5e-4
+    optimizer: str = "adam"  # adam | rmsprop
+    max_grad_norm: float = 10.0
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_steps: int = 50_000  # env-steps to go from eps_start to eps_end
+    eps_schedule: str = "linear"  # linear | exponential
+    target_update: float = 200  # > 1: hard copy every N updates; <= 1: soft update with this tau
+    double_q: bool = True
+    share_params: bool = True  # dqn only: False gives every slot its own network
+    agent_id: bool = True
+    torso: str = "auto"  # mlp | cnn | auto
+    hidden: int = 64
+    mixer_embed: int = 32
+    hyper_embed: int = 64
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        for f in ("num_envs", "rollout_len", "total_steps", "buffer_size", "batch_size", "grad_steps", "hidden",
+                  "eps_steps"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{f} must be a positive integer, got {v!r}")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.optimizer not in ("adam", "rmsprop"):
+            raise ValueError(f"optimizer must be 'adam' or 'rmsprop', got {self.optimizer!r}")
+        if self.eps_schedule not in ("linear", "exponential"):
+            raise ValueError(f"eps_schedule must be 'linear' or 'exponential', got {self.eps_schedule!r}")
+        if not (0 <= self.eps_end <= self.eps_start <= 1):
+            raise ValueError(f"need 0 <= eps_end <= eps_start <= 1, got {self.eps_start}, {self.eps_end}")
+        if self.target_update <= 0:
+            raise ValueError(f"target_update must be > 0, got {self.target_update}")
+        if self.buffer_size < self.batch_size:
+            raise ValueError(f"buffer_size ({self.buffer_size}) must be >= batch_size ({self.batch_size})")
+        if not self.share_params and self.algo != "dqn":
+            raise ValueError("share_params=False is only supported with algo='dqn'")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    active: jax.Array
+    next_obs: jax.Array
+    next_active: jax.Array
+    next_mask: jax.Array
+    terminated: jax.Array
+    state: Any
+    next_state: Any
+
+
+@struct.dataclass
+class ValueState:
+    params: Any
+    target: Any
+    opt: Any
+    buffer: Any
+    env_state: Any
+    ts: Any
+    key: jax.Array
+    update: jax.Array
+    steps: jax.Array
+    last_return: jax.Array
+    hp: dict
+
+
+class ValueTrainer:
+    """A value-based learner bound to one world; see the module docstring."""
+
+    def __init__(self, config: ValueConfig, env: Env):
+        self.config = cfg = config
+        self.env = EpisodeStats(AutoReset(env, final=True))
+        self.base = env
+        self.n = env.n_max
+        self.steps_per_update = cfg.num_envs * cfg.rollout_len
+        self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
+        obs_shape = tuple(env.obs_shape)
+        if cfg.algo == "manager":
+            self.net = ManagerQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden)
+        elif cfg.share_params:
+            self.net = AgentQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+        else:
+            self.net = PerAgentQ(env.num_actions, obs_shape, self.n, cfg.torso, cfg.hidden)
+        self.mixer = QMixer(cfg.mixer_embed, cfg.hyper_embed) if cfg.algo == "qmix" else None
+        opt = optax.adam if cfg.optimizer == "adam" else optax.rmsprop
+        kwargs = {"eps": 1e-5} if cfg.optimizer == "rmsprop" else {}
+        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                              optax.inject_hyperparams(opt)(learning_rate=cfg.lr, **kwargs))
+        self.buffer = fbx.make_item_buffer(max_length=cfg.buffer_size, min_length=cfg.batch_size,
+                                           sample_batch_size=cfg.batch_size, add_sequences=True)
+
+    # ----- networks ---------------------------------------------------------------
+    def _prep(self, obs):
+        return obs.astype(jnp.float32) * self.base.obs_scale
+
+    def q_values(self, params, obs, active):
+        """Q-values ``[..., n, A]`` of every slot."""
+        x = self._prep(obs)
+        if self.config.algo == "manager":
+            return self.net.apply(params["agent"], x, active)
+        return self.net.apply(params["agent"], x)
+
+    def _mixer_state(self, obs, state, active):
+        if state is not None:
+            return state.astype(jnp.float32)
+        x = self._prep(obs).reshape(*obs.shape[:-len(self.base.obs_shape)], -1)
+        w = active[..., None].astype(jnp.float32)
+        return (x * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
+
+    def mix(self, params, qs, obs, state, active):
+        """Team value from per-agent values ``qs [..., n]``."""
+        if self.mixer is None:
+            return vdn_mix(qs, active)
+        return self.mixer.apply(params["mixer"], qs, self._mixer_state(obs, state, active), active)
+
+    # ----- the protocol of the runner ----------------------------------------------
+    def init(self, key: jax.Array, hp: dict | None = None) -> ValueState:
+        """The whole runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced, for sweeps)."""
+        cfg = self.config
+        hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "gamma": jnp.asarray(cfg.gamma, jnp.float32),
+              **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
+        k_net, k_mix, k_env, key = jax.random.split(key, 4)
+        env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        obs1, active1 = ts.obs[0], ts.active[0]
+        params = {"agent": self.net.init(k_net, self._prep(obs1), active1) if cfg.algo == "manager"
+                  else self.net.init(k_net, self._prep(obs1))}
+        if self.mixer is not None:
+            q = jnp.zeros((self.n,))
+            params["mixer"] = self.mixer.init(k_mix, q, self._mixer_state(obs1, ts.state if ts.state is None
+                                                                          else ts.state[0], active1), active1)
+        opt = self.tx.init(params)
+        opt[1].hyperparams["learning_rate"] = hp["lr"]
+        example = self._transition(ts, jnp.zeros((cfg.num_envs, self.n), jnp.int32), ts)
+        buffer = self.buffer.init(jax.tree.map(lambda x: x[0], example))
+        zero = jnp.zeros((), jnp.int32)
+        return ValueState(params=params, target=params, opt=opt, buffer=buffer, env_state=env_state, ts=ts,
+                          key=key, update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp)
+
+    def epsilon(self, steps):
+        cfg = self.config
+        frac = jnp.clip(steps / cfg.eps_steps, 0.0, 1.0)
+        if cfg.eps_schedule == "linear":
+            return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+        return cfg.eps_start * (cfg.eps_end / max(cfg.eps_start, 1e-8)) ** frac
+
+    def act(self, params, ts, key, eps):
+        """Epsilon-greedy legal actions ``[E, n]``."""
+        q = jnp.where(ts.action_mask, self.q_values(params, ts.obs, ts.active), -jnp.inf)
+        k1, k2 = jax.random.split(key)
+        count = ts.action_mask.sum(-1)
+        pick = (jax.random.uniform(k2, count.shape) * count).astype(jnp.int32)
+        rand = jnp.argmax(jnp.cumsum(ts.action_mask, -1) > pick[..., None], -1)
+        explore = jax.random.uniform(k1, count.shape) < eps
+        return jnp.where(explore, rand, jnp.argmax(q, -1)).astype(jnp.int32)
+
+    @staticmethod
+    def _transition(ts, action, nxt) -> Transition:
+        final = nxt.info["final"]
+        return Transition(obs=ts.obs, action=action, reward=nxt.reward, active=ts.active, next_obs=final.obs,
+                          next_active=final.active, next_mask=final.action_mask, terminated=nxt.terminated,
+                          state=ts.state, next_state=final.state)
+
+    def _rollout(self, s: ValueState):
+        cfg = self.config
+
+        def step(carry, key):
+            env_state, ts = carry
+            k_act, k_env = jax.random.split(key)
+            eps = self.epsilon(s.steps)
+            action = self.act(s.params, ts, k_act, eps)
+            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
+            ep = nxt.info["episode"]
+            return (env_state, nxt), (self._transition(ts, action, nxt), ep["done"], ep["mean_return"])
+
+        key, sub = jax.random.split(s.key)
+        (env_state, ts), (trans, done, ret) = jax.lax.scan(step, (s.env_state, s.ts),
+                                                          jax.random.split(sub, cfg.rollout_len))
+        n_done = done.sum()
+        mean_ret = jnp.where(n_done > 0, (ret * done).sum() / jnp.maximum(n_done, 1), s.last_return)
+        return s.replace(env_state=env_state, ts=ts, key=key), trans, mean_ret, n_done
+
+    def loss(self, params, target, batch: Transition, gamma):
+        """Masked TD loss of one sampled batch (``[B, n, ...]`` transitions)."""
+        cfg = self.config
+        act = batch.active.astype(jnp.float32)
+        nxt_act = batch.next_active.astype(jnp.float32)
+        q = self.q_values(params, batch.obs, batch.active)
+        q_a = jnp.take_along_axis(q, batch.action[..., None], -1)[..., 0]
+        q_next_t = self.q_values(target, batch.next_obs, batch.next_active)
+        chooser = self.q_values(params, batch.next_obs, batch.next_active) if cfg.double_q else q_next_t
+        best = jnp.argmax(jnp.where(batch.next_mask, chooser, -jnp.inf), -1)
+        q_next = jax.lax.stop_gradient(jnp.take_along_axis(q_next_t, best[..., None], -1)[..., 0])
+        cont = gamma * (1.0 - batch.terminated.astype(jnp.float32))
+        if cfg.algo == "dqn":
+            y = batch.reward + cont[..., None] * nxt_act * q_next
+            td = (y - q_a) * act
+            return (td**2).sum() / jnp.maximum(act.sum(), 1.0), q_a
+        q_tot = self.mix(params, q_a, batch.obs, batch.state, act)
+        q_tot_next = jax.lax.stop_gradient(
+            self.mix(target, q_next, batch.next_obs, batch.next_state, nxt_act))
+        y = (batch.reward * act).sum(-1) + cont * q_tot_next
+        valid = act.max(-1)
+        return (((y - q_tot) * valid) ** 2).sum() / jnp.maximum(valid.sum(), 1.0), q_a
+
+    def update(self, s: ValueState) -> tuple[ValueState, dict]:
+        """One update: rollout, store, ``grad_steps`` gradient steps, target update."""
+        cfg = self.config
+        s, trans, mean_ret, n_done = self._rollout(s)
+        flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), trans)
+        buffer = self.buffer.add(s.buffer, flat)
+        steps = s.steps + self.steps_per_update
+        ready = self.buffer.can_sample(buffer) & (steps >= cfg.learning_starts)
+
+        def learn(carry, key):
+            params, opt = carry
+            batch = self.buffer.sample(buffer, key).experience
+            (loss, q), grads = jax.value_and_grad(self.loss, has_aux=True)(params, s.target, batch, s.hp["gamma"])
+            updates, new_opt = self.tx.update(grads, opt, params)
+            new_params = optax.apply_updates(params, updates)
+            keep = lambda a, b: jax.tree.map(lambda x, y: jnp.where(ready, x, y), a, b)  # noqa: E731
+            return (keep(new_params, params), keep(new_opt, opt)), (loss, q.mean())
+
+        key, sub = jax.random.split(s.key)
+        if cfg.grad_steps == 1:
+            (params, opt), (loss, qmean) = learn((s.params, s.opt), sub)
+        else:
+            (params, opt), (loss, qmean) = jax.lax.scan(learn, (s.params, s.opt), jax.random.split(sub, cfg.grad_steps))
+        update = s.update + 1
+        if cfg.target_update > 1:
+            copy = ready & (update % int(cfg.target_update) == 0)
+            target = jax.tree.map(lambda t, p: jnp.where(copy, p, t), s.target, params)
+        else:
+            tau = jnp.where(ready, cfg.target_update, 0.0)
+            target = optax.incremental_update(params, s.target, tau)
+        s = s.replace(params=params, target=target, opt=opt, buffer=buffer, key=key, update=update, steps=steps,
+                      last_return=mean_ret)
+        metrics = {"loss": jnp.where(ready, loss.mean(), 0.0), "q": jnp.where(ready, qmean.mean(), 0.0),
+                   "return": mean_ret, "episodes": n_done.astype(jnp.float32),
+                   "epsilon": self.epsilon(steps).astype(jnp.float32), "env_steps": steps.astype(jnp.float32)}
+        return s, metrics
+
+    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[ValueState, dict]:
+        """The whole run of one seed as one scan: ``(final state, metrics [num_updates])``."""
+        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
+
+    # ----- evaluation ---------------------------------------------------------------
+    def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
+        """Mean per-agent return of ``episodes`` greedy episodes (on ``env`` or the training world)."""
+        world = EpisodeStats(AutoReset(env if env is not None else self.base))
+        state, ts = jax.vmap(world.reset)(jax.random.split(key, episodes))
+        limit = getattr(getattr(world, "cfg", None), "max_steps", None) or 10_000
+
+        def cond(c):
+            return ~c[2].all() & (c[3] < limit)
+
+        def body(c):
+            state, ts, done, t, ret, k = c
+            k, sub = jax.random.split(k)
+            a = self.act(params, ts, sub, 0.0)
+            state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, a)
+            ep = ts.info["episode"]
+            newly = ep["done"] & ~done
+            return state, ts, done | ep["done"], t + 1, jnp.where(newly, ep["mean_return"], ret), k
+
+        init = (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key)
+        return jax.lax.while_loop(cond, body, init)[4]
+
+
+def make_train(config: ValueConfig, env: Env) -> ValueTrainer:
+    """The value-based learner of ``config.algo`` on ``env``."""
+    return ValueTrainer(config, env)

@@ -22,6 +22,13 @@ that left the episode is not bootstrapped):
   global state, or the masked mean of the agents' observations when it has none;
 * ``manager``: one network sees every agent's view (``ManagerQ``) and its target is
   the sum of the agents' Qs (takeout paper, eqs. 11-12).
+
+Recurrent agents (``recurrent="gru"`` or ``"lstm"``): the buffer stores each env's
+rollout of ``rollout_len`` steps as one sequence with the hidden state the agents had
+at its start (R2D2's stored state); the loss unrolls the online and target networks
+over the sequence from that state, resetting at episode starts, and bootstraps each
+step from the cell applied to its own next observation (the true last observation of
+an episode, not the next episode's first).
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ from flax import struct
 
 from envs_jax.core import Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, vdn_mix
+from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
 
 ALGOS = ("dqn", "vdn", "qmix", "manager")
 
@@ -70,6 +77,7 @@ class ValueConfig:
     hidden: int = 64
     mixer_embed: int = 32
     hyper_embed: int = 64
+    recurrent: str = "none"  # none | gru | lstm
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -95,6 +103,10 @@ class ValueConfig:
             raise ValueError(f"buffer_size ({self.buffer_size}) must be >= batch_size ({self.batch_size})")
         if not self.share_params and self.algo != "dqn":
             raise ValueError("share_params=False is only supported with algo='dqn'")
+        if self.recurrent not in ("none", "gru", "lstm"):
+            raise ValueError(f"recurrent must be 'none', 'gru' or 'lstm', got {self.recurrent!r}")
+        if self.recurrent != "none" and (self.algo == "manager" or not self.share_params):
+            raise ValueError("recurrent agents need share_params=True and algo in dqn/vdn/qmix")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,8 +122,17 @@ class Transition:
     next_active: jax.Array
     next_mask: jax.Array
     terminated: jax.Array
+    first: jax.Array  # obs is the first of an episode (recurrent agents reset here)
     state: Any
     next_state: Any
+
+
+@struct.dataclass
+class Sequence:
+    """A stored rollout of one env for recurrent agents: transitions ``[T, ...]`` and the start carry."""
+
+    trans: Transition
+    h0: Any
 
 
 @struct.dataclass
@@ -127,6 +148,8 @@ class ValueState:
     steps: jax.Array
     last_return: jax.Array
     hp: dict
+    hidden: Any  # [E, n, H] carry of recurrent agents (None otherwise)
+    first: jax.Array  # [E] the current obs starts an episode
 
 
 class ValueTrainer:
@@ -140,8 +163,11 @@ class ValueTrainer:
         self.steps_per_update = cfg.num_envs * cfg.rollout_len
         self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
         obs_shape = tuple(env.obs_shape)
+        self.recurrent = cfg.recurrent != "none"
         if cfg.algo == "manager":
             self.net = ManagerQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden)
+        elif self.recurrent:
+            self.net = RecurrentQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, cfg.recurrent)
         elif cfg.share_params:
             self.net = AgentQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
         else:
@@ -151,7 +177,11 @@ class ValueTrainer:
         kwargs = {"eps": 1e-5} if cfg.optimizer == "rmsprop" else {}
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                               optax.inject_hyperparams(opt)(learning_rate=cfg.lr, **kwargs))
-        self.buffer = fbx.make_item_buffer(max_length=cfg.buffer_size, min_length=cfg.batch_size,
+        items = cfg.buffer_size // cfg.rollout_len if self.recurrent else cfg.buffer_size  # sequences or steps
+        if items < cfg.batch_size:
+            raise ValueError(f"buffer_size={cfg.buffer_size} holds {items} items, fewer than "
+                             f"batch_size={cfg.batch_size}")
+        self.buffer = fbx.make_item_buffer(max_length=items, min_length=cfg.batch_size,
                                            sample_batch_size=cfg.batch_size, add_sequences=True)
 
     # ----- networks ---------------------------------------------------------------
@@ -164,6 +194,10 @@ class ValueTrainer:
         if self.config.algo == "manager":
             return self.net.apply(params["agent"], x, active)
         return self.net.apply(params["agent"], x)
+
+    def q_step(self, params, carry, obs, first):
+        """One step of the recurrent agents: ``(carry, Q [..., n, A])``."""
+        return self.net.apply(params["agent"], carry, self._prep(obs), first)
 
     def _mixer_state(self, obs, state, active):
         if state is not None:
@@ -187,19 +221,31 @@ class ValueTrainer:
         k_net, k_mix, k_env, key = jax.random.split(key, 4)
         env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
         obs1, active1 = ts.obs[0], ts.active[0]
-        params = {"agent": self.net.init(k_net, self._prep(obs1), active1) if cfg.algo == "manager"
-                  else self.net.init(k_net, self._prep(obs1))}
+        hidden = self.net.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
+        if self.recurrent:
+            agent = self.net.init(k_net, self.net.initial_carry((self.n,)), self._prep(obs1), jnp.asarray(True))
+        elif cfg.algo == "manager":
+            agent = self.net.init(k_net, self._prep(obs1), active1)
+        else:
+            agent = self.net.init(k_net, self._prep(obs1))
+        params = {"agent": agent}
         if self.mixer is not None:
             q = jnp.zeros((self.n,))
             params["mixer"] = self.mixer.init(k_mix, q, self._mixer_state(obs1, ts.state if ts.state is None
                                                                           else ts.state[0], active1), active1)
         opt = self.tx.init(params)
         opt[1].hyperparams["learning_rate"] = hp["lr"]
-        example = self._transition(ts, jnp.zeros((cfg.num_envs, self.n), jnp.int32), ts)
-        buffer = self.buffer.init(jax.tree.map(lambda x: x[0], example))
+        first = jnp.ones(cfg.num_envs, bool)
+        example = jax.tree.map(lambda x: x[0], self._transition(ts, jnp.zeros((cfg.num_envs, self.n), jnp.int32),
+                                                                ts, first))
+        if self.recurrent:
+            example = Sequence(trans=jax.tree.map(lambda x: jnp.stack([x] * cfg.rollout_len), example),
+                               h0=jax.tree.map(lambda x: x[0], hidden))
+        buffer = self.buffer.init(example)
         zero = jnp.zeros((), jnp.int32)
         return ValueState(params=params, target=params, opt=opt, buffer=buffer, env_state=env_state, ts=ts,
-                          key=key, update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp)
+                          key=key, update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp,
+                          hidden=hidden, first=first)
 
     def epsilon(self, steps):
         cfg = self.config
@@ -208,51 +254,84 @@ class ValueTrainer:
             return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
         return cfg.eps_start * (cfg.eps_end / max(cfg.eps_start, 1e-8)) ** frac
 
-    def act(self, params, ts, key, eps):
-        """Epsilon-greedy legal actions ``[E, n]``."""
-        q = jnp.where(ts.action_mask, self.q_values(params, ts.obs, ts.active), -jnp.inf)
+    def act(self, params, ts, key, eps, hidden=None, first=None):
+        """Epsilon-greedy legal actions ``[E, n]`` (and the new carry of recurrent agents)."""
+        if self.recurrent:
+            hidden, q = self.q_step(params, hidden, ts.obs, first)
+        else:
+            q = self.q_values(params, ts.obs, ts.active)
+        q = jnp.where(ts.action_mask, q, -jnp.inf)
         k1, k2 = jax.random.split(key)
         count = ts.action_mask.sum(-1)
         pick = (jax.random.uniform(k2, count.shape) * count).astype(jnp.int32)
         rand = jnp.argmax(jnp.cumsum(ts.action_mask, -1) > pick[..., None], -1)
         explore = jax.random.uniform(k1, count.shape) < eps
-        return jnp.where(explore, rand, jnp.argmax(q, -1)).astype(jnp.int32)
+        action = jnp.where(explore, rand, jnp.argmax(q, -1)).astype(jnp.int32)
+        return (action, hidden) if self.recurrent else action
 
     @staticmethod
-    def _transition(ts, action, nxt) -> Transition:
+    def _transition(ts, action, nxt, first) -> Transition:
         final = nxt.info["final"]
         return Transition(obs=ts.obs, action=action, reward=nxt.reward, active=ts.active, next_obs=final.obs,
                           next_active=final.active, next_mask=final.action_mask, terminated=nxt.terminated,
-                          state=ts.state, next_state=final.state)
+                          first=first, state=ts.state, next_state=final.state)
 
     def _rollout(self, s: ValueState):
         cfg = self.config
 
         def step(carry, key):
-            env_state, ts = carry
+            env_state, ts, hidden, first = carry
             k_act, k_env = jax.random.split(key)
             eps = self.epsilon(s.steps)
-            action = self.act(s.params, ts, k_act, eps)
+            if self.recurrent:
+                action, hidden = self.act(s.params, ts, k_act, eps, hidden, first)
+            else:
+                action = self.act(s.params, ts, k_act, eps)
             env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
             ep = nxt.info["episode"]
-            return (env_state, nxt), (self._transition(ts, action, nxt), ep["done"], ep["mean_return"])
+            out = (self._transition(ts, action, nxt, first), ep["done"], ep["mean_return"])
+            return (env_state, nxt, hidden, nxt.done), out
 
         key, sub = jax.random.split(s.key)
-        (env_state, ts), (trans, done, ret) = jax.lax.scan(step, (s.env_state, s.ts),
-                                                          jax.random.split(sub, cfg.rollout_len))
+        init = (s.env_state, s.ts, s.hidden, s.first)
+        (env_state, ts, hidden, first), (trans, done, ret) = jax.lax.scan(step, init,
+                                                                          jax.random.split(sub, cfg.rollout_len))
         n_done = done.sum()
         mean_ret = jnp.where(n_done > 0, (ret * done).sum() / jnp.maximum(n_done, 1), s.last_return)
-        return s.replace(env_state=env_state, ts=ts, key=key), trans, mean_ret, n_done
+        if self.recurrent:  # one stored sequence per env, with the carry it started from
+            items = Sequence(trans=jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trans), h0=s.hidden)
+        else:
+            items = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), trans)
+        return s.replace(env_state=env_state, ts=ts, key=key, hidden=hidden, first=first), items, mean_ret, n_done
 
-    def loss(self, params, target, batch: Transition, gamma):
-        """Masked TD loss of one sampled batch (``[B, n, ...]`` transitions)."""
+    def _unroll(self, params, seq: Sequence):
+        """Q of every step and of every step's own next observation, ``[B, T, n, A]`` twice."""
+        tr = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq.trans)  # time-major
+
+        def f(carry, x):
+            obs, first, nxt = x
+            carry, q = self.q_step(params, carry, obs, first)
+            _, q_next = self.q_step(params, carry, nxt, jnp.zeros_like(first))
+            return carry, (q, q_next)
+
+        _, (q, q_next) = jax.lax.scan(f, seq.h0, (tr.obs, tr.first, tr.next_obs))
+        return jnp.swapaxes(q, 0, 1), jnp.swapaxes(q_next, 0, 1)
+
+    def loss(self, params, target, batch, gamma):
+        """Masked TD loss of one sampled batch: ``Transition``s ``[B, n, ...]`` or ``Sequence``s ``[B, T, ...]``."""
         cfg = self.config
+        if self.recurrent:
+            q, q_next_online = self._unroll(params, batch)
+            q_next_t = self._unroll(target, batch)[1]
+            batch = batch.trans
+        else:
+            q = self.q_values(params, batch.obs, batch.active)
+            q_next_t = self.q_values(target, batch.next_obs, batch.next_active)
+            q_next_online = self.q_values(params, batch.next_obs, batch.next_active) if cfg.double_q else None
         act = batch.active.astype(jnp.float32)
         nxt_act = batch.next_active.astype(jnp.float32)
-        q = self.q_values(params, batch.obs, batch.active)
         q_a = jnp.take_along_axis(q, batch.action[..., None], -1)[..., 0]
-        q_next_t = self.q_values(target, batch.next_obs, batch.next_active)
-        chooser = self.q_values(params, batch.next_obs, batch.next_active) if cfg.double_q else q_next_t
+        chooser = q_next_online if cfg.double_q else q_next_t
         best = jnp.argmax(jnp.where(batch.next_mask, chooser, -jnp.inf), -1)
         q_next = jax.lax.stop_gradient(jnp.take_along_axis(q_next_t, best[..., None], -1)[..., 0])
         cont = gamma * (1.0 - batch.terminated.astype(jnp.float32))
@@ -271,8 +350,7 @@ class ValueTrainer:
         """One update: rollout, store, ``grad_steps`` gradient steps, target update."""
         cfg = self.config
         s, trans, mean_ret, n_done = self._rollout(s)
-        flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), trans)
-        buffer = self.buffer.add(s.buffer, flat)
+        buffer = self.buffer.add(s.buffer, trans)
         steps = s.steps + self.steps_per_update
         ready = self.buffer.can_sample(buffer) & (steps >= cfg.learning_starts)
 
@@ -319,15 +397,19 @@ class ValueTrainer:
             return ~c[2].all() & (c[3] < limit)
 
         def body(c):
-            state, ts, done, t, ret, k = c
+            state, ts, done, t, ret, k, hidden, first = c
             k, sub = jax.random.split(k)
-            a = self.act(params, ts, sub, 0.0)
+            if self.recurrent:
+                a, hidden = self.act(params, ts, sub, 0.0, hidden, first)
+            else:
+                a = self.act(params, ts, sub, 0.0)
             state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, a)
             ep = ts.info["episode"]
             newly = ep["done"] & ~done
-            return state, ts, done | ep["done"], t + 1, jnp.where(newly, ep["mean_return"], ret), k
+            return state, ts, done | ep["done"], t + 1, jnp.where(newly, ep["mean_return"], ret), k, hidden, ts.done
 
-        init = (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key)
+        hidden = self.net.initial_carry((episodes, self.n)) if self.recurrent else None
+        init = (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key, hidden, jnp.ones(episodes, bool))
         return jax.lax.while_loop(cond, body, init)[4]
 
 

@@ -7,6 +7,7 @@ Q-values ``[..., n_agents, num_actions]``.
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from jaxmarl_lab.networks.torsos import make_torso, one_hot_ids
@@ -80,3 +81,35 @@ class ManagerQ(nn.Module):
         joint = nn.relu(nn.Dense(self.hidden * 2)(joint))
         q = nn.Dense(n * self.num_actions)(joint)
         return q.reshape(*q.shape[:-1], n, self.num_actions)
+
+
+class RecurrentQ(nn.Module):
+    """Parameter-shared recurrent agent: torso -> GRU/LSTM cell -> Q-values, one step per call.
+
+    ``__call__(carry, obs, first) -> (carry, q)``: the carry of slots whose observation is
+    the first of an episode (``first [...]``, broadcast over agents) is reset to zeros
+    before the step. ``initial_carry(lead)`` gives the zero carry ``[*lead, hidden]``.
+    """
+
+    num_actions: int
+    obs_shape: tuple[int, ...]
+    torso: str = "auto"
+    hidden: int = 64
+    agent_id: bool = True
+    cell: str = "gru"
+
+    def initial_carry(self, lead: tuple[int, ...]):
+        z = jnp.zeros((*lead, self.hidden), jnp.float32)
+        return (z, z) if self.cell == "lstm" else z
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        h = make_torso(self.torso, self.hidden, self.obs_shape)(obs)
+        if self.agent_id:
+            n = obs.shape[-1 - len(self.obs_shape)]
+            h = jnp.concatenate([h, one_hot_ids(n, h.shape[:-2])], -1)
+        reset = first[..., None, None]
+        carry = jax.tree.map(lambda c: jnp.where(reset, 0.0, c), carry)
+        cell = nn.OptimizedLSTMCell(self.hidden) if self.cell == "lstm" else nn.GRUCell(self.hidden)
+        carry, y = cell(carry, h)
+        return carry, nn.Dense(self.num_actions)(y)

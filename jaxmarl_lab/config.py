@@ -14,9 +14,11 @@ from jaxmarl_lab.learners.value import ValueConfig
 
 # Learner settings per world (the papers' where they state them, scaled to 2 CPU cores).
 PRESETS: dict[str, dict[str, Any]] = {
-    # GCTDE-UDAN, Cooperative Pursuit: 300-step episodes, ~1400 episodes per run (SPEC section 1)
+    # GCTDE-UDAN, Cooperative Pursuit: 300-step episodes, ~1400 episodes per run (SPEC section 1).
+    # MLP torso: on 2 CPU cores the CNN torso trains ~10x slower (574 vs 6,044 env-steps/s measured
+    # for 2 QMIX seeds); pass torso=cnn to use it.
     "pursuit": dict(num_envs=8, rollout_len=10, total_steps=420_000, buffer_size=20_000, batch_size=32,
-                    learning_starts=5_000, eps_steps=150_000, target_update=200, lr=5e-4, torso="cnn"),
+                    learning_starts=5_000, eps_steps=150_000, target_update=200, lr=5e-4, torso="mlp"),
     "matrix": dict(num_envs=32, rollout_len=1, total_steps=20_000, buffer_size=2_000, batch_size=64,
                    learning_starts=256, eps_steps=10_000, target_update=20, lr=1e-3, gamma=0.0, torso="mlp"),
     "two_step": dict(num_envs=32, rollout_len=2, total_steps=40_000, buffer_size=4_000, batch_size=64,

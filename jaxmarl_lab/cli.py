@@ -27,7 +27,7 @@ from rich.table import Table
 import envs_jax
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab.config import learner_config, parse_overrides
-from jaxmarl_lab.learners.value import ALGOS, ValueConfig, make_train
+from jaxmarl_lab.learners import algorithms, make_train
 from jaxmarl_lab.logging import write_json
 from jaxmarl_lab.runner import run
 from jaxmarl_lab.sweep import seed_keys
@@ -42,6 +42,15 @@ def _evaluate(trainer, state, episodes: int, env, seeds: int, key: int = 12345) 
     """Greedy mean per-agent return of every seed's parameters, ``[S]``."""
     fn = jax.jit(jax.vmap(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean()))
     return np.asarray(fn(state.params, jax.vmap(jax.random.key)(np.arange(seeds) + key)))
+
+
+def greedy_action(trainer, params, ts, key):
+    """The trainer's greedy actions for a batch of time steps (value learners: epsilon 0)."""
+    if getattr(trainer, "recurrent", False):
+        raise SystemExit("GIFs of recurrent agents are not supported yet")
+    if hasattr(trainer, "epsilon"):
+        return trainer.act(params, ts, key, 0.0)
+    return trainer.act(params, ts, key, greedy=True)
 
 
 def _table(title: str, returns: np.ndarray) -> Table:
@@ -59,7 +68,7 @@ def train(args: argparse.Namespace) -> dict:
     learner, world = parse_overrides(args.set), parse_overrides(args.env_set)
     env, trainer = _build(args.env, args.algo, learner, world)
     out = Path(args.out or f"runs/{args.env}_{args.algo}")
-    cfg: ValueConfig = trainer.config
+    cfg = trainer.config
     meta = {"env": args.env, "algo": args.algo, "env_overrides": world, "learner": cfg.to_dict(),
             "seeds": args.seeds, "base_seed": args.seed}
     out.mkdir(parents=True, exist_ok=True)
@@ -102,7 +111,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         params = jax.tree.map(lambda x: x[0], state.params)
 
         def policy(key, ts):
-            return trainer.act(params, jax.tree.map(lambda x: x[None], ts), key, 0.0)[0]
+            return greedy_action(trainer, params, jax.tree.map(lambda x: x[None], ts), key)[0]
 
         states = rollout(env, jax.random.key(args.seed), args.steps, policy=policy)
         n = save_gif([frame(env, s, cell=args.cell) for s in states], args.gif)
@@ -116,7 +125,7 @@ def main(argv: list[str] | None = None) -> dict:
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train seeds of a learner on a world")
     t.add_argument("--env", required=True, choices=envs_jax.list_envs())
-    t.add_argument("--algo", required=True, choices=ALGOS)
+    t.add_argument("--algo", required=True, choices=algorithms())
     t.add_argument("--seeds", type=int, default=1)
     t.add_argument("--seed", type=int, default=0, help="first seed")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="learner option (repeatable)")

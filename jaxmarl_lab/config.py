@@ -1,6 +1,6 @@
 """Typed configs, per-paper presets and ``key=value`` overrides from the command line.
 
-    cfg = learner_config("pursuit", "qmix", {"lr": 1e-3})   # preset of the world, then overrides
+    cfg = learner_config("pursuit", "qmix", {"lr": 1e-3})   # the world's preset, then overrides
 """
 
 from __future__ import annotations
@@ -9,22 +9,35 @@ import ast
 import dataclasses
 from typing import Any
 
-from jaxmarl_lab.learners.value import ALGOS as VALUE_ALGOS
-from jaxmarl_lab.learners.value import ValueConfig
+from jaxmarl_lab.learners import config_class, family
 
-# Learner settings per world (the papers' where they state them, scaled to 2 CPU cores).
-PRESETS: dict[str, dict[str, Any]] = {
+# Learner settings per world and family (the papers' where they state them, scaled to 2 CPU cores).
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # GCTDE-UDAN, Cooperative Pursuit: 300-step episodes, ~1400 episodes per run (SPEC section 1).
     # MLP torso: on 2 CPU cores the CNN torso trains ~10x slower (574 vs 6,044 env-steps/s measured
     # for 2 QMIX seeds); pass torso=cnn to use it.
-    "pursuit": dict(num_envs=8, rollout_len=10, total_steps=420_000, buffer_size=20_000, batch_size=32,
-                    learning_starts=5_000, eps_steps=150_000, target_update=200, lr=5e-4, torso="mlp"),
-    "matrix": dict(num_envs=32, rollout_len=1, total_steps=20_000, buffer_size=2_000, batch_size=64,
-                   learning_starts=256, eps_steps=10_000, target_update=20, lr=1e-3, gamma=0.0, torso="mlp"),
-    "two_step": dict(num_envs=32, rollout_len=2, total_steps=40_000, buffer_size=4_000, batch_size=64,
-                     learning_starts=512, eps_steps=20_000, target_update=20, lr=1e-3, gamma=1.0, torso="mlp"),
-    "goal": dict(num_envs=16, rollout_len=4, total_steps=60_000, buffer_size=10_000, batch_size=64,
-                 learning_starts=1_000, eps_steps=30_000, target_update=50, lr=1e-3, gamma=0.95, torso="mlp"),
+    "pursuit": {
+        "value": dict(num_envs=8, rollout_len=10, total_steps=420_000, buffer_size=20_000, batch_size=32,
+                      learning_starts=5_000, eps_steps=150_000, target_update=200, lr=5e-4, torso="mlp"),
+        "ppo": dict(num_envs=16, rollout_len=30, total_steps=420_000, epochs=4, minibatches=4, lr=5e-4,
+                    torso="mlp"),
+        "coma": dict(num_envs=16, rollout_len=30, total_steps=420_000, torso="mlp"),
+    },
+    "matrix": {
+        "value": dict(num_envs=32, rollout_len=1, total_steps=20_000, buffer_size=2_000, batch_size=64,
+                      learning_starts=256, eps_steps=10_000, target_update=20, lr=1e-3, gamma=0.0, torso="mlp"),
+        "ppo": dict(num_envs=32, rollout_len=4, total_steps=20_000, gamma=0.0, lr=3e-3, torso="mlp"),
+    },
+    "two_step": {
+        "value": dict(num_envs=32, rollout_len=2, total_steps=40_000, buffer_size=4_000, batch_size=64,
+                      learning_starts=512, eps_steps=20_000, target_update=20, lr=1e-3, gamma=1.0, torso="mlp"),
+        "ppo": dict(num_envs=32, rollout_len=8, total_steps=30_000, gamma=1.0, lr=3e-3, torso="mlp"),
+    },
+    "goal": {
+        "value": dict(num_envs=16, rollout_len=4, total_steps=60_000, buffer_size=10_000, batch_size=64,
+                      learning_starts=1_000, eps_steps=30_000, target_update=50, lr=1e-3, gamma=0.95, torso="mlp"),
+        "ppo": dict(num_envs=32, rollout_len=16, total_steps=150_000, gamma=0.95, lr=3e-3, torso="mlp"),
+    },
 }
 
 
@@ -42,13 +55,13 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def learner_config(env_name: str, algo: str, overrides: dict[str, Any] | None = None) -> ValueConfig:
-    """The preset of ``env_name`` for ``algo`` with ``overrides`` applied; unknown keys raise ``ValueError``."""
-    if algo not in VALUE_ALGOS:
-        raise ValueError(f"unknown algo {algo!r}; available: {', '.join(VALUE_ALGOS)}")
-    known = {f.name for f in dataclasses.fields(ValueConfig)}
+def learner_config(env_name: str, algo: str, overrides: dict[str, Any] | None = None) -> Any:
+    """The preset of ``env_name`` for ``algo``'s family with ``overrides``; unknown keys raise ``ValueError``."""
+    cls = config_class(algo)
+    known = {f.name for f in dataclasses.fields(cls)}
     overrides = dict(overrides or {})
     bad = sorted(set(overrides) - known)
     if bad:
-        raise ValueError(f"unknown learner option(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
-    return ValueConfig(**{**PRESETS.get(env_name, {}), **overrides, "algo": algo})
+        raise ValueError(f"unknown learner option(s) {', '.join(bad)} for {algo}; known: {', '.join(sorted(known))}")
+    preset = {k: v for k, v in PRESETS.get(env_name, {}).get(family(algo), {}).items() if k in known}
+    return cls(**{**preset, **overrides, "algo": algo})

@@ -213,8 +213,9 @@ class ValueTrainer:
         return self.mixer.apply(params["mixer"], qs, self._mixer_state(obs, state, active), active)
 
     # ----- the protocol of the runner ----------------------------------------------
-    def init(self, key: jax.Array, hp: dict | None = None) -> ValueState:
-        """The whole runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced, for sweeps)."""
+    def init(self, key: jax.Array, hp: dict | None = None, params: Any = None) -> ValueState:
+        """The whole runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced, for sweeps);
+        ``params`` continues from given weights (e.g. the previous stage of a curriculum)."""
         cfg = self.config
         hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "gamma": jnp.asarray(cfg.gamma, jnp.float32),
               **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
@@ -228,11 +229,12 @@ class ValueTrainer:
             agent = self.net.init(k_net, self._prep(obs1), active1)
         else:
             agent = self.net.init(k_net, self._prep(obs1))
-        params = {"agent": agent}
-        if self.mixer is not None:
-            q = jnp.zeros((self.n,))
-            params["mixer"] = self.mixer.init(k_mix, q, self._mixer_state(obs1, ts.state if ts.state is None
-                                                                          else ts.state[0], active1), active1)
+        if params is None:
+            params = {"agent": agent}
+            if self.mixer is not None:
+                q = jnp.zeros((self.n,))
+                params["mixer"] = self.mixer.init(k_mix, q, self._mixer_state(obs1, ts.state if ts.state is None
+                                                                              else ts.state[0], active1), active1)
         opt = self.tx.init(params)
         opt[1].hyperparams["learning_rate"] = hp["lr"]
         first = jnp.ones(cfg.num_envs, bool)

@@ -1,0 +1,129 @@
+"""Curricula: a run that walks through stages of world and learner settings.
+
+    stages = [Stage(100_000, env={"n_agents": 1}),
+              Stage(200_000, env={"n_agents": 4, "collision_reward": 0.0}, learner={"reward_alpha": 0.5}),
+              Stage(200_000, env={"n_agents": 4})]
+    trainer = curriculum_trainer("intersection", "ippo", stages)
+    state, metrics = run(trainer, seed_keys(4), chunk=20, out_dir="runs/cl")   # checkpoint/resume as usual
+
+A :class:`CurriculumTrainer` is one trainer (the runner protocol) whose update runs the
+update of the current stage: network, optimiser state and replay buffer carry over
+from stage to stage, and every env is reset with the new stage's world when a stage
+begins. The stage is a function of the update counter in the state, so a run killed
+inside a stage resumes inside it. All stages must share the world class, agent slots,
+observation and action shapes, ``num_envs`` and ``rollout_len``.
+
+Only the current stage's update is computed: under ``vmap`` (seeds), ``lax.switch`` on
+a per-seed index would compute every branch, so each branch runs in a
+``lax.while_loop`` entered only when its stage is current (:func:`lazy_switch`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs_jax
+from jaxmarl_lab.config import learner_config
+from jaxmarl_lab.learners import make_train
+
+_ENV_FIELDS = ("env_state", "ts", "hidden", "first")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A curriculum stage: its length in env-steps and the world/learner overrides it applies."""
+
+    steps: int
+    env: dict = field(default_factory=dict)
+    learner: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ValueError(f"Stage.steps must be a positive integer, got {self.steps!r}")
+
+
+def lazy_switch(index: jax.Array, branches: list, operand: Any, out_like: Any) -> Any:
+    """``branches[index](operand)`` computing only the selected branch, even under ``vmap``.
+
+    Each branch runs inside a ``while_loop`` whose condition is "this branch is selected
+    and has not run yet"; under ``vmap`` a loop runs only if some batch element selects
+    it. ``out_like`` is a zero-valued output of the right structure.
+    """
+    out = out_like
+    for k, branch in enumerate(branches):
+        def body(c, branch=branch):
+            _, x, _ = c
+            return jnp.asarray(False), x, branch(x)
+
+        _, _, out = jax.lax.while_loop(lambda c: c[0], body, (index == k, operand, out))
+    return out
+
+
+class CurriculumTrainer:
+    """Runs ``trainers[k].update`` during stage ``k`` (see the module docstring)."""
+
+    def __init__(self, trainers: list, updates: list[int], config: dict | None = None):
+        if not trainers:
+            raise ValueError("a curriculum needs at least one stage")
+        spu = {t.steps_per_update for t in trainers}
+        if len(spu) != 1:
+            raise ValueError(f"every stage needs the same num_envs * rollout_len, got {sorted(spu)}")
+        self.trainers = trainers
+        self.steps_per_update = spu.pop()
+        self.bounds = np.cumsum([0, *updates])  # stage k covers updates [bounds[k], bounds[k+1])
+        self.num_updates = int(self.bounds[-1])
+        self.config = config or {}
+
+    def stage_of(self, update: jax.Array) -> jax.Array:
+        """Index of the stage that update number ``update`` (0-based) belongs to."""
+        return jnp.clip(jnp.searchsorted(jnp.asarray(self.bounds[1:]), update, side="right"), 0,
+                        len(self.trainers) - 1)
+
+    def init(self, key: jax.Array, hp: dict | None = None) -> Any:
+        return self.trainers[0].init(key, hp)
+
+    def _enter(self, k: int, s: Any) -> Any:
+        """Fresh envs of stage ``k``'s world, keeping everything the learner has."""
+        key, sub = jax.random.split(s.key)
+        fresh = self.trainers[k].init(sub, s.hp, params=s.params)
+        return s.replace(key=key, **{f: getattr(fresh, f) for f in _ENV_FIELDS if hasattr(s, f)})
+
+    def update(self, s: Any) -> tuple[Any, dict]:
+        k = self.stage_of(s.update)
+        starts = jnp.asarray(self.bounds[:-1])
+
+        def branch(i):
+            def run(state):
+                if i > 0:
+                    state = jax.lax.cond(state.update == starts[i], lambda x: self._enter(i, x), lambda x: x, state)
+                new, metrics = self.trainers[i].update(state)
+                return new, {**metrics, "stage": jnp.asarray(i, jnp.float32)}
+            return run
+
+        like = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(branch(0), s))
+        return lazy_switch(k, [branch(i) for i in range(len(self.trainers))], s, like)
+
+    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[Any, dict]:
+        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
+
+
+def curriculum_trainer(env_name: str, algo: str, stages: list[Stage], env: dict | None = None,
+                       learner: dict | None = None) -> CurriculumTrainer:
+    """A curriculum over ``stages`` of ``env_name`` for ``algo``, from the world's learner preset."""
+    trainers, updates = [], []
+    for st in stages:
+        world = envs_jax.make(env_name, **{**(env or {}), **st.env})
+        cfg = learner_config(env_name, algo, {**(learner or {}), **st.learner, "total_steps": st.steps})
+        t = make_train(cfg, world)
+        trainers.append(t)
+        updates.append(t.num_updates)
+    shapes = {(t.base.n_max, tuple(t.base.obs_shape), t.base.num_actions) for t in trainers}
+    if len(shapes) != 1:
+        raise ValueError(f"stages must share agent slots, observation and action shapes; got {sorted(shapes)}")
+    meta = {"env": env_name, "algo": algo, "stages": [vars(s) for s in stages]}
+    return CurriculumTrainer(trainers, updates, meta)

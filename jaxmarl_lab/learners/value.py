@@ -381,7 +381,7 @@ class ValueTrainer:
                       last_return=mean_ret)
         metrics = {"loss": jnp.where(ready, loss.mean(), 0.0), "q": jnp.where(ready, qmean.mean(), 0.0),
                    "return": mean_ret, "episodes": n_done.astype(jnp.float32),
-                   "epsilon": self.epsilon(steps).astype(jnp.float32), "env_steps": steps.astype(jnp.float32)}
+                   "epsilon": self.epsilon(steps).astype(jnp.float32)}
         return s, metrics
 
     def train(self, key: jax.Array, hp: dict | None = None) -> tuple[ValueState, dict]:

@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export XLA_FLAGS ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint bench bench-env gif clean
+.PHONY: install test lint bench bench-env bench-train gif clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) (set PY=...)"; exit 1; }
@@ -22,10 +22,15 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-bench: bench-env
+bench: bench-env bench-train
 
 bench-env: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_env
+
+# BENCH_ARGS, e.g. "--jaxmarl-repo /path/to/JaxMARL --quick" (part b needs a checkout of FLAIROx/JaxMARL)
+bench-train: $(STAMP)
+	$(BIN)/python -c "import jaxmarl, hydra, omegaconf, six" 2>/dev/null || $(BIN)/pip install -q -e ".[bench]"
+	$(BIN)/python -m benchmarks.bench_train $(BENCH_ARGS)
 
 gif: $(STAMP)
 	$(BIN)/python -m envs_jax.render pursuit --out pursuit.gif

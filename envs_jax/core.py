@@ -15,6 +15,14 @@ A world subclasses :class:`Env` and writes three pure methods:
 ``reset`` and ``step`` compose them; the auto-reset wrapper uses the same pieces to
 observe only once per step.
 
+Actions follow the world's :attr:`Env.action_spec`: :class:`Discrete` (``int32 [n_max]``,
+the default, ``Discrete(num_actions)``), :class:`Box` (bounded continuous, ``float32
+[n_max, *shape]``) or a mixed spec, a flat dict of them (e.g. ``{"move": Box((2,), -1, 1),
+"stop": Discrete(2)}``) whose actions are a dict of such arrays. The action mask
+``[n_max, num_actions]`` belongs to the spec's one Discrete leaf (a spec holds at most one);
+a spec without one has ``num_actions == 1`` and an all-True mask. :func:`sample_actions` draws
+random valid actions and :func:`validate` checks actions outside jit.
+
 Conventions: a slot's reward at a step is non-zero only if the slot was active when
 the action was taken (an agent that leaves gets its last reward on the step it
 leaves); its observation is non-zero only while it is active. Actions of inactive
@@ -24,6 +32,7 @@ slots are ignored.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import jax
@@ -104,6 +113,114 @@ def draw_count(key: Array, lo: int, hi: int) -> Array:
     return jax.random.randint(key, (), lo, hi + 1, dtype=jnp.int32)
 
 
+# ----------------------------------------------------------------------------- action specs
+@dataclasses.dataclass(frozen=True)
+class Discrete:
+    """``n`` discrete actions; one ``int32`` in ``[0, n)`` per slot."""
+
+    n: int
+
+    def __post_init__(self) -> None:
+        check_int("Discrete.n", self.n, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """Bounded continuous actions; one ``float32`` array of ``shape`` in ``[low, high]`` per slot."""
+
+    shape: tuple[int, ...]
+    low: float = -1.0
+    high: float = 1.0
+
+    def __post_init__(self) -> None:
+        shape = tuple(self.shape) if isinstance(self.shape, tuple | list) else None
+        if shape is None or not all(is_int(d) and d >= 1 for d in shape):
+            raise ValueError(f"Box.shape must be a tuple of positive ints, got {self.shape!r}")
+        object.__setattr__(self, "shape", tuple(int(d) for d in shape))
+        numbers = all(isinstance(v, int | float | np.number) and not isinstance(v, bool) for v in (self.low, self.high))
+        if not (numbers and math.isfinite(self.low) and math.isfinite(self.high) and self.low < self.high):
+            raise ValueError(f"Box bounds must be finite with low < high, got low={self.low!r}, high={self.high!r}")
+        object.__setattr__(self, "low", float(self.low))
+        object.__setattr__(self, "high", float(self.high))
+
+
+ActionSpec = Discrete | Box | dict[str, Discrete | Box]
+
+
+def spec_leaves(spec: ActionSpec) -> list[Discrete | Box]:
+    """The Discrete/Box leaves of a spec in ``jax.tree`` order (sorted keys); checks the spec."""
+    leaves = list(spec.values()) if isinstance(spec, dict) else [spec]
+    if isinstance(spec, dict) and (not spec or not all(isinstance(k, str) for k in spec)):
+        raise ValueError(f"a mixed action spec must be a non-empty dict with str keys, got {spec!r}")
+    if not all(isinstance(leaf, Discrete | Box) for leaf in leaves):
+        raise ValueError(f"action spec leaves must be Discrete or Box, got {spec!r}")
+    if sum(isinstance(leaf, Discrete) for leaf in leaves) > 1:
+        raise ValueError(f"an action spec holds at most one Discrete leaf (the action mask's), got {spec!r}")
+    return jax.tree.leaves(spec)
+
+
+def mask_size(spec: ActionSpec) -> int:
+    """Width of the action mask: the Discrete leaf's ``n``, or 1 (all True) without one."""
+    return next((leaf.n for leaf in spec_leaves(spec) if isinstance(leaf, Discrete)), 1)
+
+
+def action_shapes(spec: ActionSpec, n: int) -> Any:
+    """``jax.ShapeDtypeStruct`` of every action leaf for ``n`` slots (the spec's structure)."""
+    spec_leaves(spec)
+
+    def one(leaf):
+        if isinstance(leaf, Discrete):
+            return jax.ShapeDtypeStruct((n,), jnp.int32)
+        return jax.ShapeDtypeStruct((n, *leaf.shape), jnp.float32)
+
+    return jax.tree.map(one, spec)
+
+
+def sample_actions(spec: ActionSpec, key: Array, n: int, mask: Array | None = None) -> Any:
+    """Uniformly random valid actions for ``n`` slots: legal ones under ``mask [n, A]`` for the
+    Discrete leaf (all legal without a mask), uniform in ``[low, high]`` for Box leaves."""
+    spec_leaves(spec)
+    leaves, tree = jax.tree.flatten(spec)
+    keys = jax.random.split(key, len(leaves))
+    out = []
+    for leaf, k in zip(leaves, keys, strict=True):
+        if isinstance(leaf, Discrete):
+            m = jnp.ones((n, leaf.n), bool) if mask is None else mask
+            out.append(jax.random.categorical(k, jnp.where(m, 0.0, -jnp.inf)).astype(jnp.int32))
+        else:
+            out.append(jax.random.uniform(k, (n, *leaf.shape), jnp.float32, leaf.low, leaf.high))
+    return jax.tree.unflatten(tree, out)
+
+
+def validate(spec: ActionSpec, actions: Any, n: int) -> None:
+    """Raise ``ValueError`` unless ``actions`` fit ``spec`` for ``n`` slots.
+
+    Checks the structure, shapes and dtypes (int for Discrete, float for Box) and, for
+    concrete arrays, that discrete actions lie in ``[0, n)`` and continuous ones are
+    finite (values outside ``[low, high]`` are allowed: each world says what it does with
+    them). Meant for host code: under ``jit`` only the static checks apply.
+    """
+    want, tree = jax.tree.flatten(action_shapes(spec, n))
+    got, got_tree = jax.tree.flatten(actions)
+    if got_tree != tree:
+        raise ValueError(f"actions must have the structure of the action spec {spec!r}, got {got_tree}")
+    for leaf, w, a in zip(jax.tree.leaves(spec), want, got, strict=True):
+        shape, dtype = getattr(a, "shape", None), getattr(a, "dtype", None)
+        if shape is None or tuple(shape) != w.shape:
+            raise ValueError(f"actions for {leaf} must be an array of shape {w.shape}, got {shape}")
+        kind, word = (jnp.integer, "an int") if isinstance(leaf, Discrete) else (jnp.floating, "a float")
+        if not jnp.issubdtype(dtype, kind):
+            raise ValueError(f"actions for {leaf} must have {word} dtype, got {dtype}")
+        try:
+            x = np.asarray(a)
+        except jax.errors.TracerArrayConversionError:
+            continue  # traced: values are unknown here
+        if isinstance(leaf, Discrete) and ((x < 0) | (x >= leaf.n)).any():
+            raise ValueError(f"discrete actions must lie in [0, {leaf.n}), got {x.tolist()}")
+        if isinstance(leaf, Box) and not np.isfinite(x).all():
+            raise ValueError(f"continuous actions must be finite, got {x.tolist()}")
+
+
 class Env:
     """Base class of every world. Subclasses set ``n_max``, ``obs_shape``, ``num_actions``."""
 
@@ -124,6 +241,11 @@ class Env:
 
     def observe(self, state: Any) -> View:
         raise NotImplementedError
+
+    @property
+    def action_spec(self) -> ActionSpec:
+        """What ``step`` accepts as actions; ``Discrete(num_actions)`` unless the world says otherwise."""
+        return Discrete(self.num_actions)
 
     def carry_over(self, old: Any, new: Any) -> Any:
         """Fields that survive an automatic reset (e.g. opponent parameters)."""

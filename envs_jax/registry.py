@@ -8,12 +8,14 @@ from envs_jax.core import Env
 from envs_jax.goal import Goal
 from envs_jax.matrix import MatrixGame, TwoStepGame
 from envs_jax.pursuit import Pursuit
+from envs_jax.reach import Reach
 
 _REGISTRY: dict[str, Callable[..., Env]] = {
     "pursuit": Pursuit,
     "matrix": MatrixGame,
     "two_step": TwoStepGame,
     "goal": Goal,
+    "reach": Reach,
 }
 
 

@@ -40,6 +40,7 @@ class Wrapper(Env):
     obs_dtype = property(lambda self: self.env.obs_dtype)
     obs_scale = property(lambda self: self.env.obs_scale)
     num_actions = property(lambda self: self.env.num_actions)
+    action_spec = property(lambda self: self.env.action_spec)
     state_shape = property(lambda self: self.env.state_shape)
 
     def init_state(self, key: Array) -> Any:

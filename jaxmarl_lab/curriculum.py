@@ -76,6 +76,9 @@ class CurriculumTrainer:
         self.trainers = trainers
         self.steps_per_update = spu.pop()
         self.bounds = np.cumsum([0, *updates])  # stage k covers updates [bounds[k], bounds[k+1])
+        for t, start in zip(trainers, self.bounds[:-1], strict=True):
+            if hasattr(t, "update_offset"):  # schedules over updates (PPO's lr annealing) restart per stage
+                t.update_offset = int(start)
         self.num_updates = int(self.bounds[-1])
         self.config = config or {}
 

@@ -1,12 +1,16 @@
 """The environment protocol, checked on every registered world (``envs_jax.list_envs()``).
 
 A new world is picked up automatically with its default config plus ``max_steps=5``
-(every world is expected to accept ``max_steps``). ``OVERRIDES`` shrinks a world to keep
-the suite fast and gives it inactive slots; ``COUNT_RANGE`` is the agent-count range
-those overrides draw from; ``NEVER_TERMINATES`` lists worlds whose episodes only end
-by truncation; ``FIXED_START`` lists worlds without randomness (every episode starts in the
-same state and the key changes nothing), where "another key, another episode" becomes
-"another key, the same episode".
+(every world is expected to accept ``max_steps``). ``VARIANTS`` adds further configurations
+of a world, checked like worlds of their own (the lookups below use the base world's name).
+``OVERRIDES`` shrinks a world to keep the suite fast and gives it inactive slots;
+``COUNT_RANGE`` is the agent-count range those overrides draw from; ``NEVER_TERMINATES``
+lists worlds whose episodes only end by truncation; ``FIXED_START`` lists worlds without
+randomness (every episode starts in the same state and the key changes nothing), where
+"another key, another episode" becomes "another key, the same episode".
+
+Random actions come from the conftest sampler for discrete worlds and from the world's
+action spec (``envs_jax.core.sample_actions``) for continuous and mixed ones.
 """
 
 from __future__ import annotations
@@ -20,22 +24,42 @@ import pytest
 
 import envs_jax
 from envs_jax import AutoReset, EpisodeStats
+from envs_jax.core import Box, Discrete, action_shapes, mask_size, spec_leaves, validate
 
 MAX_STEPS = 5
-OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8), "goal": dict(n_agents=(1, 2), n_max=3)}
-COUNT_RANGE = {"pursuit": (2, 5), "goal": (1, 2)}
-NEVER_TERMINATES = {"pursuit"}
+VARIANTS = {"reach-continuous": ("reach", dict(continuous_only=True))}
+OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8), "goal": dict(n_agents=(1, 2), n_max=3),
+             "reach": dict(n_agents=(1, 2), n_max=3)}
+COUNT_RANGE = {"pursuit": (2, 5), "goal": (1, 2), "reach": (1, 2)}
+NEVER_TERMINATES = {"pursuit", "reach"}
 FIXED_START = {"matrix", "two_step"}
 BATCH = 64
 
 
 def build(name, **extra):
-    return envs_jax.make(name, **{**OVERRIDES.get(name, {}), "max_steps": MAX_STEPS, **extra})
+    base, variant = VARIANTS.get(name, (name, {}))
+    return envs_jax.make(base, **{**OVERRIDES.get(base, {}), **variant, "max_steps": MAX_STEPS, **extra})
 
 
-@pytest.fixture(scope="module", params=envs_jax.list_envs())
+def spec_sampler(env, sample_actions):
+    """``f(key, mask)``: random valid actions (the conftest sampler for discrete worlds)."""
+    spec = env.action_spec
+    if isinstance(spec, Discrete):
+        return sample_actions
+    return lambda key, mask: envs_jax.core.sample_actions(spec, key, env.n_max, mask)
+
+
+def zero_actions(env):
+    """All-zero actions of the world's spec (``int32 [n_max]`` zeros for discrete worlds)."""
+    if isinstance(env.action_spec, Discrete):
+        return jnp.zeros(env.n_max, jnp.int32)
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), action_shapes(env.action_spec, env.n_max))
+
+
+@pytest.fixture(scope="module", params=[*envs_jax.list_envs(), *VARIANTS])
 def world(request, sample_actions):
     env = build(request.param)
+    sample_actions = spec_sampler(env, sample_actions)
 
     def act_step(env_step):
         def f(key, state, mask):
@@ -46,7 +70,8 @@ def world(request, sample_actions):
     auto = AutoReset(env, final=True)
     stats = EpisodeStats(AutoReset(env))
     return SimpleNamespace(
-        name=request.param, env=env, reset=jax.jit(env.reset), step=jax.jit(env.step),
+        name=VARIANTS.get(request.param, (request.param,))[0], env=env, sample=sample_actions,
+        reset=jax.jit(env.reset), step=jax.jit(env.step),
         act_step=act_step(env.step), vreset=jax.jit(jax.vmap(env.reset)),
         vstep=jax.jit(jax.vmap(env.step)), auto=auto, auto_step=act_step(auto.step),
         stats=stats, stats_reset=jax.jit(stats.reset), stats_step=act_step(stats.step),
@@ -109,7 +134,7 @@ def test_shapes_and_dtypes(world):
     check_timestep(env, ts)
     assert ts.active.any() and ts.action_mask[ts.active].any(1).all()
     assert not ts.terminated and not ts.truncated and (ts.reward == 0).all()
-    state2, ts2 = world.step(jax.random.PRNGKey(1), state, jnp.zeros(env.n_max, jnp.int32))
+    state2, ts2 = world.step(jax.random.PRNGKey(1), state, zero_actions(env))
     check_timestep(env, ts2)
     # reset and step return the same pytree structure (so lax.scan can carry them)
     spec = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)
@@ -117,7 +142,8 @@ def test_shapes_and_dtypes(world):
     assert spec(env.info_spec()) == spec(ts2.info)
 
 
-def test_vmap_matches_single(world, tree_equal, sample_actions):
+def test_vmap_matches_single(world, tree_equal):
+    sample_actions = world.sample
     keys = jax.random.split(jax.random.PRNGKey(1), BATCH)
     states, ts = world.vreset(keys)
     assert ts.obs.shape == (BATCH, world.env.n_max, *world.env.obs_shape)
@@ -128,13 +154,13 @@ def test_vmap_matches_single(world, tree_equal, sample_actions):
     for i in range(3):
         s1, t1 = world.reset(keys[i])
         assert tree_equal((s1, t1), jax.tree.map(lambda x, i=i: x[i], (states, ts)))
-        s2, t2 = world.step(skeys[i], s1, acts[i])
+        s2, t2 = world.step(skeys[i], s1, jax.tree.map(lambda a, i=i: a[i], acts))
         assert tree_equal((s2, t2), jax.tree.map(lambda x, i=i: x[i], (states2, ts2)))
 
 
-def test_autoreset_vmap_matches_single(world, tree_equal, sample_actions):
+def test_autoreset_vmap_matches_single(world, tree_equal):
     """Under vmap, AutoReset.step resets exactly the episodes of the batch that ended."""
-    env, auto = world.env, world.auto
+    env, auto, sample_actions = world.env, world.auto, world.sample
     step1 = jax.jit(auto.step)
     vstep = jax.jit(jax.vmap(auto.step))
     keys = jax.random.split(jax.random.PRNGKey(11), 4)
@@ -143,7 +169,7 @@ def test_autoreset_vmap_matches_single(world, tree_equal, sample_actions):
     for i in range(4):
         s, t = world.reset(keys[i])
         for k in range(i):
-            s, t = step1(jax.random.PRNGKey(50 + k), s, jnp.zeros(env.n_max, jnp.int32))
+            s, t = step1(jax.random.PRNGKey(50 + k), s, zero_actions(env))
         singles.append((s, t))
     states = jax.tree.map(lambda *x: jnp.stack(x), *[s for s, _ in singles])
     dones = []
@@ -152,7 +178,7 @@ def test_autoreset_vmap_matches_single(world, tree_equal, sample_actions):
         acts = jax.vmap(sample_actions)(jax.random.split(jax.random.PRNGKey(200 + k), 4), masks)
         skeys = jax.random.split(jax.random.PRNGKey(300 + k), 4)
         states, ts = vstep(skeys, states, acts)
-        singles = [step1(skeys[i], singles[i][0], acts[i]) for i in range(4)]
+        singles = [step1(skeys[i], singles[i][0], jax.tree.map(lambda a, i=i: a[i], acts)) for i in range(4)]
         for i in range(4):
             assert tree_equal(singles[i], jax.tree.map(lambda x, i=i: x[i], (states, ts))), (k, i)
         dones.append(np.asarray(ts.done).tolist())
@@ -177,6 +203,9 @@ def test_inactive_slots(world, tree_equal):
         assert len(idx) == 1 and (noop is None or idx == {noop})
         noop = idx.pop()
     # actions of inactive slots are ignored: same next state whatever they pick
+    if not isinstance(env.action_spec, Discrete):
+        check_inactive_actions_ignored(world, steps, never, noop, tree_equal)
+        return
     rng = np.random.default_rng(0)
     for k, (state, _) in enumerate(steps[:3]):
         base = np.asarray(jax.random.randint(jax.random.PRNGKey(k), (env.n_max,), 0, env.num_actions))
@@ -188,6 +217,31 @@ def test_inactive_slots(world, tree_equal):
         out1 = world.step(skey, state, jnp.asarray(a1, jnp.int32))
         out2 = world.step(skey, state, jnp.asarray(a2, jnp.int32))
         assert tree_equal(out1, out2), k
+
+
+
+def check_inactive_actions_ignored(world, steps, never, noop, tree_equal):
+    """Continuous/mixed worlds: inactive slots' actions (no-op vs. anything, out of bounds too) change nothing."""
+    env, spec = world.env, world.env.action_spec
+    leaves, tree = jax.tree.flatten(spec)
+    for k, (state, _) in enumerate(steps[:3]):
+        base = jax.tree.leaves(envs_jax.core.sample_actions(spec, jax.random.PRNGKey(k), env.n_max))
+        a1, a2 = [], []
+        for leaf, x, key in zip(leaves, base, jax.random.split(jax.random.PRNGKey(60 + k), len(leaves)), strict=True):
+            slot = jnp.asarray(never).reshape(-1, *[1] * (x.ndim - 1))
+            if isinstance(leaf, Discrete):
+                calm = jnp.full_like(x, noop)
+                wild = jax.random.randint(key, x.shape, 0, leaf.n).at[np.flatnonzero(never)[0]].set(leaf.n - 1)
+            else:
+                span = leaf.high - leaf.low
+                calm = jnp.zeros_like(x)
+                wild = jax.random.uniform(key, x.shape, x.dtype, leaf.low - span, leaf.high + span)
+            a1.append(jnp.where(slot, calm, x))
+            a2.append(jnp.where(slot, wild, x))
+        a1, a2 = jax.tree.unflatten(tree, a1), jax.tree.unflatten(tree, a2)
+        assert not tree_equal(a1, a2)
+        skey = jax.random.PRNGKey(40 + k)
+        assert tree_equal(world.step(skey, state, a1), world.step(skey, state, a2)), k
 
 
 def test_agent_counts_vary_across_a_batch(world):
@@ -297,9 +351,46 @@ def test_episode_stats(world):
         assert reports == 2
 
 
+# ----------------------------------------------------------------------------- action specs
+def test_action_spec(world):
+    """The spec is valid, sizes the action mask, and validate accepts its samples and rejects misfits."""
+    env = world.env
+    spec = env.action_spec
+    leaves = spec_leaves(spec)
+    assert mask_size(spec) == env.num_actions
+    if isinstance(spec, Discrete):
+        assert spec == Discrete(env.num_actions)
+    assert spec == env.action_spec  # a fixed description, not rebuilt differently per call
+    _, ts = world.reset(jax.random.PRNGKey(0))
+    acts = world.sample(jax.random.PRNGKey(1), ts.action_mask)
+    validate(spec, acts, env.n_max)
+    validate(spec, zero_actions(env), env.n_max)
+    shapes = action_shapes(spec, env.n_max)
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), acts) == jax.tree.map(lambda s: (s.shape, s.dtype), shapes)
+    for i, leaf in enumerate(leaves):
+        def swap(fn, i=i):
+            flat, tree = jax.tree.flatten(acts)
+            return jax.tree.unflatten(tree, [fn(x) if j == i else x for j, x in enumerate(flat)])
+
+        with pytest.raises(ValueError, match="shape"):
+            validate(spec, swap(lambda x: jnp.concatenate([x, x[:1]])), env.n_max)  # one slot too many
+        with pytest.raises(ValueError, match="dtype"):
+            validate(spec, swap(lambda x, leaf=leaf: x.astype(jnp.float32 if isinstance(leaf, Discrete)
+                                                              else jnp.int32)), env.n_max)
+        bad = env.num_actions if isinstance(leaf, Discrete) else jnp.nan
+        with pytest.raises(ValueError, match="lie in|finite"):
+            validate(spec, swap(lambda x, bad=bad: x.at[0].set(bad)), env.n_max)
+        if isinstance(leaf, Box):
+            assert ((np.asarray(jax.tree.leaves(acts)[i]) >= leaf.low) & (np.asarray(jax.tree.leaves(acts)[i])
+                                                                          <= leaf.high)).all()
+    with pytest.raises(ValueError, match="structure"):
+        validate(spec, [acts], env.n_max)
+    jax.jit(lambda a: validate(spec, a, env.n_max))(acts)  # traced: the static checks pass, values unchecked
+
+
 # ----------------------------------------------------------------------------- wrappers
 @pytest.mark.parametrize("attr", [
-    "n_max", "obs_shape", "num_actions", "obs_dtype", "state_shape",
+    "n_max", "obs_shape", "num_actions", "action_spec", "obs_dtype", "state_shape",
     "obs_scale", "name",
 ])
 def test_wrappers_forward_the_spaces(world, attr):

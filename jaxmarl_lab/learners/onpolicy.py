@@ -43,3 +43,27 @@ def masked_normalise(x, mask, eps: float = 1e-8):
     mu = masked_mean(x, mask)
     var = masked_mean((x - mu) ** 2, mask)
     return jnp.where(mask, (x - mu) / jnp.sqrt(var + eps), 0.0)
+
+
+def td_lambda_targets(reward, next_value, terminal, cut, gamma: float, lam: float):
+    """TD(lambda) targets over a time-major rollout ``[T, ...]`` (pymarl's ``build_td_lambda_targets``).
+
+    ``G_t = r_t + gamma (1 - terminal_t) [(1 - lam) next_value_t + lam G'_{t+1}]`` with
+    ``G'_{t+1} = next_value_t`` where ``cut_t`` (any episode end, or the agent left) or at
+    the last step of the rollout, else ``G_{t+1}``. ``next_value[t]`` is the (target)
+    value of step ``t``'s own next step: the taken action's value at ``t + 1`` inside an
+    episode, the value of the true last observation when an episode is truncated or the
+    rollout ends there; ``terminal[t]`` stops bootstrapping (termination, or the agent
+    left). Masks may be bool or float.
+    """
+    terminal = jnp.asarray(terminal, jnp.float32)
+    cut = jnp.asarray(cut, jnp.float32)
+
+    def back(g_next, x):
+        r, nv, term, c = x
+        g_next = c * nv + (1.0 - c) * g_next
+        g = r + gamma * (1.0 - term) * ((1.0 - lam) * nv + lam * g_next)
+        return g, g
+
+    _, ret = jax.lax.scan(back, next_value[-1], (reward, next_value, terminal, cut), reverse=True)
+    return ret

@@ -7,7 +7,15 @@ CLI with the value learners. One update = a rollout of ``rollout_len`` steps in
 observation and stops at terminations and at agents that leave, then ``epochs``
 passes of ``minibatches`` clipped-surrogate steps.
 
-* actor: categorical over the legal actions (the action mask enters the logits);
+* actor: one distribution per leaf of the world's action spec (``env.action_spec``):
+  categorical over the legal actions for ``Discrete`` (the action mask enters the
+  logits; discrete worlds use :class:`Actor`, exactly as before specs existed), a
+  diagonal Gaussian with a learned state-independent log-std for ``Box``; a mixed spec
+  (a dict) gets one head per leaf on a shared torso (:class:`SpecActor`), its
+  log-probability and entropy are the sums over the leaves, and the action mask goes to
+  its one ``Discrete`` leaf. Gaussian samples are stored and scored unclipped and
+  clipped to the Box bounds only when sent to the world (no tanh squashing). The rollout
+  stores the action tree; greedy actions are the argmax / the (clipped) mean;
 * critic: IPPO ``V(o_i)``; MAPPO ``V(s, o_i)`` with the world's global state, or the
   masked mean of all agents' observations when the world has none;
 * every loss and statistic is a mean over the active slots only; advantages are
@@ -26,13 +34,24 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from envs_jax.core import Env
+from envs_jax.core import Discrete, Env, mask_size
 from envs_jax.wrappers import AutoReset, EpisodeStats
 from jaxmarl_lab.learners.onpolicy import gae, masked_mean, masked_normalise, mix_rewards
-from jaxmarl_lab.networks.policy import Actor, Critic
+from jaxmarl_lab.networks.policy import (
+    NEG,
+    Actor,
+    Categorical,
+    Critic,
+    SpecActor,
+    clip_to_spec,
+    entropy,
+    log_prob,
+    mask_dists,
+    mode,
+    sample,
+)
 
 ALGOS = ("ippo", "mappo")
-NEG = -1e9
 
 
 @dataclass(frozen=True)
@@ -58,6 +77,7 @@ class PPOConfig:
     torso: str = "auto"
     agent_id: bool = True
     reward_alpha: float = 1.0
+    log_std_init: float = 0.0  # initial log-std of the Gaussian heads (Box actions)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -83,7 +103,7 @@ class PPOConfig:
 class Rollout:
     obs: jax.Array
     state: Any
-    action: jax.Array
+    action: Any  # the action tree of the spec (unclipped samples)
     mask: jax.Array
     logp: jax.Array
     value: jax.Array
@@ -110,11 +130,6 @@ def masked_logits(logits, mask):
     return jnp.where(mask, logits, NEG)
 
 
-def categorical(logits):
-    logp = jax.nn.log_softmax(logits)
-    return logp, -(jnp.exp(logp) * logp).sum(-1)
-
-
 class PPOTrainer:
     """IPPO/MAPPO bound to one world; see the module docstring."""
 
@@ -125,8 +140,16 @@ class PPOTrainer:
         self.n = env.n_max
         self.steps_per_update = cfg.num_envs * cfg.rollout_len
         self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
+        self.update_offset = 0
         obs_shape = tuple(env.obs_shape)
-        self.actor = Actor(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+        self.spec = env.action_spec
+        if mask_size(self.spec) != env.num_actions:
+            raise ValueError(f"{env.name}: num_actions={env.num_actions} does not match its action spec {self.spec!r}")
+        self.discrete = isinstance(self.spec, Discrete)
+        if self.discrete:
+            self.actor = Actor(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+        else:
+            self.actor = SpecActor(self.spec, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, cfg.log_std_init)
         if cfg.algo == "mappo":
             import numpy as np
 
@@ -164,7 +187,11 @@ class PPOTrainer:
         return jnp.concatenate([g, flat], -1)
 
     def policy(self, params, obs, mask):
-        return masked_logits(self.actor.apply(params["actor"], self._prep(obs)), mask)
+        """Action distributions of the spec's structure; the mask enters the Discrete leaf."""
+        out = self.actor.apply(params["actor"], self._prep(obs))
+        if self.discrete:
+            return Categorical.from_logits(masked_logits(out, mask))
+        return mask_dists(out, mask)
 
     def value(self, params, obs, state, active):
         return self.critic.apply(params["critic"], self.critic_input(obs, state, active))
@@ -194,11 +221,12 @@ class PPOTrainer:
         def step(carry, key):
             env_state, ts = carry
             k_act, k_env = jax.random.split(key)
-            logits = self.policy(s.params, ts.obs, ts.action_mask)
-            action = jax.random.categorical(k_act, logits).astype(jnp.int32)
-            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[..., None], -1)[..., 0]
+            dist = self.policy(s.params, ts.obs, ts.action_mask)
+            action = sample(dist, k_act)
+            logp = log_prob(dist, action)
             value = self.value(s.params, ts.obs, ts.state, ts.active)
-            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
+            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state,
+                                                     clip_to_spec(self.spec, action))
             final = nxt.info["final"]
             ep = nxt.info["episode"]
             out = dict(obs=ts.obs, state=ts.state, action=action, mask=ts.action_mask, logp=logp, value=value,
@@ -227,8 +255,8 @@ class PPOTrainer:
     def loss(self, params, mb: Rollout):
         """Clipped PPO loss of a minibatch ``[B, n, ...]`` over its active slots."""
         cfg = self.config
-        logp_all, ent = categorical(self.policy(params, mb.obs, mb.mask))
-        logp = jnp.take_along_axis(logp_all, mb.action[..., None], -1)[..., 0]
+        dist = self.policy(params, mb.obs, mb.mask)
+        logp, ent = log_prob(dist, mb.action), entropy(dist)
         act = mb.active
         adv = masked_normalise(mb.adv, act)
         ratio = jnp.exp(logp - mb.logp)
@@ -248,7 +276,8 @@ class PPOTrainer:
         flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), batch)  # [T*E, n, ...]
         size = self.steps_per_update
         if cfg.anneal_lr:
-            frac = 1.0 - s.update.astype(jnp.float32) / self.num_updates
+            # update_offset: where this trainer's updates start in a longer run (a curriculum stage)
+            frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
             s.opt[1].hyperparams["learning_rate"] = s.hp["lr"] * frac
 
         def epoch(carry, key):
@@ -269,8 +298,7 @@ class PPOTrainer:
         steps = s.steps + size
         s = s.replace(params=params, opt=opt, key=key, update=s.update + 1, steps=steps, last_return=mean_ret)
         metrics = {k: v.mean() for k, v in info.items()}
-        metrics.update({"return": mean_ret, "episodes": n_done.astype(jnp.float32),
-                        "env_steps": steps.astype(jnp.float32)})
+        metrics.update({"return": mean_ret, "episodes": n_done.astype(jnp.float32)})
         return s, metrics
 
     def train(self, key: jax.Array, hp: dict | None = None) -> tuple[PPOState, dict]:
@@ -278,8 +306,9 @@ class PPOTrainer:
         return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
 
     def act(self, params, ts, key, greedy: bool = False):
-        logits = self.policy(params, ts.obs, ts.action_mask)
-        return (jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits)).astype(jnp.int32)
+        """Actions for the world (Box leaves clipped to their bounds): sampled, or the argmax / mean."""
+        dist = self.policy(params, ts.obs, ts.action_mask)
+        return clip_to_spec(self.spec, mode(dist) if greedy else sample(dist, key))
 
     def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
         """Mean per-agent return of ``episodes`` episodes with the most likely actions."""

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from envs_jax.core import Env
+from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
 
@@ -156,6 +156,8 @@ class ValueTrainer:
     """A value-based learner bound to one world; see the module docstring."""
 
     def __init__(self, config: ValueConfig, env: Env):
+        if not isinstance(env.action_spec, Discrete):
+            raise ValueError(f"{config.algo} needs discrete actions; this world's action spec is {env.action_spec!r}")
         self.config = cfg = config
         self.env = EpisodeStats(AutoReset(env, final=True))
         self.base = env

@@ -1,12 +1,30 @@
-"""Actor and critic networks of the policy-gradient learners (parameter-shared over agents)."""
+"""Actor and critic networks of the policy-gradient learners (parameter-shared over agents).
+
+:class:`Actor` gives categorical logits for discrete worlds. :class:`SpecActor` serves any
+action spec (``envs_jax.core``): one head per leaf, a masked :class:`Categorical` for a
+``Discrete`` leaf and a :class:`DiagGaussian` with a state-independent log-std for a ``Box``
+leaf; a mixed spec's log-probability and entropy are sums over its leaves
+(:func:`log_prob`, :func:`entropy`). Gaussian samples are unbounded; the log-probability
+is that of the unclipped sample and :func:`clip_to_spec` clips it to the bounds only on its
+way to the world (the usual PPO choice, no tanh squashing).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
+from envs_jax.core import ActionSpec, Box, Discrete
 from jaxmarl_lab.networks.torsos import make_torso, one_hot_ids
+
+Array = jax.Array
+NEG = -1e9  # the logit of an illegal action
 
 
 def _ortho(scale: float):
@@ -46,3 +64,179 @@ class Critic(nn.Module):
             h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
             h = nn.tanh(nn.Dense(self.hidden, kernel_init=_ortho(np.sqrt(2)))(h))
         return nn.Dense(1, kernel_init=_ortho(1.0))(h)[..., 0]
+
+
+class QCritic(nn.Module):
+    """Per-agent action values ``[..., n, A]`` from flat per-agent inputs ``[..., n, D]`` (COMA's critic).
+
+    A ReLU MLP of ``layers`` x ``hidden`` units, then one output per action of the agent.
+    """
+
+    num_actions: int
+    hidden: int = 128
+    layers: int = 2
+
+    @nn.compact
+    def __call__(self, x):
+        h = x.astype(jnp.float32)
+        for _ in range(self.layers):
+            h = nn.relu(nn.Dense(self.hidden)(h))
+        return nn.Dense(self.num_actions)(h)
+
+
+# ----------------------------------------------------------------------------- action heads for any action spec
+@struct.dataclass
+class Categorical:
+    """A categorical distribution over the last axis; ``logits`` already carry the action mask."""
+
+    logits: Array  # [..., A]
+    logp: Array  # [..., A] log-probabilities (log-softmax of the logits)
+
+    @classmethod
+    def from_logits(cls, logits: Array) -> Categorical:
+        return cls(logits=logits, logp=jax.nn.log_softmax(logits))
+
+    def sample(self, key: Array) -> Array:
+        return jax.random.categorical(key, self.logits).astype(jnp.int32)
+
+    def log_prob(self, action: Array) -> Array:
+        return jnp.take_along_axis(self.logp, action[..., None], -1)[..., 0]
+
+    def entropy(self) -> Array:
+        return -(jnp.exp(self.logp) * self.logp).sum(-1)
+
+    def mode(self) -> Array:
+        return jnp.argmax(self.logits, -1).astype(jnp.int32)
+
+
+@struct.dataclass
+class DiagGaussian:
+    """A diagonal Gaussian over the trailing ``len(log_std.shape)`` axes (one event per agent)."""
+
+    mean: Array  # [..., *shape]
+    log_std: Array  # [*shape], shared by every input (state-independent)
+
+    def _event_axes(self) -> tuple[int, ...]:
+        return tuple(range(-self.log_std.ndim, 0))
+
+    def sample(self, key: Array) -> Array:
+        return self.mean + jnp.exp(self.log_std) * jax.random.normal(key, self.mean.shape, self.mean.dtype)
+
+    def log_prob(self, x: Array) -> Array:
+        z = (x - self.mean) * jnp.exp(-self.log_std)
+        return (-0.5 * z**2 - self.log_std - 0.5 * LOG_2PI).sum(self._event_axes())
+
+    def entropy(self) -> Array:
+        per_dim = jnp.broadcast_to(self.log_std + 0.5 * (1.0 + LOG_2PI), self.mean.shape)
+        return per_dim.sum(self._event_axes())
+
+    def mode(self) -> Array:
+        return self.mean
+
+
+LOG_2PI = float(np.log(2 * np.pi))
+Distribution = Categorical | DiagGaussian
+
+
+def is_dist(x: Any) -> bool:
+    return isinstance(x, Categorical | DiagGaussian)
+
+
+def _leaves(dists: Any) -> list[Distribution]:
+    return jax.tree.leaves(dists, is_leaf=is_dist)
+
+
+def _sum(parts: list[Array]) -> Array:
+    total = parts[0]
+    for p in parts[1:]:
+        total = total + p
+    return total
+
+
+def sample(dists: Any, key: Array) -> Any:
+    """One draw per distribution of a spec-shaped tree (a single leaf uses ``key`` itself)."""
+    leaves, tree = jax.tree.flatten(dists, is_leaf=is_dist)
+    keys = [key] if len(leaves) == 1 else list(jax.random.split(key, len(leaves)))
+    return jax.tree.unflatten(tree, [d.sample(k) for d, k in zip(leaves, keys, strict=True)])
+
+
+def log_prob(dists: Any, actions: Any) -> Array:
+    """Joint log-probability per agent: the sum over the leaves."""
+    return _sum([d.log_prob(a) for d, a in zip(_leaves(dists), jax.tree.leaves(actions), strict=True)])
+
+
+def entropy(dists: Any) -> Array:
+    """Joint entropy per agent: the sum over the leaves (they are independent given the observation)."""
+    return _sum([d.entropy() for d in _leaves(dists)])
+
+
+def mode(dists: Any) -> Any:
+    """The most likely action of every leaf: argmax / mean."""
+    return jax.tree.map(lambda d: d.mode(), dists, is_leaf=is_dist)
+
+
+def mask_dists(dists: Any, mask: Array) -> Any:
+    """Put the action mask ``[..., A]`` into the (one) Categorical leaf; Gaussian leaves are unmasked."""
+    return jax.tree.map(lambda d: Categorical.from_logits(jnp.where(mask, d.logits, NEG))
+                        if isinstance(d, Categorical) else d, dists, is_leaf=is_dist)
+
+
+def clip_to_spec(spec: ActionSpec, actions: Any) -> Any:
+    """Actions as sent to the world: Box leaves clipped to their bounds, discrete ones unchanged."""
+    return jax.tree.map(lambda s, a: jnp.clip(a, s.low, s.high) if isinstance(s, Box) else a, spec, actions)
+
+
+class CategoricalHead(nn.Module):
+    """Logits of ``n`` actions from features ``[..., H]`` (unmasked; see :func:`mask_dists`)."""
+
+    n: int
+
+    @nn.compact
+    def __call__(self, h) -> Categorical:
+        return Categorical.from_logits(nn.Dense(self.n, kernel_init=_ortho(0.01))(h))
+
+
+class GaussianHead(nn.Module):
+    """A diagonal Gaussian over ``shape``: the mean from features ``[..., H]``, a learned
+    state-independent ``log_std`` (initially ``log_std_init``)."""
+
+    shape: tuple[int, ...]
+    log_std_init: float = 0.0
+
+    @nn.compact
+    def __call__(self, h) -> DiagGaussian:
+        mean = nn.Dense(int(np.prod(self.shape)), kernel_init=_ortho(0.01))(h).reshape(*h.shape[:-1], *self.shape)
+        log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), self.shape)
+        return DiagGaussian(mean=mean, log_std=log_std)
+
+
+class SpecActor(nn.Module):
+    """Per-agent action distributions for an action spec, from observations ``[..., n, *obs_shape]``.
+
+    The torso (and agent-id layer) of :class:`Actor`, then one head per leaf of ``spec``:
+    :class:`CategoricalHead` for ``Discrete``, :class:`GaussianHead` for ``Box``. Returns a
+    tree of the spec's structure with a :class:`Categorical` or :class:`DiagGaussian` per leaf.
+    """
+
+    spec: Any  # an envs_jax action spec: Discrete, Box or a dict of them
+    obs_shape: tuple[int, ...]
+    torso: str = "auto"
+    hidden: int = 64
+    agent_id: bool = True
+    log_std_init: float = 0.0
+
+    @nn.compact
+    def __call__(self, obs):
+        h = make_torso(self.torso, self.hidden, self.obs_shape)(obs)
+        if self.agent_id:
+            h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
+            h = nn.tanh(nn.Dense(self.hidden, kernel_init=_ortho(np.sqrt(2)))(h))
+
+        def head(leaf, name):
+            if isinstance(leaf, Discrete):
+                return CategoricalHead(leaf.n, name=name)(h)
+            return GaussianHead(leaf.shape, self.log_std_init, name=name)(h)
+
+        if isinstance(self.spec, Mapping):
+            return {k: head(self.spec[k], k) for k in sorted(self.spec)}
+        return head(self.spec, "head")

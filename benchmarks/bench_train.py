@@ -1,0 +1,442 @@
+"""``make bench-train``: training throughput of our value learners, and our QMIX against JaxMARL's.
+
+All in one run on this machine, with two host devices (one per CPU core):
+
+a. every value learner (dqn, vdn, qmix, manager, and qmix with a GRU agent) on
+   Cooperative Pursuit with 20 wolves (``envs_jax.make("pursuit", n_wolves=20)``), 256
+   parallel envs per seed, rollouts of 4 steps, the CNN torso, learning from the first
+   update; one seed per host device (seeds sharded over a ``"seed"`` mesh as
+   :mod:`jaxmarl_lab.runner` does). Each learner runs in its own child process so its
+   peak RSS is its own. Reported: agent-steps/s including learning (env-steps x active
+   wolves / s, summed over the seeds), updates/s (of each seed; the seeds run side by
+   side), compile time (``jax.jit(...).lower(...).compile()``), XLA's memory analysis
+   of the compiled chunk (arguments + temporaries) and the process's peak RSS
+   (``ru_maxrss``; ``jax.devices()[0].memory_stats()`` is None on CPU);
+b. JaxMARL's own ``baselines/QLearning/qmix_rnn.py`` (from a checkout given with
+   ``--jaxmarl-repo``) with its ``ql_rnn_mpe`` config on ``MPE_simple_spread_v3``, run as
+   a subprocess (a small runner written to a temporary folder composes the config with
+   hydra exactly as ``qmix_rnn.py +alg=ql_rnn_mpe alg.TOTAL_TIMESTEPS=N`` would, then
+   calls the script's ``make_train`` and times compile and run apart), against our QMIX
+   (``recurrent="gru"``) with the same hyperparameters mapped onto :class:`ValueConfig`,
+   on :class:`envs_jax.adapters.JaxMARLEnv`. The same metric for both: the team return
+   (sum over the agents of their episode returns, which is what JaxMARL's
+   ``MPELogWrapper`` reports) of the training episodes of the last 5% of updates, and of
+   512 greedy episodes at the end. Things JaxMARL's config uses that our config space
+   lacks are listed in the results.
+
+Results go to ``benchmarks/results/train.json`` (written atomically).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+import envs_jax  # noqa: E402
+from jaxmarl_lab.config import learner_config  # noqa: E402
+from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
+from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
+from jaxmarl_lab.sweep import seed_keys  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results" / "train.json"
+LEARNERS: dict[str, dict[str, Any]] = {
+    "dqn": {"algo": "dqn"},
+    "vdn": {"algo": "vdn"},
+    "qmix": {"algo": "qmix"},
+    "manager": {"algo": "manager"},
+    "qmix-gru": {"algo": "qmix", "recurrent": "gru"},
+}
+MPE = "MPE_simple_spread_v3"
+LAST = 0.05  # the final return averages the episodes of the last 5% of updates
+GREEDY_EPISODES = 512  # JaxMARL's TEST_NUM_ENVS
+
+# ------------------------------------------------------------------------------------------ part a: pursuit
+
+
+def time_learner(name: str, num_envs: int = 256, rollout_len: int = 4, chunk: int = 3, repeats: int = 2,
+                 seeds: int | None = None) -> dict:
+    """Throughput of one learner on pursuit with 20 wolves; ``repeats`` timed chunks of ``chunk`` updates."""
+    seeds = jax.device_count() if seeds is None else seeds
+    env = envs_jax.make("pursuit", n_wolves=20)
+    extra = dict(LEARNERS[name])
+    algo = extra.pop("algo")
+    cfg = learner_config("pursuit", algo, dict(num_envs=num_envs, rollout_len=rollout_len, torso="cnn",
+                                               total_steps=num_envs * rollout_len * chunk * (repeats + 1),
+                                               learning_starts=0, **extra))
+    trainer = make_train(cfg, env)
+    mesh = seed_mesh(seeds)
+    sharding = _seed_sharding(mesh)
+    kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
+    keys = shard_seeds(seed_keys(seeds), mesh)
+    state = jax.block_until_ready(jax.jit(jax.vmap(trainer.init), **kw)(keys))
+
+    def run_chunk(s):
+        return jax.lax.scan(lambda s, _: trainer.update(s), s, None, chunk)
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(run_chunk), donate_argnums=0, **kw).lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    t0 = time.perf_counter()
+    state, metrics = jax.block_until_ready(compiled(state))  # the first chunk fills the buffer past batch_size
+    first_s = time.perf_counter() - t0
+    c0, t0 = time.process_time(), time.perf_counter()
+    for _ in range(repeats):
+        state, metrics = compiled(state)
+    jax.block_until_ready(metrics)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    loss = np.asarray(metrics["loss"])
+    if not np.isfinite(loss).all() or not (loss > 0).all():
+        raise RuntimeError(f"{name}: the timed updates did not all learn (loss {loss})")
+    active = float(np.asarray(state.ts.active).sum(-1).mean())
+    updates = repeats * chunk
+    env_steps = updates * trainer.steps_per_update * seeds
+    return {"learner": name, "config": cfg.to_dict(), "seeds": seeds, "devices": jax.device_count(),
+            "timed_updates_per_seed": updates, "compile_s": compile_s, "first_chunk_s": first_s, "seconds": wall,
+            "cpu_over_wall": cpu / wall, "active_wolves": active, "env_steps_per_s": env_steps / wall,
+            "agent_steps_per_s": env_steps * active / wall, "agent_steps_per_cpu_s": env_steps * active / cpu,
+            "updates_per_s": updates / wall,
+            "xla_argument_mb": mem.argument_size_in_bytes / 2**20, "xla_temp_mb": mem.temp_size_in_bytes / 2**20,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def time_learner_in_child(name: str, **kw: Any) -> dict:
+    """:func:`time_learner` in a fresh process (its own peak RSS, no compilations of the others)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "r.json"
+        cmd = [sys.executable, "-m", "benchmarks.bench_train", "--child", name, "--child-out", str(out),
+               "--child-kw", json.dumps(kw)]
+        proc = subprocess.run(cmd, cwd=Path(__file__).parent.parent, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{name} failed:\n{proc.stderr[-3000:]}")
+        return json.loads(out.read_text())
+
+
+# ------------------------------------------------------------------------------------------ part b: vs JaxMARL
+
+# Written to a temporary folder and run with this interpreter; imports JaxMARL's script, copies none of it.
+_JAXMARL_RUNNER = r'''
+"""Run JaxMARL's baselines/QLearning/qmix_rnn.py make_train, compile and run timed apart."""
+import copy, json, os, sys, time, types
+
+repo, out_path, overrides = sys.argv[1], sys.argv[2], sys.argv[3:]
+sys.path.insert(0, os.path.join(repo, "baselines", "QLearning"))
+try:
+    import wandb  # noqa: F401
+except ImportError:  # WANDB_MODE=disabled: make_train never calls wandb
+    sys.modules["wandb"] = types.ModuleType("wandb")
+
+import jax
+import numpy as np
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+import qmix_rnn
+
+with initialize_config_dir(config_dir=os.path.join(repo, "baselines", "QLearning", "config"), version_base=None):
+    cfg = compose(config_name="config", overrides=overrides)
+config = OmegaConf.to_container(cfg)
+config = {**config, **config["alg"]}  # as qmix_rnn.single_run merges it
+env, env_name = qmix_rnn.env_from_config(copy.deepcopy(config))
+rngs = jax.random.split(jax.random.PRNGKey(config["SEED"]), config["NUM_SEEDS"])
+t0 = time.perf_counter()
+train = jax.jit(jax.vmap(qmix_rnn.make_train(config, env))).lower(rngs).compile()
+compile_s = time.perf_counter() - t0
+c0, t0 = time.process_time(), time.perf_counter()
+outs = jax.block_until_ready(train(rngs))
+run_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+train_state, buffer_state, test_state, _ = outs["runner_state"]
+# every buffer item is one env's NUM_STEPS-step rollout begun by batch_reset: one whole 26-step MPE episode;
+# rewards["__all__"] is the sum of the agents' rewards, so its sum over the rollout is the team return
+rew = np.asarray(jax.device_get(buffer_state.experience.rewards["__all__"]))  # [seeds, envs, slots, 1, steps]
+idx = np.asarray(jax.device_get(buffer_state.current_index)).reshape(-1)
+n_updates = int(config["NUM_UPDATES"])
+last = max(1, int(round(float(os.environ.get("BENCH_LAST", "0.05")) * n_updates)))
+slots = rew.shape[2]
+train_ret = []
+for s, i in enumerate(idx):
+    take = [(int(i) - 1 - k) % slots for k in range(min(last, n_updates, slots))]
+    train_ret.append(float(rew[s][:, take].sum(-1).mean()))
+greedy = None
+if test_state is not None:
+    greedy = np.asarray(jax.device_get(test_state["returned_episode_returns"])).reshape(-1).tolist()
+res = {"config": {k: v for k, v in config.items() if k != "alg"}, "compile_s": compile_s, "run_s": run_s,
+       "cpu_s": cpu_s, "num_updates": n_updates, "steps_per_update": config["NUM_STEPS"] * config["NUM_ENVS"],
+       "num_seeds": int(config["NUM_SEEDS"]), "last_updates": last, "final_train_return": train_ret,
+       "final_greedy_return": greedy, "jax": jax.__version__}
+with open(out_path, "w") as f:
+    json.dump(res, f)
+'''
+
+
+def jaxmarl_alg_config(repo: Path) -> dict:
+    """JaxMARL's ``ql_rnn_mpe`` config, read from the checkout (hydra/omegaconf semantics)."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.load(repo / "baselines" / "QLearning" / "config" / "alg" /
+                                                 "ql_rnn_mpe.yaml"))
+
+
+def mapped_config(jm: dict, total: int) -> tuple[ValueConfig, list[str]]:
+    """Our QMIX-GRU config with JaxMARL's hyperparameters, and what could not be mapped."""
+    steps = int(jm["NUM_STEPS"])
+    cfg = ValueConfig(
+        algo="qmix", recurrent="gru", torso="mlp", agent_id=True, double_q=True,
+        num_envs=int(jm["NUM_ENVS"]), rollout_len=steps, total_steps=total,
+        buffer_size=int(jm["BUFFER_SIZE"]) * steps,  # JaxMARL's BUFFER_SIZE counts rollouts of NUM_STEPS steps
+        batch_size=int(jm["BUFFER_BATCH_SIZE"]),  # rollouts (sequences) per batch in both
+        grad_steps=int(jm["NUM_EPOCHS"]), learning_starts=int(jm["LEARNING_STARTS"]),
+        gamma=float(jm["GAMMA"]), lr=float(jm["LR"]), optimizer="adam", max_grad_norm=float(jm["MAX_GRAD_NORM"]),
+        eps_start=float(jm["EPS_START"]), eps_end=float(jm["EPS_FINISH"]),
+        eps_steps=max(1, int(float(jm["EPS_DECAY"]) * total)), eps_schedule="linear",
+        target_update=float(jm["TARGET_UPDATE_INTERVAL"]) if float(jm["TAU"]) == 1.0 else float(jm["TAU"]),
+        hidden=int(jm["HIDDEN_SIZE"]), mixer_embed=int(jm["MIXER_EMBEDDING_DIM"]),
+        hyper_embed=int(jm["MIXER_HYPERNET_HIDDEN_DIM"]),
+    )
+    gaps = [
+        "optimizer: JaxMARL uses optax.radam; ours has adam/rmsprop (adam used)",
+        f"LR_LINEAR_DECAY={jm.get('LR_LINEAR_DECAY')}: JaxMARL decays lr linearly to 1e-10; ours is constant",
+        f"MIXER_INIT_SCALE={jm.get('MIXER_INIT_SCALE')}: JaxMARL's orthogonal init (agent and mixer) is not "
+        "configurable here (flax defaults)",
+        "rollouts: JaxMARL resets every env at the start of each update (one whole episode per rollout); ours "
+        "keeps the envs running across updates (auto-reset) and stores rollout_len-step sequences with their "
+        "start carry",
+        "time limit: JaxMARL's targets treat the MPE time limit as terminal; ours bootstraps it (truncated)",
+        "loss: JaxMARL averages over every step of the rollout; ours masks by active agents (all active in MPE)",
+        "agent ids: JaxMARL appends the one-hot id to the obs before the first layer; ours joins it after the torso",
+        "TEST_DURING_TRAINING: JaxMARL evaluates 512 greedy episodes every 5% of updates inside its timed run "
+        "(~20 x 512 x 30 forward-only env-steps); ours evaluates once after training, untimed",
+    ]
+    if jm.get("REW_SCALE", 1) != 1:
+        gaps.append(f"REW_SCALE={jm['REW_SCALE']} has no counterpart")
+    return cfg, gaps
+
+
+def run_jaxmarl(repo: Path, total: int, seeds: int) -> dict:
+    """JaxMARL's qmix_rnn.py with ql_rnn_mpe and TOTAL_TIMESTEPS=total, as a subprocess; its timings and returns."""
+    with tempfile.TemporaryDirectory() as tmp:
+        runner, out = Path(tmp) / "run_jaxmarl_qmix.py", Path(tmp) / "out.json"
+        runner.write_text(_JAXMARL_RUNNER)
+        overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={MPE}", "WANDB_MODE=disabled",
+                     f"NUM_SEEDS={seeds}", "SEED=0"]
+        env = {**os.environ, "BENCH_LAST": str(LAST)}
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, str(runner), str(repo), str(out), *overrides], cwd=tmp, env=env,
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"JaxMARL's qmix_rnn.py failed:\n{proc.stderr[-3000:]}")
+        res = json.loads(out.read_text())
+    steps = res["num_updates"] * res["steps_per_update"] * res["num_seeds"]
+    return {**res, "command": f"qmix_rnn.py {' '.join(overrides)}", "process_wall_s": wall, "env_steps": steps,
+            "env_steps_per_s": steps / res["run_s"], "env_steps_per_cpu_s": steps / res["cpu_s"],
+            "cpu_over_wall": res["cpu_s"] / res["run_s"],
+            "train_return": float(np.mean(res["final_train_return"])),
+            "greedy_return": None if res["final_greedy_return"] is None else float(np.mean(res["final_greedy_return"]))}
+
+
+def run_ours(cfg: ValueConfig, seeds: int) -> dict:
+    """Our QMIX-GRU on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart."""
+    from envs_jax.adapters import JaxMARLEnv
+
+    env = JaxMARLEnv(MPE)
+    trainer = make_train(cfg, env)
+    with warnings.catch_warnings():  # one seed on two devices runs unsharded, as JaxMARL's does
+        warnings.simplefilter("ignore")
+        mesh = seed_mesh(seeds)
+    sharding = _seed_sharding(mesh)
+    kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
+    keys = shard_seeds(seed_keys(seeds), mesh)
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(trainer.train), **kw).lower(keys).compile()
+    compile_s = time.perf_counter() - t0
+    c0, t0 = time.process_time(), time.perf_counter()
+    state, metrics = jax.block_until_ready(compiled(keys))
+    run_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    ret, eps = np.asarray(metrics["return"]), np.asarray(metrics["episodes"])  # [S, U]; per-agent mean return
+    last = max(1, int(round(LAST * trainer.num_updates)))
+    train_ret = env.n_max * (ret[:, -last:] * eps[:, -last:]).sum(1) / np.maximum(eps[:, -last:].sum(1), 1)
+    if not np.isfinite(np.asarray(metrics["loss"])).all():
+        raise FloatingPointError("our QMIX produced a non-finite loss")
+    greedy = jax.jit(jax.vmap(lambda p, k: trainer.greedy_returns(p, k, GREEDY_EPISODES)))(
+        state.params, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+    greedy = env.n_max * np.asarray(greedy).mean(-1)
+    steps = trainer.num_updates * trainer.steps_per_update * seeds
+    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": sharding is not None, "compile_s": compile_s,
+            "run_s": run_s, "cpu_s": cpu_s, "cpu_over_wall": cpu_s / run_s, "num_updates": trainer.num_updates,
+            "steps_per_update": trainer.steps_per_update, "last_updates": last, "env_steps": steps,
+            "env_steps_per_s": steps / run_s, "env_steps_per_cpu_s": steps / cpu_s,
+            "final_train_return": train_ret.tolist(),
+            "final_greedy_return": greedy.tolist(), "train_return": float(train_ret.mean()),
+            "greedy_return": float(greedy.mean())}
+
+
+# ------------------------------------------------------------------------------------------ main
+
+
+def _write(results: dict) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    os.replace(tmp, RESULTS)
+
+
+def _jaxmarl_version() -> str | None:
+    try:
+        from importlib.metadata import version
+
+        return version("jaxmarl")
+    except Exception:  # noqa: BLE001 - absent or broken install
+        return None
+
+
+def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
+    """Ours vs JaxMARL's qmix_rnn.py on MPE simple spread; a dict with a 'skipped' reason where it cannot run."""
+    try:
+        import jaxmarl  # noqa: F401
+    except ImportError as e:
+        msg = f"part b skipped: jaxmarl is not importable ({e}); install the bench extra: pip install -e \".[bench]\""
+        con.print(f"[yellow]{msg}[/]")
+        return {"skipped": msg}
+    jm = None
+    if repo is None:
+        con.print("[yellow]part b: no --jaxmarl-repo given (a checkout of FLAIROx/JaxMARL): JaxMARL's script is "
+                  "skipped, ours runs with ql_rnn_mpe's published values[/]")
+    elif not (repo / "baselines" / "QLearning" / "qmix_rnn.py").exists():
+        con.print(f"[yellow]part b: {repo} has no baselines/QLearning/qmix_rnn.py: JaxMARL's script is skipped[/]")
+        repo = None
+    if repo is not None:
+        jm = jaxmarl_alg_config(repo)
+    alg = jm or dict(NUM_ENVS=8, NUM_STEPS=26, BUFFER_SIZE=5000, BUFFER_BATCH_SIZE=32, HIDDEN_SIZE=64,
+                     MIXER_EMBEDDING_DIM=32, MIXER_HYPERNET_HIDDEN_DIM=128, MIXER_INIT_SCALE=0.001, EPS_START=1.0,
+                     EPS_FINISH=0.05, EPS_DECAY=0.1, MAX_GRAD_NORM=25, TARGET_UPDATE_INTERVAL=200, TAU=1.0,
+                     NUM_EPOCHS=1, LR=0.005, LEARNING_STARTS=10000, LR_LINEAR_DECAY=True, GAMMA=0.9)
+    cfg, gaps = mapped_config(alg, total)
+    out: dict[str, Any] = {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": _jaxmarl_version(),
+                           "jaxmarl_repo": None if repo is None else str(repo),
+                           "jaxmarl_alg_config": alg, "not_mapped": gaps,
+                           "metric": "team return (sum over agents of episode returns = JaxMARL MPELogWrapper's "
+                                     f"returned_episode_returns): training episodes of the last {LAST:.0%} of "
+                                     f"updates, and {GREEDY_EPISODES} greedy episodes at the end"}
+    if repo is not None:
+        con.print(f"  JaxMARL qmix_rnn.py, ql_rnn_mpe, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s) ...")
+        out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds)
+        con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
+                  f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
+    con.print(f"  ours QMIX-GRU on JaxMARLEnv({MPE}), same budget ...")
+    out["ours"] = ours = run_ours(cfg, seeds)
+    con.print(f"    {ours['env_steps_per_s']:,.0f} env-steps/s, run {ours['run_s']:.1f}s "
+              f"(compile {ours['compile_s']:.1f}s), return {ours['train_return']:.2f}")
+    if "jaxmarl" in out:
+        out["speed_ratio"] = ours["env_steps_per_s"] / out["jaxmarl"]["env_steps_per_s"]
+        out["speed_ratio_per_cpu_s"] = ours["env_steps_per_cpu_s"] / out["jaxmarl"]["env_steps_per_cpu_s"]
+        out["wall_ratio_incl_compile"] = ((out["jaxmarl"]["run_s"] + out["jaxmarl"]["compile_s"]) /
+                                          (ours["run_s"] + ours["compile_s"]))
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run parts a and b, print the tables and ratios, write the JSON results."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--jaxmarl-repo", type=Path, default=None, help="a checkout of github.com/FLAIROx/JaxMARL")
+    p.add_argument("--quick", action="store_true", help="fewer timed updates and a short JaxMARL comparison")
+    p.add_argument("--learners", default=",".join(LEARNERS), help="comma-separated part-a learners")
+    p.add_argument("--chunk", type=int, default=None, help="part a: updates per compiled chunk (default 3, quick 2)")
+    p.add_argument("--repeats", type=int, default=None, help="part a: timed chunks (default 2, quick 1)")
+    p.add_argument("--total-timesteps", type=int, default=None,
+                   help="part b: env-steps of each run (default 1,000,000, quick 208,000)")
+    p.add_argument("--seeds", type=int, default=1, help="part b: seeds of each run (JaxMARL vmaps them on one "
+                                                         "device, ours shards them over the host devices)")
+    p.add_argument("--skip-a", action="store_true", help="part b only")
+    p.add_argument("--skip-b", action="store_true", help="part a only")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--child-out", help=argparse.SUPPRESS)
+    p.add_argument("--child-kw", default="{}", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        r = time_learner(args.child, **json.loads(args.child_kw))
+        Path(args.child_out).write_text(json.dumps(r))
+        return r
+
+    con = Console()
+    chunk = args.chunk or (2 if args.quick else 3)
+    repeats = args.repeats or (1 if args.quick else 2)
+    total = args.total_timesteps or (208_000 if args.quick else 1_000_000)
+    con.print(f"[bold]bench-train[/] on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+              f"jax {jax.__version__}, devices {jax.devices()}, load average {os.getloadavg()[0]:.1f}")
+    results: dict[str, Any] = {
+        "machine": {"processor": platform.processor(), "cores": os.cpu_count(), "jax": jax.__version__,
+                    "devices": [str(d) for d in jax.devices()], "load_average_start": os.getloadavg()},
+        "memory_note": "peak_rss_mb: ru_maxrss of a child process running only that learner (jax's "
+                       "memory_stats() is None on CPU); xla_*_mb: compiled.memory_analysis() of the chunk",
+    }
+    learners = [] if args.skip_a else [n for n in args.learners.split(",") if n]
+    rows = []
+    for name in learners:
+        if name not in LEARNERS:
+            raise SystemExit(f"unknown learner {name!r}; known: {', '.join(LEARNERS)}")
+        con.print(f"  pursuit, {name} ...")
+        r = time_learner_in_child(name, chunk=chunk, repeats=repeats)
+        rows.append(r)
+        con.print(f"    {r['agent_steps_per_s']:,.0f} agent-steps/s, {r['updates_per_s']:.2f} updates/s, "
+                  f"compile {r['compile_s']:.1f}s, peak RSS {r['peak_rss_mb']:,.0f} MB")
+    results["pursuit"] = rows
+    if rows:
+        _write(results)
+        t = Table(title=f"training on pursuit, 20 wolves, {rows[0]['config']['num_envs']} envs x "
+                        f"{rows[0]['seeds']} seeds (one per device), rollout {rows[0]['config']['rollout_len']}, "
+                        "CNN torso")
+        for col in ("learner", "agent-steps/s", "per CPU-s", "env-steps/s", "updates/s per seed", "compile s",
+                    "XLA args+temp MB", "peak RSS MB"):
+            t.add_column(col, justify="right")
+        for r in rows:
+            t.add_row(r["learner"], f"{r['agent_steps_per_s']:,.0f}", f"{r['agent_steps_per_cpu_s']:,.0f}",
+                      f"{r['env_steps_per_s']:,.0f}",
+                      f"{r['updates_per_s']:.2f}", f"{r['compile_s']:.1f}",
+                      f"{r['xla_argument_mb'] + r['xla_temp_mb']:,.0f}", f"{r['peak_rss_mb']:,.0f}")
+        con.print(t)
+
+    if not args.skip_b:
+        b = results["vs_jaxmarl"] = part_b(con, args.jaxmarl_repo, total, args.seeds)
+        if "ours" in b:
+            t = Table(title=f"QMIX-GRU on {MPE}, {total:,} env-steps x {args.seeds} seed(s), same hyperparameters")
+            for col in ("", "run s", "compile s", "env-steps/s", "per CPU-s", "final train return", "greedy return"):
+                t.add_column(col, justify="right")
+            for label, r in (("JaxMARL", b.get("jaxmarl")), ("ours", b["ours"])):
+                if r is None:
+                    continue
+                g = "-" if r["greedy_return"] is None else f"{r['greedy_return']:.2f}"
+                t.add_row(label, f"{r['run_s']:.1f}", f"{r['compile_s']:.1f}", f"{r['env_steps_per_s']:,.0f}",
+                          f"{r['env_steps_per_cpu_s']:,.0f}", f"{r['train_return']:.2f}", g)
+            if "speed_ratio" in b:
+                t.add_row("ratio", "", "", f"{b['speed_ratio']:.2f}x (target 2x)",
+                          f"{b['speed_ratio_per_cpu_s']:.2f}x",
+                          f"{b['ours']['train_return'] - b['jaxmarl']['train_return']:+.2f}", "")
+            con.print(t)
+            con.print("not mapped onto ValueConfig: " + "; ".join(b["not_mapped"]))
+    results["load_average_end"] = os.getloadavg()
+    _write(results)
+    con.print(f"wrote {RESULTS}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

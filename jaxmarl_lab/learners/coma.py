@@ -1,0 +1,367 @@
+"""COMA: counterfactual multi-agent policy gradients (Foerster et al. 2018), pymarl's design, masked.
+
+``make_train(config, env)`` returns a :class:`COMATrainer` with the runner protocol
+(``init``, ``update``, ``train``), like the PPO and value learners. One update = an
+on-policy rollout of ``rollout_len`` steps in ``num_envs`` envs, then ``critic_steps``
+full-rollout critic steps and one actor step (separate optimisers, as in pymarl).
+
+* actor: the parameter-shared :class:`Actor`, categorical over the legal actions (the
+  action mask enters the logits), optionally mixed with epsilon as pymarl does
+  (``(1 - eps) softmax + eps / |legal|``, ``eps`` annealed linearly over ``eps_steps``;
+  off by default, pymarl uses 0.5 -> 0.01 over 100k steps). Greedy acting is the argmax.
+* critic ``Q_i(s, u^{-i}, .)`` (:class:`QCritic`, one output per action of agent ``i``);
+  its input per agent is ``[state | own obs | joint one-hot actions of the other agents |
+  one-hot agent id]`` where ``state`` is the world's global state, or the masked mean of
+  all agents' observations when it has none; agent ``i``'s own action block and the blocks
+  of inactive slots are zero. pymarl's "last joint actions" input is left out (the
+  critic is feed-forward over the current step).
+* counterfactual baseline ``b_i = sum_a pi_i(a) Q_i(s, u^{-i}, a)`` and advantage
+  ``A_i = Q_i(s, u) - b_i``, both stop-gradient, from the online critic before this
+  update's critic steps (pymarl uses the values its critic saw before stepping);
+  actor loss ``-mean_active(A_i log pi_i(u_i)) - ent_coef * mean_active(entropy)``.
+* critic: squared error to TD(lambda) targets (:func:`td_lambda_targets`) built from the
+  target critic's value of the taken joint action at the next step, over the rollout;
+  the target critic is copied every ``target_update`` updates. Bootstrapping stops at
+  terminations and for an agent whose ``active`` turns False (its own target ends
+  there); truncated episodes and the end of the rollout bootstrap from the true next
+  observation (``info["final"]``) with ``sum_a pi_i(a) Q'_i(s', u'^{-i}, a)``, the other
+  agents' actions ``u'`` drawn from the current policy. pymarl trains the critic one time
+  step at a time ("seq"); here each critic step uses the whole rollout.
+* every loss and statistic is a mean over the active slots only; ``reward_alpha`` mixes
+  each agent's reward as ``alpha * own + (1 - alpha) * team mean`` (as in PPO).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from envs_jax.core import Discrete, Env
+from envs_jax.wrappers import AutoReset, EpisodeStats
+from jaxmarl_lab.learners.onpolicy import masked_mean, mix_rewards, td_lambda_targets
+from jaxmarl_lab.networks.policy import Actor, QCritic
+
+ALGOS = ("coma",)
+NEG = -1e9
+
+
+@dataclass(frozen=True)
+class COMAConfig:
+    """Hyperparameters of COMA (pymarl-like defaults)."""
+
+    algo: str = "coma"
+    num_envs: int = 8
+    rollout_len: int = 32
+    total_steps: int = 200_000
+    gamma: float = 0.99
+    td_lambda: float = 0.8
+    lr: float = 5e-4  # actor
+    critic_lr: float = 5e-4
+    optimizer: str = "rmsprop"  # rmsprop (pymarl: alpha 0.99, eps 1e-5) | adam
+    max_grad_norm: float = 10.0
+    critic_steps: int = 1  # critic gradient steps per update, each on the whole rollout
+    target_update: int = 200  # copy the critic into the target critic every N updates
+    ent_coef: float = 0.001
+    eps_start: float = 0.0  # pymarl: 0.5
+    eps_end: float = 0.0  # pymarl: 0.01
+    eps_steps: int = 100_000  # env-steps to go from eps_start to eps_end
+    hidden: int = 64  # actor
+    critic_hidden: int = 128
+    torso: str = "auto"  # actor torso: mlp | cnn | auto
+    agent_id: bool = True  # actor input; the critic always sees the one-hot id
+    reward_alpha: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        for f in ("num_envs", "rollout_len", "total_steps", "critic_steps", "target_update", "eps_steps", "hidden",
+                  "critic_hidden"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{f} must be a positive integer, got {v!r}")
+        for f in ("gamma", "td_lambda", "reward_alpha", "eps_start", "eps_end"):
+            v = getattr(self, f)
+            if not 0 <= v <= 1:
+                raise ValueError(f"{f} must be in [0, 1], got {v!r}")
+        for f in ("lr", "critic_lr", "max_grad_norm"):
+            if not getattr(self, f) > 0:
+                raise ValueError(f"{f} must be > 0, got {getattr(self, f)!r}")
+        if not self.ent_coef >= 0:
+            raise ValueError(f"ent_coef must be >= 0, got {self.ent_coef!r}")
+        if self.optimizer not in ("rmsprop", "adam"):
+            raise ValueError(f"optimizer must be 'rmsprop' or 'adam', got {self.optimizer!r}")
+        if self.torso not in ("auto", "mlp", "cnn"):
+            raise ValueError(f"torso must be 'mlp', 'cnn' or 'auto', got {self.torso!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@struct.dataclass
+class COMAState:
+    params: Any  # {"actor", "critic"}
+    target: Any  # target critic parameters
+    opt: Any  # {"actor", "critic"} optimiser states
+    env_state: Any
+    ts: Any
+    key: jax.Array
+    update: jax.Array
+    steps: jax.Array
+    last_return: jax.Array
+    hp: dict
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def policy_logp(logits: jax.Array, mask: jax.Array, eps: jax.Array | float = 0.0) -> jax.Array:
+    """Log-probabilities ``[..., A]`` of ``(1 - eps) softmax(logits) + eps / |legal|`` over the legal actions.
+
+    ``eps = 0`` is the plain masked softmax; illegal actions get log-probability ``NEG``.
+    """
+    logp = jax.nn.log_softmax(jnp.where(mask, logits, NEG))
+    legal = jnp.maximum(mask.sum(-1, keepdims=True), 1).astype(jnp.float32)
+    eps = jnp.asarray(eps, jnp.float32)
+    mixed = jnp.logaddexp(jnp.log1p(-eps) + logp, jnp.log(eps) - jnp.log(legal))
+    return jnp.where(mask, mixed, NEG)
+
+
+def counterfactual_advantage(pi: jax.Array, q: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """COMA's ``(A, b)``: ``b = sum_a pi(a) Q(a)`` and ``A = Q(u) - b`` (``[..., n]``, stop-gradient)."""
+    pi, q = jax.lax.stop_gradient(pi), jax.lax.stop_gradient(q)
+    baseline = (pi * q).sum(-1)
+    q_taken = jnp.take_along_axis(q, action[..., None], -1)[..., 0]
+    return q_taken - baseline, baseline
+
+
+def actor_loss(logp_all: jax.Array, q: jax.Array, action: jax.Array, active: jax.Array,
+               ent_coef: float) -> tuple[jax.Array, dict]:
+    """COMA's actor loss over the active slots: ``-mean(A log pi(u)) - ent_coef * mean(entropy)``.
+
+    ``logp_all [..., n, A]`` are the policy's log-probabilities, ``q [..., n, A]`` the
+    critic's ``Q_i(s, u^{-i}, .)``, ``action`` and ``active`` ``[..., n]``.
+    """
+    pi = jnp.exp(logp_all)
+    adv, _ = counterfactual_advantage(pi, q, action)
+    logp = jnp.take_along_axis(logp_all, action[..., None], -1)[..., 0]
+    pg = masked_mean(-adv * logp, active)
+    ent = masked_mean(-(pi * logp_all).sum(-1), active)
+    return pg - ent_coef * ent, {"policy_loss": pg, "entropy": ent,
+                                 "advantage": masked_mean(jnp.abs(adv), active)}
+
+
+class COMATrainer:
+    """COMA bound to one world; see the module docstring."""
+
+    def __init__(self, config: COMAConfig, env: Env):
+        if not isinstance(env.action_spec, Discrete):
+            raise ValueError(f"{config.algo} needs discrete actions; this world's action spec is {env.action_spec!r}")
+        self.config = cfg = config
+        self.base = env
+        self.env = EpisodeStats(AutoReset(env, final=True))
+        self.n = env.n_max
+        self.num_actions = env.num_actions
+        self.steps_per_update = cfg.num_envs * cfg.rollout_len
+        self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
+        obs_shape = tuple(env.obs_shape)
+        self.actor = Actor(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+        self.obs_dim = int(np.prod(obs_shape))
+        self.state_dim = int(np.prod(env.state_shape)) if env.state_shape else self.obs_dim
+        # critic input layout: [state | own obs | others' one-hot actions (n * A) | one-hot id (n)]
+        self.critic_dim = self.state_dim + self.obs_dim + self.n * self.num_actions + self.n
+        self.critic = QCritic(env.num_actions, cfg.critic_hidden)
+
+        def make_tx(lr):
+            if cfg.optimizer == "rmsprop":
+                opt = optax.inject_hyperparams(optax.rmsprop)(learning_rate=lr, decay=0.99, eps=1e-5)
+            else:
+                opt = optax.inject_hyperparams(optax.adam)(learning_rate=lr)
+            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), opt)
+
+        self.tx_actor, self.tx_critic = make_tx(cfg.lr), make_tx(cfg.critic_lr)
+
+    # ----- networks -------------------------------------------------------------------
+    def _prep(self, obs):
+        return obs.astype(jnp.float32) * self.base.obs_scale
+
+    def critic_input(self, obs, state, action, active):
+        """Per-agent critic inputs ``[..., n, critic_dim]``: ``[state | own obs | others' actions | id]``.
+
+        ``obs [..., n, *obs_shape]``, ``state [..., *state_shape]`` or None (then the masked
+        mean of the observations), ``action`` int ``[..., n]``, ``active`` bool ``[..., n]``.
+        """
+        n, a_dim = self.n, self.num_actions
+        flat = self._prep(obs).reshape(*obs.shape[: obs.ndim - len(self.base.obs_shape)], -1)  # [..., n, F]
+        lead = flat.shape[:-2]
+        if state is None:
+            w = active[..., None].astype(jnp.float32)
+            g = (flat * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
+        else:
+            g = state.reshape(*state.shape[: state.ndim - len(self.base.state_shape)], -1).astype(jnp.float32)
+        g = jnp.broadcast_to(g[..., None, :], (*lead, n, g.shape[-1]))
+        joint = jax.nn.one_hot(action, a_dim) * active[..., None].astype(jnp.float32)  # [..., n, A]
+        others = (1.0 - jnp.eye(n))[:, :, None] * joint[..., None, :, :]  # [..., n (who), n (whose), A]
+        others = others.reshape(*lead, n, n * a_dim)
+        ids = jnp.broadcast_to(jnp.eye(n, dtype=jnp.float32), (*lead, n, n))
+        return jnp.concatenate([g, flat, others, ids], -1)
+
+    def q_values(self, critic_params, obs, state, action, active):
+        """``Q_i(s, u^{-i}, .)`` of every slot, ``[..., n, A]``."""
+        return self.critic.apply(critic_params, self.critic_input(obs, state, action, active))
+
+    def policy(self, params, obs, mask, eps=0.0):
+        """Log-probabilities ``[..., n, A]`` of the (epsilon-mixed) policy."""
+        return policy_logp(self.actor.apply(params["actor"], self._prep(obs)), mask, eps)
+
+    def epsilon(self, steps):
+        cfg = self.config
+        frac = jnp.clip(steps / cfg.eps_steps, 0.0, 1.0)
+        return jnp.asarray(cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start), jnp.float32)
+
+    # ----- runner protocol --------------------------------------------------------------
+    def init(self, key: jax.Array, hp: dict | None = None, params: Any = None) -> COMAState:
+        """Runner state of one seed; ``hp`` overrides ``lr``/``critic_lr``/``gamma`` (traced); ``params`` continues."""
+        cfg = self.config
+        hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "critic_lr": jnp.asarray(cfg.critic_lr, jnp.float32),
+              **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
+        k_a, k_c, k_env, key = jax.random.split(key, 4)
+        env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        if params is None:
+            params = {"actor": self.actor.init(k_a, self._prep(ts.obs[0])),
+                      "critic": self.critic.init(k_c, jnp.zeros((self.n, self.critic_dim), jnp.float32))}
+        opt = {"actor": self.tx_actor.init(params["actor"]), "critic": self.tx_critic.init(params["critic"])}
+        opt["actor"][1].hyperparams["learning_rate"] = hp["lr"]
+        opt["critic"][1].hyperparams["learning_rate"] = hp["critic_lr"]
+        zero = jnp.zeros((), jnp.int32)
+        return COMAState(params=params, target=params["critic"], opt=opt, env_state=env_state, ts=ts, key=key,
+                         update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp)
+
+    def _rollout(self, s: COMAState):
+        """Roll the behaviour policy out; returns the new state, the trajectory dict, the mean return, episodes."""
+        cfg = self.config
+        eps = self.epsilon(s.steps)
+
+        def step(carry, key):
+            env_state, ts = carry
+            k_act, k_env = jax.random.split(key)
+            logp = self.policy(s.params, ts.obs, ts.action_mask, eps)
+            action = jax.random.categorical(k_act, logp).astype(jnp.int32)
+            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
+            ep = nxt.info["episode"]
+            out = dict(obs=ts.obs, state=ts.state, action=action, mask=ts.action_mask, active=ts.active,
+                       reward=nxt.reward, final=nxt.info["final"], terminated=nxt.terminated, done=nxt.done,
+                       ep_done=ep["done"], ep_ret=ep["mean_return"])
+            return (env_state, nxt), out
+
+        key, k_roll, k_final = jax.random.split(s.key, 3)
+        (env_state, ts), tr = jax.lax.scan(step, (s.env_state, s.ts), jax.random.split(k_roll, cfg.rollout_len))
+        tr["final_action"] = jax.random.categorical(
+            k_final, self.policy(s.params, tr["final"].obs, tr["final"].action_mask, eps)).astype(jnp.int32)
+        n_done = tr["ep_done"].sum()
+        mean_ret = jnp.where(n_done > 0, (tr["ep_ret"] * tr["ep_done"]).sum() / jnp.maximum(n_done, 1),
+                             s.last_return)
+        return s.replace(env_state=env_state, ts=ts, key=key), tr, mean_ret, n_done
+
+    def targets(self, params, target, tr: dict, gamma, eps=0.0) -> jax.Array:
+        """TD(lambda) critic targets ``[T, E, n]`` of a rollout from the target critic (behaviour ``eps``)."""
+        cfg = self.config
+        final, active = tr["final"], tr["active"]
+        q_t = self.q_values(target, tr["obs"], tr["state"], tr["action"], active)
+        q_taken = jnp.take_along_axis(q_t, tr["action"][..., None], -1)[..., 0]  # [T, E, n]
+        # the true next step's value where the rollout has none: expected over own action, others sampled
+        q_fin = self.q_values(target, final.obs, final.state, tr["final_action"], final.active)
+        pi_fin = jnp.exp(self.policy(params, final.obs, final.action_mask, eps))
+        v_fin = (pi_fin * q_fin).sum(-1)
+        done = tr["done"][..., None]
+        next_value = jnp.where(done, v_fin, jnp.concatenate([q_taken[1:], v_fin[-1:]], 0))
+        left = active & ~final.active  # the agent's part of the episode ended this step
+        terminal = tr["terminated"][..., None] | left
+        cut = done | left
+        reward = mix_rewards(tr["reward"], active, cfg.reward_alpha)
+        return jax.lax.stop_gradient(td_lambda_targets(reward, next_value, terminal, cut, gamma, cfg.td_lambda))
+
+    def critic_loss(self, critic_params, tr: dict, targets) -> jax.Array:
+        """Masked mean squared TD(lambda) error of the taken actions."""
+        q = self.q_values(critic_params, tr["obs"], tr["state"], tr["action"], tr["active"])
+        q_taken = jnp.take_along_axis(q, tr["action"][..., None], -1)[..., 0]
+        return masked_mean((q_taken - targets) ** 2, tr["active"])
+
+    def update(self, s: COMAState) -> tuple[COMAState, dict]:
+        """One update: rollout, TD(lambda) targets, one actor step, ``critic_steps`` critic steps, target copy.
+
+        Metrics: ``loss`` (actor + critic loss), ``actor_loss``, ``critic_loss``, ``policy_loss``,
+        ``entropy``, ``advantage`` (mean ``|A|``), ``q`` (mean ``Q(s, u)``), ``epsilon``, ``return``,
+        ``episodes``, ``env_steps``.
+        """
+        cfg = self.config
+        eps = self.epsilon(s.steps)
+        s, tr, mean_ret, n_done = self._rollout(s)
+        gamma = s.hp.get("gamma", cfg.gamma)
+        targets = self.targets(s.params, s.target, tr, gamma, eps)
+        # actor: advantages from the critic as it was before this update's critic steps
+        q = jax.lax.stop_gradient(self.q_values(s.params["critic"], tr["obs"], tr["state"], tr["action"],
+                                                tr["active"]))
+
+        def a_loss(actor_params):
+            logp_all = self.policy({"actor": actor_params}, tr["obs"], tr["mask"], eps)
+            return actor_loss(logp_all, q, tr["action"], tr["active"], cfg.ent_coef)
+
+        (a_l, aux), grads = jax.value_and_grad(a_loss, has_aux=True)(s.params["actor"])
+        updates, opt_a = self.tx_actor.update(grads, s.opt["actor"], s.params["actor"])
+        actor = optax.apply_updates(s.params["actor"], updates)
+
+        def c_step(carry, _):
+            params, opt = carry
+            loss, grads = jax.value_and_grad(self.critic_loss)(params, tr, targets)
+            updates, opt = self.tx_critic.update(grads, opt, params)
+            return (optax.apply_updates(params, updates), opt), loss
+
+        (critic, opt_c), c_l = jax.lax.scan(c_step, (s.params["critic"], s.opt["critic"]), None, cfg.critic_steps)
+        update = s.update + 1
+        copy = update % cfg.target_update == 0
+        target = jax.tree.map(lambda t, p: jnp.where(copy, p, t), s.target, critic)
+        steps = s.steps + self.steps_per_update
+        s = s.replace(params={"actor": actor, "critic": critic}, target=target,
+                      opt={"actor": opt_a, "critic": opt_c}, update=update, steps=steps, last_return=mean_ret)
+        q_taken = jnp.take_along_axis(q, tr["action"][..., None], -1)[..., 0]
+        metrics = {"loss": a_l + c_l.mean(), "actor_loss": a_l, "critic_loss": c_l.mean(), **aux,
+                   "q": masked_mean(q_taken, tr["active"]), "epsilon": eps, "return": mean_ret,
+                   "episodes": n_done.astype(jnp.float32)}
+        return s, {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+
+    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[COMAState, dict]:
+        """The whole run of one seed as one scan."""
+        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
+
+    def act(self, params, ts, key, greedy: bool = False):
+        """Actions ``[..., n]``: sampled from the policy (no epsilon), or its most likely ones."""
+        logp = self.policy(params, ts.obs, ts.action_mask)
+        return (jnp.argmax(logp, -1) if greedy else jax.random.categorical(key, logp)).astype(jnp.int32)
+
+    def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
+        """Mean per-agent return of ``episodes`` episodes with the most likely actions."""
+        world = EpisodeStats(AutoReset(env if env is not None else self.base))
+        state, ts = jax.vmap(world.reset)(jax.random.split(key, episodes))
+
+        def cond(c):
+            return ~c[2].all() & (c[3] < 100_000)
+
+        def body(c):
+            state, ts, done, t, ret, k = c
+            k, sub = jax.random.split(k)
+            state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, self.act(params, ts, sub, True))
+            ep = ts.info["episode"]
+            return state, ts, done | ep["done"], t + 1, jnp.where(ep["done"] & ~done, ep["mean_return"], ret), k
+
+        return jax.lax.while_loop(cond, body, (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key))[4]
+
+
+def make_train(config: COMAConfig, env: Env) -> COMATrainer:
+    """The COMA learner on ``env``."""
+    return COMATrainer(config, env)

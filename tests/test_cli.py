@@ -1,0 +1,118 @@
+"""The command line: train writes a complete run directory, eval restores it, --resume of a
+finished run does not retrain, bad options exit with a message, eval renders GIFs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from jaxmarl_lab import checkpoint
+from jaxmarl_lab.cli import main
+
+TRAIN = ["train", "--env", "two_step", "--algo", "vdn", "--seeds", "2", "--no-progress", "--set", "total_steps=4000",
+         "--eval-episodes", "8", "--chunk", "31", "--checkpoint-every", "1"]
+UPDATES = 4000 // 64  # the two_step preset: 32 envs x 2 steps per update
+
+
+def _snapshot(run_dir: Path) -> dict[str, bytes]:
+    files = sorted(run_dir.glob("metrics_seed*")) + sorted((run_dir / "checkpoints").rglob("*"))
+    return {str(p.relative_to(run_dir)): p.read_bytes() for p in files if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def vdn_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "two_step_vdn"
+    return out, main([*TRAIN, "--out", str(out)])
+
+
+def test_train_writes_results_metrics_and_checkpoints(vdn_run):
+    out, res = vdn_run
+    for name in ("results.json", "run.json", "metrics_seed0.csv", "metrics_seed0.jsonl", "metrics_seed1.csv",
+                 "metrics_seed1.jsonl"):
+        assert (out / name).is_file(), name
+    assert not (out / "metrics_seed2.csv").exists()
+    results = json.loads((out / "results.json").read_text())
+    assert results["greedy_return"] == res["greedy_return"] and len(results["greedy_return"]) == 2
+    assert all(0 <= r <= 8 for r in results["greedy_return"])
+    assert results["greedy_return_mean"] == pytest.approx(np.mean(results["greedy_return"]))
+    assert len(results["final_train_return"]) == 2
+    meta = json.loads((out / "run.json").read_text())
+    assert (meta["env"], meta["algo"], meta["seeds"], meta["base_seed"]) == ("two_step", "vdn", 2, 0)
+    assert meta["learner"]["total_steps"] == 4000 and meta["learner"]["algo"] == "vdn"
+    assert meta["learner"]["gamma"] == 1.0  # the two_step preset under the override
+    assert checkpoint.latest_step(out / "checkpoints") == UPDATES
+    rows = [json.loads(line) for line in (out / "metrics_seed1.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in rows] == list(range(1, UPDATES + 1))
+    assert rows[-1]["env_steps"] == UPDATES * 64
+    assert {"loss", "return", "epsilon"} <= set(rows[-1])
+    csv = (out / "metrics_seed0.csv").read_text().splitlines()
+    assert len(csv) == 1 + UPDATES and csv[0].startswith("update,env_steps,")
+
+
+def test_eval_restores_the_checkpoint_and_reports_greedy_returns(vdn_run):
+    out, res = vdn_run
+    ev = main(["eval", "--checkpoint", str(out), "--episodes", "8"])
+    assert len(ev["greedy_return"]) == 2
+    # two_step is deterministic and eval uses the same keys as train's evaluation: the same numbers
+    np.testing.assert_allclose(ev["greedy_return"], res["greedy_return"], rtol=1e-6)
+    assert ev["checkpoint_meta"]["updates_done"] == UPDATES
+    assert ev["greedy_return_mean"] == pytest.approx(np.mean(ev["greedy_return"]))
+
+
+def test_resume_of_a_finished_run_does_not_retrain(vdn_run):
+    out, res = vdn_run
+    before = _snapshot(out)
+    assert len(before) > 4
+    again = main([*TRAIN, "--out", str(out), "--resume"])
+    assert _snapshot(out) == before
+    assert again["greedy_return"] == res["greedy_return"]
+    assert again["final_train_return"] == res["final_train_return"]
+
+
+def test_training_into_an_existing_run_without_resume_is_refused(vdn_run):
+    out, _ = vdn_run
+    before = _snapshot(out)
+    with pytest.raises((FileExistsError, SystemExit), match="resume"):
+        main([*TRAIN, "--out", str(out)])
+    assert _snapshot(out) == before
+
+
+@pytest.mark.parametrize(("option", "name"), [("nope=1", "nope"), ("lr=-1", "lr"), ("algo_x=2", "algo_x")])
+def test_a_bad_set_option_exits_naming_it(tmp_path, option, name):
+    with pytest.raises(SystemExit) as err:
+        main([*TRAIN, "--out", str(tmp_path / "run"), "--set", option])
+    assert name in str(err.value) and str(err.value).startswith("error:")
+    assert not (tmp_path / "run").exists()  # refused before anything is written
+
+
+def test_bad_env_set_and_missing_run_exit_with_a_message(tmp_path):
+    with pytest.raises(SystemExit) as err:
+        main([*TRAIN, "--out", str(tmp_path / "run"), "--env-set", "n_wolves=3"])
+    assert "n_wolves" in str(err.value)
+    with pytest.raises(SystemExit) as err:
+        main(["eval", "--checkpoint", str(tmp_path / "nothing")])
+    assert "run.json" in str(err.value)
+    with pytest.raises(SystemExit):  # argparse: unknown algorithm
+        main(["train", "--env", "two_step", "--algo", "nope"])
+
+
+def test_eval_renders_a_gif_of_a_pursuit_run(tmp_path):
+    out, gif = tmp_path / "pursuit", tmp_path / "wolves.gif"
+    main(["train", "--env", "pursuit", "--algo", "vdn", "--out", str(out), "--no-progress", "--eval-episodes", "1",
+          "--env-set", "map_size=20", "--env-set", "n_max=2", "--env-set", "n_wolves=2", "--env-set", "max_steps=10",
+          "--set", "total_steps=400", "--set", "torso=mlp", "--set", "hidden=16"])
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["env_overrides"] == {"map_size": 20, "n_max": 2, "n_wolves": 2, "max_steps": 10}
+    ev = main(["eval", "--checkpoint", str(out), "--episodes", "1", "--gif", str(gif), "--steps", "6", "--cell", "2"])
+    assert ev["gif"] == str(gif) and gif.is_file()
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.size == (40, 40)  # 20 cells of 2 pixels
+        total = 0
+        for i in range(im.n_frames):
+            im.seek(i)
+            total += im.info["duration"]
+    assert total == 7 * 100  # the reset state and 6 steps (episodes last 10) at 10 frames/s

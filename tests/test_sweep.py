@@ -109,9 +109,6 @@ def test_an_empty_grid_list_is_refused(trainer):
         sweep(trainer, seeds=2, grid={"lr": [1e-3], "gamma": ()})
 
 
-@pytest.mark.xfail(strict=True, reason="a hyperparameter the trainer does not trace (anything but lr and gamma) is "
-                                       "silently ignored: ValueTrainer.init stores it in state.hp and never reads it, "
-                                       "so sweep(trainer, grid={'eps_end': [0.0, 0.5]}) runs the same run twice")
 def test_a_hyperparameter_the_trainer_does_not_trace_is_refused(trainer):
     # sweep hands the grid to trainer.train(key, hp); tracing that is enough to see whether it is refused
     with pytest.raises(ValueError, match="eps_end"):

@@ -491,8 +491,6 @@ def test_trainer_counts_updates_from_the_config():
 # ============================================================================ packaging
 
 
-@pytest.mark.xfail(strict=True, reason="pyproject.toml does not declare flashbax, which learners/value.py imports: "
-                                       "a fresh `make install` cannot import jaxmarl_lab.learners")
 def test_every_imported_package_is_declared():
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
     declared = {re.split(r"[<>=\[ ;]", d, maxsplit=1)[0].lower().replace("_", "-") for d in deps}

@@ -219,6 +219,9 @@ class ValueTrainer:
         """The whole runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced, for sweeps);
         ``params`` continues from given weights (e.g. the previous stage of a curriculum)."""
         cfg = self.config
+        unknown = sorted(set(hp or {}) - {"lr", "gamma"})
+        if unknown:
+            raise ValueError(f"hyperparameter(s) {unknown} cannot be swept (traced): only lr and gamma can")
         hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "gamma": jnp.asarray(cfg.gamma, jnp.float32),
               **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
         k_net, k_mix, k_env, key = jax.random.split(key, 4)

@@ -55,6 +55,7 @@ class TimeStep:
     truncated: Array  # [] bool: time limit, bootstrap
     state: Array | None  # global state for centralised critics, or None
     info: dict  # per-step metrics of the world
+    pos: Array | None = None  # [n_max, 2] float32 positions in [0, 1] (zero if inactive), or None
 
     @property
     def done(self) -> Array:
@@ -69,6 +70,7 @@ class View:
     active: Array
     action_mask: Array
     state: Array | None = None
+    pos: Array | None = None  # agents' positions scaled to [0, 1], for learners that group by distance
 
 
 @struct.dataclass
@@ -273,7 +275,7 @@ class Env:
     def _timestep(view: View, out: Step) -> TimeStep:
         return TimeStep(obs=view.obs, reward=out.reward, active=view.active,
                         action_mask=view.action_mask, terminated=out.terminated,
-                        truncated=out.truncated, state=view.state, info=out.info)
+                        truncated=out.truncated, state=view.state, info=out.info, pos=view.pos)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n_max={self.n_max}, obs={self.obs_shape}, actions={self.num_actions})"

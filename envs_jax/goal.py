@@ -134,7 +134,7 @@ class Goal(Env):
             blocked = (codes != g.empty) & (codes != own)
             obs = jnp.concatenate([coords, jnp.where(active[:, None], blocked, False).astype(jnp.float32)], -1)
         mask = jnp.zeros((g.n, self.num_actions), bool).at[:, self.noop].set(True) | active[:, None]
-        return View(obs=obs, active=active, action_mask=mask, state=coords.reshape(-1))
+        return View(obs=obs, active=active, action_mask=mask, state=coords.reshape(-1), pos=coords[:, :2])
 
     # ----- known optimum ------------------------------------------------------------
     def optimal_returns(self, state: GoalState) -> Array:

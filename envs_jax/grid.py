@@ -444,6 +444,13 @@ class Grid:
                    for g in range(len(self.groups)))
         return b.step_recover == 0 and not hurt
 
+    def positions(self, state: Bodies, gi: int) -> Array:
+        """Eye cells of group ``gi``'s slots scaled to ``[0, 1]`` by the map size, ``float32 [size, 2]`` (0 if dead)."""
+        g = self.groups[gi]
+        eye = (state.pos[g.start: g.stop] + g.body.width // 2).astype(jnp.float32)
+        scale = jnp.asarray([self.width - 1, self.height - 1], jnp.float32)
+        return jnp.where(state.alive[g.start: g.stop, None], eye / scale, 0.0)
+
     # ----- views -----------------------------------------------------------------
     def view(self, state: Bodies, gi: int) -> Array:
         """Egocentric views of group ``gi``'s slots, ``uint8 [size, V, V, C]``."""

@@ -151,7 +151,7 @@ class Pursuit(TwoTeamEnv):
         mask = jnp.zeros((grp.size, grp.body.num_actions), bool).at[:, grp.body.noop].set(True)
         mask = mask | active[:, None]
         obs = g.view(world.bodies, team) if with_obs else None
-        return View(obs=obs, active=active, action_mask=mask)
+        return View(obs=obs, active=active, action_mask=mask, pos=g.positions(world.bodies, team))
 
     # ----- scripted sheep -----------------------------------------------------------
     def flee(self, key: Array, view: View, world: PursuitState) -> Array:

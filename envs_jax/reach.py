@@ -113,7 +113,8 @@ class Reach(Env):
             mask = jnp.ones((self.n_max, 1), bool)
         else:  # stop (action 1) is the no-op, the only choice of an inactive slot
             mask = jnp.stack([state.active, jnp.ones(self.n_max, bool)], -1)
-        return View(obs=obs.astype(jnp.float32), active=state.active, action_mask=mask, state=obs.reshape(-1))
+        return View(obs=obs.astype(jnp.float32), active=state.active, action_mask=mask, state=obs.reshape(-1),
+                    pos=obs[:, :2].astype(jnp.float32))
 
     # ----- known optimum ------------------------------------------------------------
     def optimal_return(self, state: ReachState) -> Array:

@@ -124,6 +124,9 @@ def check_timestep(env, ts):
         assert ts.state is None
     else:
         assert ts.state.shape == tuple(env.state_shape)
+    if ts.pos is not None:  # positions in [0, 1], zero for inactive slots
+        assert ts.pos.shape == (env.n_max, 2) and ts.pos.dtype == jnp.float32
+        assert ((ts.pos >= 0) & (ts.pos <= 1)).all() and (ts.pos[~ts.active] == 0).all()
 
 
 def test_shapes_and_dtypes(world):

@@ -9,6 +9,7 @@ from envs_jax.goal import Goal
 from envs_jax.matrix import MatrixGame, TwoStepGame
 from envs_jax.pursuit import Pursuit
 from envs_jax.reach import Reach
+from envs_jax.signal import Signal
 
 _REGISTRY: dict[str, Callable[..., Env]] = {
     "pursuit": Pursuit,
@@ -16,6 +17,7 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "two_step": TwoStepGame,
     "goal": Goal,
     "reach": Reach,
+    "signal": Signal,
 }
 
 

@@ -29,9 +29,9 @@ from envs_jax.core import Box, Discrete, action_shapes, mask_size, spec_leaves, 
 MAX_STEPS = 5
 VARIANTS = {"reach-continuous": ("reach", dict(continuous_only=True))}
 OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8), "goal": dict(n_agents=(1, 2), n_max=3),
-             "reach": dict(n_agents=(1, 2), n_max=3)}
-COUNT_RANGE = {"pursuit": (2, 5), "goal": (1, 2), "reach": (1, 2)}
-NEVER_TERMINATES = {"pursuit", "reach"}
+             "reach": dict(n_agents=(1, 2), n_max=3), "signal": dict(n_agents=(1, 2), n_max=3)}
+COUNT_RANGE = {"pursuit": (2, 5), "goal": (1, 2), "reach": (1, 2), "signal": (1, 2)}
+NEVER_TERMINATES = {"pursuit", "reach", "signal"}
 FIXED_START = {"matrix", "two_step"}
 BATCH = 64
 

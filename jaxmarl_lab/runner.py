@@ -192,10 +192,17 @@ def _init_fn(trainer: Trainer, sharding: NamedSharding | None) -> Callable:
 
 
 def _one_call_fn(trainer: Trainer, sharding: NamedSharding | None) -> Callable:
-    full = jax.vmap(lambda k: _scan(trainer, trainer.num_updates)(trainer.init(k)))
+    init = jax.vmap(trainer.init)
+    scan = jax.vmap(_scan(trainer, trainer.num_updates))
 
     def one_call(keys: jax.Array) -> tuple[Any, dict, jax.Array]:
-        state, metrics = full(keys)
+        # init and the update scan are vmapped APART, as in run(): under ONE vmap of
+        # ``scan(init(k))`` the leaves that init makes alike for every seed (hyperparameters,
+        # optimiser and update counters, buffer indices) stay unbatched scalars in the scan's
+        # carry, the update loop becomes another XLA program than run()'s chunks (where every
+        # leaf is [S]) and XLA:CPU computes it differently in the last bits. The barrier keeps
+        # XLA from specialising the loop on init's values (run()'s chunks get them as inputs).
+        state, metrics = scan(jax.lax.optimization_barrier(init(keys)))
         return state, metrics, _nan_leaves(state)
 
     return _jit3(one_call, sharding)

@@ -366,10 +366,8 @@ def test_run_in_chunks_matches_one_call(tiny, tiny_one_call, tmp_path):
     assert checkpoint.latest_step(tmp_path / "checkpoints") == 20
 
 
-@pytest.mark.xfail(strict=True, reason="runner.train_in_one_call jits init and the update scan as ONE program and "
-                                       "XLA then computes the updates differently in the last bits from run()'s "
-                                       "chunks (init jitted apart): params differ by ~3e-8, metric 'q' by ~1e-8")
 def test_run_in_chunks_equals_one_call_bitwise(tiny, tiny_one_call):
+    """Same XLA program for the updates on both paths (runner._one_call_fn vmaps init and the scan apart)."""
     s_run, m_run = run(tiny, seed_keys(2), chunk=4, out_dir=None, progress=False)
     _assert_tree_equal(m_run, tiny_one_call[1])
     _assert_tree_equal(s_run, tiny_one_call[0])

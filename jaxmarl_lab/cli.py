@@ -63,11 +63,28 @@ def _table(title: str, returns: np.ndarray) -> Table:
     return t
 
 
+class UsageError(Exception):
+    """A command line that cannot be carried out: ``main`` prints it as one line and exits with 2."""
+
+
+def _check_out(out: Path, resume: bool) -> None:
+    """Refuse (before building anything) an ``--out`` that already holds a run, unless ``--resume``."""
+    if resume:
+        return
+    step = checkpoint.latest_step(out / "checkpoints")
+    files = sorted(out.glob("metrics_seed*"))
+    if step is not None or files:
+        held = f"checkpoint step {step}" if step is not None else files[0].name
+        raise UsageError(f"{out} already holds a run ({held}): pass --resume to continue it, "
+                         "or choose another --out directory")
+
+
 def train(args: argparse.Namespace) -> dict:
     con = Console()
+    out = Path(args.out or f"runs/{args.env}_{args.algo}")
+    _check_out(out, args.resume)
     learner, world = parse_overrides(args.set), parse_overrides(args.env_set)
     env, trainer = _build(args.env, args.algo, learner, world)
-    out = Path(args.out or f"runs/{args.env}_{args.algo}")
     cfg = trainer.config
     meta = {"env": args.env, "algo": args.algo, "env_overrides": world, "learner": cfg.to_dict(),
             "seeds": args.seeds, "base_seed": args.seed}
@@ -147,6 +164,9 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     try:
         return train(args) if args.command == "train" else evaluate(args)
+    except UsageError as err:
+        print(f"{p.prog} {args.command}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
 

@@ -4,6 +4,8 @@ finished run does not retrain, bad options exit with a message, eval renders GIF
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -73,12 +75,31 @@ def test_resume_of_a_finished_run_does_not_retrain(vdn_run):
     assert again["final_train_return"] == res["final_train_return"]
 
 
-def test_training_into_an_existing_run_without_resume_is_refused(vdn_run):
+def test_training_into_an_existing_run_without_resume_is_refused(vdn_run, capsys):
     out, _ = vdn_run
     before = _snapshot(out)
-    with pytest.raises((FileExistsError, SystemExit), match="resume"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
         main([*TRAIN, "--out", str(out)])
+    assert err.value.code == 2
+    msg = capsys.readouterr().err
+    assert msg.count("\n") == 1 and msg.startswith("python -m jaxmarl_lab train: error: ")
+    assert str(out) in msg and "--resume" in msg and "--out" in msg
+    assert f"checkpoint step {UPDATES}" in msg
     assert _snapshot(out) == before
+
+
+def test_an_existing_run_is_refused_in_one_line_without_a_traceback(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics_seed0.csv").write_text("update,env_steps\n")  # a run killed before its first checkpoint
+    proc = subprocess.run([sys.executable, "-m", "jaxmarl_lab", *TRAIN, "--out", str(out)], capture_output=True,
+                          text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == [f"python -m jaxmarl_lab train: error: {out} already holds a run "
+                                        "(metrics_seed0.csv): pass --resume to continue it, or choose another "
+                                        "--out directory"]
+    assert proc.stdout == "" and sorted(p.name for p in out.iterdir()) == ["metrics_seed0.csv"]
 
 
 @pytest.mark.parametrize(("option", "name"), [("nope=1", "nope"), ("lr=-1", "lr"), ("algo_x=2", "algo_x")])

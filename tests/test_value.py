@@ -250,6 +250,9 @@ def test_padding_with_inactive_slots_changes_nothing(goal_batch, algo, with_stat
         assert float(l1) > 0
         np.testing.assert_allclose(l2, l1, rtol=1e-5)
         np.testing.assert_allclose(q2[:, :N], q1, rtol=1e-5, atol=1e-6)
+        # the "q" metric of update: the same mean over the active slots (a plain mean would count padding)
+        np.testing.assert_allclose(big.q_metric(q2, padded), small.q_metric(q1, batch), rtol=1e-5)
+        assert not np.isclose(q2.mean(), q1.mean(), rtol=1e-3)
         # the same gradient on the shared parameters, zero gradient on the padded mixer columns
         _assert_trees_close(g2["agent"], g1["agent"], rtol=1e-4, atol=1e-6)
         if algo == "qmix":

@@ -44,6 +44,7 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
+from jaxmarl_lab.learners.onpolicy import masked_mean
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
 
 ALGOS = ("dqn", "vdn", "qmix", "manager")
@@ -353,6 +354,12 @@ class ValueTrainer:
         valid = act.max(-1)
         return (((y - q_tot) * valid) ** 2).sum() / jnp.maximum(valid.sum(), 1.0), q_a
 
+    @staticmethod
+    def q_metric(q_a, batch) -> jax.Array:
+        """The ``q`` metric of a batch: the mean of ``q_a`` (the loss's aux, the taken actions' Q
+        ``[B, n]`` or ``[B, T, n]``) over the batch's active slots (padding slots do not count)."""
+        return masked_mean(q_a, (batch.trans if isinstance(batch, Sequence) else batch).active)
+
     def update(self, s: ValueState) -> tuple[ValueState, dict]:
         """One update: rollout, store, ``grad_steps`` gradient steps, target update."""
         cfg = self.config
@@ -368,7 +375,7 @@ class ValueTrainer:
             updates, new_opt = self.tx.update(grads, opt, params)
             new_params = optax.apply_updates(params, updates)
             keep = lambda a, b: jax.tree.map(lambda x, y: jnp.where(ready, x, y), a, b)  # noqa: E731
-            return (keep(new_params, params), keep(new_opt, opt)), (loss, q.mean())
+            return (keep(new_params, params), keep(new_opt, opt)), (loss, self.q_metric(q, batch))
 
         key, sub = jax.random.split(s.key)
         if cfg.grad_steps == 1:

@@ -36,6 +36,7 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env, mask_size
 from envs_jax.wrappers import AutoReset, EpisodeStats
+from jaxmarl_lab.learners import evaluate
 from jaxmarl_lab.learners.onpolicy import gae, masked_mean, masked_normalise, mix_rewards
 from jaxmarl_lab.networks.policy import (
     NEG,
@@ -311,21 +312,13 @@ class PPOTrainer:
         return clip_to_spec(self.spec, mode(dist) if greedy else sample(dist, key))
 
     def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
-        """Mean per-agent return of ``episodes`` episodes with the most likely actions."""
-        world = EpisodeStats(AutoReset(env if env is not None else self.base))
-        state, ts = jax.vmap(world.reset)(jax.random.split(key, episodes))
+        """Mean per-agent return ``[episodes]`` of episodes with the most likely actions (on ``env`` or the
+        training world), see :func:`jaxmarl_lab.learners.evaluate.greedy_returns`."""
 
-        def cond(c):
-            return ~c[2].all() & (c[3] < 100_000)
+        def act(ts, k, carry, first):
+            return self.act(params, ts, k, True), carry
 
-        def body(c):
-            state, ts, done, t, ret, k = c
-            k, sub = jax.random.split(k)
-            state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, self.act(params, ts, sub, True))
-            ep = ts.info["episode"]
-            return state, ts, done | ep["done"], t + 1, jnp.where(ep["done"] & ~done, ep["mean_return"], ret), k
-
-        return jax.lax.while_loop(cond, body, (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key))[4]
+        return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes)
 
 
 def make_train(config: PPOConfig, env: Env) -> PPOTrainer:

@@ -44,6 +44,7 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
+from jaxmarl_lab.learners import evaluate
 from jaxmarl_lab.learners.onpolicy import masked_mean
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
 
@@ -402,29 +403,16 @@ class ValueTrainer:
 
     # ----- evaluation ---------------------------------------------------------------
     def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
-        """Mean per-agent return of ``episodes`` greedy episodes (on ``env`` or the training world)."""
-        world = EpisodeStats(AutoReset(env if env is not None else self.base))
-        state, ts = jax.vmap(world.reset)(jax.random.split(key, episodes))
-        limit = getattr(getattr(world, "cfg", None), "max_steps", None) or 10_000
+        """Mean per-agent return ``[episodes]`` of greedy episodes (on ``env`` or the training world),
+        see :func:`jaxmarl_lab.learners.evaluate.greedy_returns`."""
 
-        def cond(c):
-            return ~c[2].all() & (c[3] < limit)
-
-        def body(c):
-            state, ts, done, t, ret, k, hidden, first = c
-            k, sub = jax.random.split(k)
+        def act(ts, k, hidden, first):
             if self.recurrent:
-                a, hidden = self.act(params, ts, sub, 0.0, hidden, first)
-            else:
-                a = self.act(params, ts, sub, 0.0)
-            state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, a)
-            ep = ts.info["episode"]
-            newly = ep["done"] & ~done
-            return state, ts, done | ep["done"], t + 1, jnp.where(newly, ep["mean_return"], ret), k, hidden, ts.done
+                return self.act(params, ts, k, 0.0, hidden, first)
+            return self.act(params, ts, k, 0.0), hidden
 
         hidden = self.net.initial_carry((episodes, self.n)) if self.recurrent else None
-        init = (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key, hidden, jnp.ones(episodes, bool))
-        return jax.lax.while_loop(cond, body, init)[4]
+        return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes, hidden)
 
 
 def make_train(config: ValueConfig, env: Env) -> ValueTrainer:

@@ -1,0 +1,63 @@
+"""Evaluation shared by the learners: the returns of a batch of episodes played with a given policy.
+
+    returns = greedy_returns(env, act, key, episodes)  # [episodes]
+
+with ``act(ts, key, carry, first) -> (actions, carry)`` the (greedy) actions of a batch of
+time steps; the trainers' ``greedy_returns(params, key, episodes, env=None)`` methods wrap it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from envs_jax.core import Env
+from envs_jax.wrappers import AutoReset, EpisodeStats
+
+__all__ = ["Act", "default_cap", "greedy_returns"]
+
+Act = Callable[[Any, jax.Array, Any, jax.Array], tuple[Any, Any]]
+
+UNLIMITED_CAP = 10_000  # steps, for worlds without a time limit
+
+
+def default_cap(env: Env) -> int:
+    """Steps after which :func:`greedy_returns` stops: the world's ``cfg.max_steps`` (every episode has
+    ended by then), or ``UNLIMITED_CAP`` for a world without one."""
+    return getattr(getattr(env, "cfg", None), "max_steps", None) or UNLIMITED_CAP
+
+
+def greedy_returns(env: Env, act: Act, key: jax.Array, episodes: int, carry: Any = None,
+                   cap: int | None = None) -> jax.Array:
+    """Mean per-agent return ``[episodes]`` of the first episode of each of ``episodes`` parallel envs.
+
+    The envs (``EpisodeStats(AutoReset(env))``) start from ``jax.random.split(key, episodes)`` and
+    step with ``act(ts, key, carry, first) -> (actions [episodes, n], carry)`` until every one has
+    finished an episode, or for ``cap`` steps (default :func:`default_cap`); an env that has not
+    finished one by then reports 0. ``carry`` is the policy's state (recurrent agents' hidden state,
+    ``[episodes, ...]``; None for feed-forward ones) and ``first`` ``[episodes]`` says which
+    observations start an episode (all at the start, then the previous step's ``ts.done``), where a
+    recurrent policy resets. Each step draws ``key, sub = split(key)``; ``act`` gets ``sub`` and the
+    envs ``split(sub, episodes)``.
+    """
+    world = EpisodeStats(AutoReset(env))
+    state, ts = jax.vmap(world.reset)(jax.random.split(key, episodes))
+    limit = default_cap(world) if cap is None else cap
+
+    def cond(c):
+        return ~c[2].all() & (c[3] < limit)
+
+    def body(c):
+        state, ts, done, t, ret, k, carry, first = c
+        k, sub = jax.random.split(k)
+        action, carry = act(ts, sub, carry, first)
+        state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, action)
+        ep = ts.info["episode"]
+        newly = ep["done"] & ~done
+        return state, ts, done | ep["done"], t + 1, jnp.where(newly, ep["mean_return"], ret), k, carry, ts.done
+
+    init = (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key, carry, jnp.ones(episodes, bool))
+    return jax.lax.while_loop(cond, body, init)[4]

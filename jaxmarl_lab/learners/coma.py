@@ -45,6 +45,7 @@ from flax import struct
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import evaluate
+from jaxmarl_lab.learners.common import clipped_optimizer
 from jaxmarl_lab.learners.onpolicy import masked_mean, mix_rewards, td_lambda_targets
 from jaxmarl_lab.networks.policy import Actor, QCritic
 
@@ -178,12 +179,8 @@ class COMATrainer:
         self.critic_dim = self.state_dim + self.obs_dim + self.n * self.num_actions + self.n
         self.critic = QCritic(env.num_actions, cfg.critic_hidden)
 
-        def make_tx(lr):
-            if cfg.optimizer == "rmsprop":
-                opt = optax.inject_hyperparams(optax.rmsprop)(learning_rate=lr, decay=0.99, eps=1e-5)
-            else:
-                opt = optax.inject_hyperparams(optax.adam)(learning_rate=lr)
-            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), opt)
+        def make_tx(lr):  # rmsprop: pymarl's alpha 0.99, eps 1e-5
+            return clipped_optimizer(cfg.optimizer, lr, cfg.max_grad_norm, rmsprop_decay=0.99)
 
         self.tx_actor, self.tx_critic = make_tx(cfg.lr), make_tx(cfg.critic_lr)
 

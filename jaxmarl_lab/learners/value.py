@@ -45,6 +45,7 @@ from flax import struct
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import evaluate
+from jaxmarl_lab.learners.common import clipped_optimizer
 from jaxmarl_lab.learners.onpolicy import masked_mean
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
 
@@ -177,10 +178,8 @@ class ValueTrainer:
         else:
             self.net = PerAgentQ(env.num_actions, obs_shape, self.n, cfg.torso, cfg.hidden)
         self.mixer = QMixer(cfg.mixer_embed, cfg.hyper_embed) if cfg.algo == "qmix" else None
-        opt = optax.adam if cfg.optimizer == "adam" else optax.rmsprop
-        kwargs = {"eps": 1e-5} if cfg.optimizer == "rmsprop" else {}
-        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                              optax.inject_hyperparams(opt)(learning_rate=cfg.lr, **kwargs))
+        # rmsprop with optax's default decay 0.9 (COMA has pymarl's 0.99)
+        self.tx = clipped_optimizer(cfg.optimizer, cfg.lr, cfg.max_grad_norm, rmsprop_decay=0.9)
         items = cfg.buffer_size // cfg.rollout_len if self.recurrent else cfg.buffer_size  # sequences or steps
         if items < cfg.batch_size:
             raise ValueError(f"buffer_size={cfg.buffer_size} holds {items} items, fewer than "

@@ -13,6 +13,7 @@ _FAMILIES: dict[str, tuple[str, str]] = {
     **{a: ("jaxmarl_lab.learners.value", "ValueConfig") for a in ("dqn", "vdn", "qmix", "manager")},
     **{a: ("jaxmarl_lab.learners.ppo", "PPOConfig") for a in ("ippo", "mappo")},
     "coma": ("jaxmarl_lab.learners.coma", "COMAConfig"),
+    "udan": ("jaxmarl_lab.learners.udan", "UDANConfig"),
 }
 
 
@@ -22,7 +23,7 @@ def algorithms() -> list[str]:
 
 
 def family(algo: str) -> str:
-    """The family (module name) of an algorithm: ``value``, ``ppo`` or ``coma``."""
+    """The family (module name) of an algorithm: ``value``, ``ppo``, ``coma`` or ``udan``."""
     if algo not in _FAMILIES:
         raise ValueError(f"unknown algo {algo!r}; available: {', '.join(_FAMILIES)}")
     return _FAMILIES[algo][0].rsplit(".", 1)[1]

@@ -34,7 +34,7 @@ an episode, not the next episode's first).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import flashbax as fbx
 import jax
@@ -81,10 +81,11 @@ class ValueConfig:
     mixer_embed: int = 32
     hyper_embed: int = 64
     recurrent: str = "none"  # none | gru | lstm
+    algos: ClassVar[tuple[str, ...]] = ALGOS  # the algo names this config accepts
 
     def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        if self.algo not in self.algos:
+            raise ValueError(f"algo must be one of {self.algos}, got {self.algo!r}")
         for f in ("num_envs", "rollout_len", "total_steps", "buffer_size", "batch_size", "grad_steps", "hidden",
                   "eps_steps"):
             v = getattr(self, f)
@@ -128,6 +129,7 @@ class Transition:
     first: jax.Array  # obs is the first of an episode (recurrent agents reset here)
     state: Any
     next_state: Any
+    extra: Any = None  # what a learner stores beside the transition (GCTDE-UDAN: the groups it acted in)
 
 
 @struct.dataclass
@@ -227,25 +229,14 @@ class ValueTrainer:
               **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
         k_net, k_mix, k_env, key = jax.random.split(key, 4)
         env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
-        obs1, active1 = ts.obs[0], ts.active[0]
-        hidden = self.net.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
-        if self.recurrent:
-            agent = self.net.init(k_net, self.net.initial_carry((self.n,)), self._prep(obs1), jnp.asarray(True))
-        elif cfg.algo == "manager":
-            agent = self.net.init(k_net, self._prep(obs1), active1)
-        else:
-            agent = self.net.init(k_net, self._prep(obs1))
+        hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
         if params is None:
-            params = {"agent": agent}
-            if self.mixer is not None:
-                q = jnp.zeros((self.n,))
-                params["mixer"] = self.mixer.init(k_mix, q, self._mixer_state(obs1, ts.state if ts.state is None
-                                                                              else ts.state[0], active1), active1)
+            params = self.init_params(k_net, k_mix, jax.tree.map(lambda x: x[0], ts))
         opt = self.tx.init(params)
         opt[1].hyperparams["learning_rate"] = hp["lr"]
         first = jnp.ones(cfg.num_envs, bool)
         example = jax.tree.map(lambda x: x[0], self._transition(ts, jnp.zeros((cfg.num_envs, self.n), jnp.int32),
-                                                                ts, first))
+                                                                ts, first, hidden))
         if self.recurrent:
             example = Sequence(trans=jax.tree.map(lambda x: jnp.stack([x] * cfg.rollout_len), example),
                                h0=jax.tree.map(lambda x: x[0], hidden))
@@ -254,6 +245,25 @@ class ValueTrainer:
         return ValueState(params=params, target=params, opt=opt, buffer=buffer, env_state=env_state, ts=ts,
                           key=key, update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp,
                           hidden=hidden, first=first)
+
+    def initial_carry(self, lead: tuple[int, ...]):
+        """The recurrent agents' zero carry for ``lead = (*batch, n)`` slots."""
+        return self.net.initial_carry(lead)
+
+    def init_params(self, k_net: jax.Array, k_mix: jax.Array, ts) -> dict:
+        """Fresh network parameters (agents from ``k_net``, mixer from ``k_mix``) from one env's time step."""
+        obs1 = self._prep(ts.obs)
+        if self.recurrent:
+            agent = self.net.init(k_net, self.net.initial_carry((self.n,)), obs1, jnp.asarray(True))
+        elif self.config.algo == "manager":
+            agent = self.net.init(k_net, obs1, ts.active)
+        else:
+            agent = self.net.init(k_net, obs1)
+        params = {"agent": agent}
+        if self.mixer is not None:
+            params["mixer"] = self.mixer.init(k_mix, jnp.zeros((self.n,)),
+                                              self._mixer_state(ts.obs, ts.state, ts.active), ts.active)
+        return params
 
     def epsilon(self, steps):
         cfg = self.config
@@ -268,21 +278,18 @@ class ValueTrainer:
             hidden, q = self.q_step(params, hidden, ts.obs, first)
         else:
             q = self.q_values(params, ts.obs, ts.active)
-        q = jnp.where(ts.action_mask, q, -jnp.inf)
-        k1, k2 = jax.random.split(key)
-        count = ts.action_mask.sum(-1)
-        pick = (jax.random.uniform(k2, count.shape) * count).astype(jnp.int32)
-        rand = jnp.argmax(jnp.cumsum(ts.action_mask, -1) > pick[..., None], -1)
-        explore = jax.random.uniform(k1, count.shape) < eps
-        action = jnp.where(explore, rand, jnp.argmax(q, -1)).astype(jnp.int32)
+        action = epsilon_greedy(key, q, ts.action_mask, eps)
         return (action, hidden) if self.recurrent else action
 
-    @staticmethod
-    def _transition(ts, action, nxt, first) -> Transition:
+    def _transition(self, ts, action, nxt, first, hidden=None) -> Transition:
         final = nxt.info["final"]
         return Transition(obs=ts.obs, action=action, reward=nxt.reward, active=ts.active, next_obs=final.obs,
                           next_active=final.active, next_mask=final.action_mask, terminated=nxt.terminated,
-                          first=first, state=ts.state, next_state=final.state)
+                          first=first, state=ts.state, next_state=final.state, extra=self._extra(ts, nxt, hidden))
+
+    def _extra(self, ts, nxt, hidden) -> Any:
+        """What to store beside a transition (``hidden``: the agents' carry after acting); nothing here."""
+        return None
 
     def _rollout(self, s: ValueState):
         cfg = self.config
@@ -297,7 +304,7 @@ class ValueTrainer:
                 action = self.act(s.params, ts, k_act, eps)
             env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
             ep = nxt.info["episode"]
-            out = (self._transition(ts, action, nxt, first), ep["done"], ep["mean_return"])
+            out = (self._transition(ts, action, nxt, first, hidden), ep["done"], ep["mean_return"])
             return (env_state, nxt, hidden, nxt.done), out
 
         key, sub = jax.random.split(s.key)
@@ -410,8 +417,19 @@ class ValueTrainer:
                 return self.act(params, ts, k, 0.0, hidden, first)
             return self.act(params, ts, k, 0.0), hidden
 
-        hidden = self.net.initial_carry((episodes, self.n)) if self.recurrent else None
+        hidden = self.initial_carry((episodes, self.n)) if self.recurrent else None
         return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes, hidden)
+
+
+def epsilon_greedy(key: jax.Array, q: jax.Array, mask: jax.Array, eps) -> jax.Array:
+    """Legal actions ``[...]``: uniform among the legal ones with probability ``eps``, else the best."""
+    q = jnp.where(mask, q, -jnp.inf)
+    k1, k2 = jax.random.split(key)
+    count = mask.sum(-1)
+    pick = (jax.random.uniform(k2, count.shape) * count).astype(jnp.int32)
+    rand = jnp.argmax(jnp.cumsum(mask, -1) > pick[..., None], -1)
+    explore = jax.random.uniform(k1, count.shape) < eps
+    return jnp.where(explore, rand, jnp.argmax(q, -1)).astype(jnp.int32)
 
 
 def make_train(config: ValueConfig, env: Env) -> ValueTrainer:

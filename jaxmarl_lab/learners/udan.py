@@ -1,0 +1,250 @@
+"""GCTDE-UDAN (Group Centralised Training, Decentralised Execution for an Unfixed, Dynamic
+Agent Number), on the value-based core.
+
+Per step and agent slot (modules in :mod:`jaxmarl_lab.networks.udan`):
+
+1. an LSTM encoder turns the observation into an encoding ``e_i`` (reset at episode starts);
+2. scaled dot-product self-attention over the agents in view (``Q = K = V = e``, masked for
+   inactive agents and agents farther than ``attn_radius``), a dense layer and a sigmoid give
+   each agent's probability of leading a group (paper eq. 1, 5);
+3. every ``group_interval`` steps (T, and at episode starts) groups are rebuilt: each agent
+   with probability above ``leader_threshold`` leads, and the most likely agent always leads,
+   so there is at least one group; up to ``max_groups`` leaders, most likely first, each form a
+   group with their ``group_size - 1`` nearest active agents (``TimeStep.pos``). Between
+   rebuilds groups keep their members, less those who left;
+4. the groups talk in turn through a bidirectional LSTM over their members (leader first,
+   then by distance); a member's input is its encoding and the code it holds so far, and its
+   code becomes the group's output for it, so an agent picked by several leaders (a bridge) is
+   updated in each of its groups in turn and carries what it heard into the next (eqs. 2-3);
+5. the local Q-network takes (encoding, code); code 0 means "without communication";
+6. a QMIX-style monotonic mixer with no global state combines the local Qs
+   (:class:`~jaxmarl_lab.networks.udan.StatelessMixer`).
+
+Training (one gradient step = one sampled batch of stored sequences, R2D2-style: each env's
+rollout with the LSTM state it started from, and the groups it acted in; the paper's buffer
+holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
+
+* TD loss of the mixed value with communication (double Q, target network), plus the same TD
+  loss without communication, so that the Q-network also knows what an agent is worth alone
+  (the leader targets need it) - ``td_alone_coef`` weighs it;
+* the leader classifier by binary cross-entropy (eq. 9) against the min-max normalised gain
+  of communicating (eqs. 4, 7): for every active agent ``i``, the group it would lead talks
+  on its own, and the gain is the mean over the group's members of
+  ``max_a Q(o_j, c_j) - max_a Q(o_j, 0)``; gains are min-max normalised over the active agents
+  of each step (0.5 for all when they are equal). The classifier gets no gradient into the
+  encoder (it is a separate net trained by its own loss, as in the paper); ``leader_coef``
+  weighs it.
+
+Choices where the paper is silent (configurable): ``group_size`` 4 (the paper's pursuit
+value), T = ``group_interval`` 10 steps, ``max_groups`` 5, the gain averaged over a group's
+members, and leaders chosen deterministically (threshold) - exploration comes from the
+epsilon-greedy actions. The agent count is whatever the world draws per episode; every
+shape depends only on ``n_max``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from envs_jax.core import Env
+from jaxmarl_lab.learners.value import ValueConfig, ValueTrainer, epsilon_greedy
+from jaxmarl_lab.networks.udan import StatelessMixer, UDANNet, make_groups, nearest, talk, talk_alone
+
+
+@dataclass(frozen=True)
+class UDANConfig(ValueConfig):
+    """GCTDE-UDAN hyperparameters: the value-based ones plus groups and communication."""
+
+    algo: str = "udan"
+    recurrent: str = "lstm"
+    code: int = 32  # communication code size (even: half per LSTM direction)
+    group_size: int = 4  # members per group, the leader included
+    group_interval: int = 10  # T: steps between group rebuilds
+    max_groups: int = 5  # leaders kept per step
+    leader_threshold: float = 0.5
+    attn_radius: float | None = None  # attention over agents within this distance (positions in [0, 1]); None: all
+    leader_coef: float = 1.0
+    td_alone_coef: float = 1.0
+    algos: ClassVar[tuple[str, ...]] = ("udan",)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.recurrent != "lstm":
+            raise ValueError(f"udan's encoder is an LSTM: recurrent must be 'lstm', got {self.recurrent!r}")
+        for f in ("code", "group_size", "group_interval", "max_groups"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{f} must be a positive integer, got {v!r}")
+        if self.code % 2:
+            raise ValueError(f"code must be even (half per LSTM direction), got {self.code}")
+        if not 0 < self.leader_threshold < 1:
+            raise ValueError(f"leader_threshold must be in (0, 1), got {self.leader_threshold}")
+        if self.attn_radius is not None and not self.attn_radius > 0:
+            raise ValueError(f"attn_radius must be > 0 or None, got {self.attn_radius}")
+        for f in ("leader_coef", "td_alone_coef"):
+            if getattr(self, f) < 0:
+                raise ValueError(f"{f} must be >= 0, got {getattr(self, f)}")
+
+
+class UDANTrainer(ValueTrainer):
+    """GCTDE-UDAN bound to one world; see the module docstring. Same protocol as every trainer."""
+
+    def __init__(self, config: UDANConfig, env: Env):
+        super().__init__(config, env)
+        probe = jax.eval_shape(env.reset, jax.random.key(0))[1]
+        if probe.pos is None:
+            raise ValueError(f"udan groups agents by distance: {env!r} reports no positions (TimeStep.pos)")
+        cfg = config
+        self.k = min(cfg.group_size, self.n)
+        self.g = min(cfg.max_groups, self.n)
+        self.net = UDANNet(env.num_actions, tuple(env.obs_shape), cfg.torso, cfg.hidden, cfg.code, self.k, self.g)
+        self.mixer = StatelessMixer(cfg.mixer_embed, cfg.hyper_embed)
+
+    # ----- carry: LSTM state, the current groups and their age ---------------------
+    def initial_carry(self, lead: tuple[int, ...]) -> dict:
+        """The agents' carry for ``lead = (*batch, n)`` slots."""
+        batch = lead[:-1]
+        return {"lstm": self.net.initial_carry(lead), "members": jnp.zeros((*batch, self.g, self.k), jnp.int32),
+                "valid": jnp.zeros((*batch, self.g, self.k), bool), "age": jnp.zeros(batch, jnp.int32)}
+
+    def init_params(self, k_net, k_mix, ts) -> dict:
+        obs = self._prep(ts.obs)
+        agent = self.net.init(k_net, self.net.initial_carry((self.n,)), obs, jnp.asarray(True), ts.pos, ts.active)
+        e = jnp.zeros((self.n, self.config.hidden))
+        return {"agent": agent, "mixer": self.mixer.init(k_mix, jnp.zeros((self.n,)), e, ts.active)}
+
+    def _net(self, params, method, *args):
+        return self.net.apply(params["agent"], *args, method=method)
+
+    def _talk(self, params, e, members, valid, alone: bool = False):
+        """Codes of the groups talking in turn ``[..., n, C]`` (or each alone, ``[..., G, k, C]``)."""
+        group = lambda x, ok: self._net(params, UDANNet.group, x, ok)  # noqa: E731
+        return (talk_alone if alone else talk)(group, self.config.code, e, members, valid)
+
+    def visible(self, pos, active):
+        """Who each slot attends to ``[..., n, n]``: active agents within ``attn_radius``."""
+        vis = active[..., None, :] & active[..., :, None]
+        if self.config.attn_radius is not None:
+            d = jnp.linalg.norm(pos[..., :, None, :] - pos[..., None, :, :], axis=-1)
+            vis = vis & (d <= self.config.attn_radius)
+        return vis
+
+    def step_groups(self, params, e, ts, carry, first):
+        """The groups to act in: rebuilt at episode starts and every T steps, else kept (minus leavers)."""
+        logits = self._net(params, UDANNet.leader, e, self.visible(ts.pos, ts.active))
+        members, valid = make_groups(logits, ts.pos, ts.active, self.k, self.g, self.config.leader_threshold)
+        rebuild = first | (carry["age"] >= self.config.group_interval)
+        keep_valid = carry["valid"] & jnp.take_along_axis(ts.active[..., None, :], carry["members"].reshape(
+            *carry["members"].shape[:-2], 1, -1), -1).reshape(carry["valid"].shape)
+        members = jnp.where(rebuild[..., None, None], members, carry["members"])
+        valid = jnp.where(rebuild[..., None, None], valid, keep_valid)
+        age = jnp.where(rebuild, 1, carry["age"] + 1)
+        return members, valid, age
+
+    # ----- acting ---------------------------------------------------------------------
+    def act(self, params, ts, key, eps, hidden=None, first=None):
+        """Epsilon-greedy legal actions ``[E, n]`` with communication, and the new carry."""
+        if hidden is None:
+            hidden = self.initial_carry(ts.active.shape)
+        if first is None:
+            first = jnp.ones(ts.active.shape[:-1], bool)
+        lstm, e = self._net(params, UDANNet.encode, hidden["lstm"], self._prep(ts.obs), first)
+        members, valid, age = self.step_groups(params, e, ts, hidden, first)
+        q = self._net(params, UDANNet.q, e, self._talk(params, e, members, valid))
+        action = epsilon_greedy(key, q, ts.action_mask, eps)
+        return action, {"lstm": lstm, "members": members, "valid": valid, "age": age}
+
+    def _extra(self, ts, nxt, hidden):
+        return {"members": hidden["members"], "valid": hidden["valid"], "pos": ts.pos,
+                "next_pos": nxt.info["final"].pos}
+
+    # ----- learning -------------------------------------------------------------------
+    def _encode_seq(self, params, seq):
+        """Encodings of every step and of every step's own next observation, ``[B, T, n, H]`` twice."""
+        tr = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq.trans)  # time-major
+
+        def f(carry, x):
+            obs, first, nxt = x
+            carry, e = self._net(params, UDANNet.encode, carry, self._prep(obs), first)
+            _, e_next = self._net(params, UDANNet.encode, carry, self._prep(nxt), jnp.zeros_like(first))
+            return carry, (e, e_next)
+
+        _, (e, e_next) = jax.lax.scan(f, seq.h0["lstm"], (tr.obs, tr.first, tr.next_obs))
+        return jnp.swapaxes(e, 0, 1), jnp.swapaxes(e_next, 0, 1)
+
+    def _qs(self, params, e, members, valid):
+        """Local Qs with and without communication, ``[..., n, A]`` twice."""
+        code = self._talk(params, e, members, valid)
+        return self._net(params, UDANNet.q, e, code), self._net(params, UDANNet.q, e, jnp.zeros_like(code))
+
+    def leader_gains(self, params, e, pos, active):
+        """Gain of communicating in the group each agent would lead (eq. 7), ``[..., n]``, no gradient."""
+        members, valid = nearest(pos, active, self.k)  # [..., n, k]
+        gather = lambda a: jnp.take_along_axis(a[..., None, :, :], members[..., None], -2)  # noqa: E731
+        code = self._talk(params, e, members, valid, alone=True)  # [..., n, k, C]
+        with_c = self._net(params, UDANNet.q, gather(e), code).max(-1)
+        alone = self._net(params, UDANNet.q, e, jnp.zeros((*e.shape[:-1], self.config.code))).max(-1, keepdims=True)
+        w = valid.astype(jnp.float32)
+        gain = ((with_c - gather(alone)[..., 0]) * w).sum(-1) / jnp.maximum(w.sum(-1), 1.0)
+        return jax.lax.stop_gradient(gain)
+
+    def loss(self, params, target, batch, gamma):
+        """TD losses (with and without communication) plus the leader loss, on ``Sequence``s ``[B, T, ...]``."""
+        cfg = self.config
+        tr, ex = batch.trans, batch.trans.extra
+        e, e_next = self._encode_seq(params, batch)
+        te_next = self._encode_seq(target, batch)[1]
+        act = tr.active.astype(jnp.float32)
+        nxt_act = tr.next_active.astype(jnp.float32)
+        in_next = jnp.take_along_axis(tr.next_active[..., None, :], ex["members"].reshape(
+            *ex["members"].shape[:-2], 1, -1), -1).reshape(ex["valid"].shape)
+        next_valid = ex["valid"] & in_next
+        q_c, q_s = self._qs(params, e, ex["members"], ex["valid"])
+        on_c, on_s = self._qs(params, e_next, ex["members"], next_valid)
+        tg_c, tg_s = self._qs(target, te_next, ex["members"], next_valid)
+        cont = gamma * (1.0 - tr.terminated.astype(jnp.float32))
+        valid = act.max(-1)
+        reward = (tr.reward * act).sum(-1)
+
+        def td(q, online_next, target_next):
+            q_a = jnp.take_along_axis(q, tr.action[..., None], -1)[..., 0]
+            chooser = online_next if cfg.double_q else target_next
+            best = jnp.argmax(jnp.where(tr.next_mask, chooser, -jnp.inf), -1)
+            q_next = jnp.take_along_axis(target_next, best[..., None], -1)[..., 0]
+            q_tot = self.mixer.apply(params["mixer"], q_a, e, act)
+            nxt = self.mixer.apply(target["mixer"], q_next, te_next, nxt_act)
+            y = jax.lax.stop_gradient(reward + cont * nxt)
+            return (((y - q_tot) * valid) ** 2).sum() / jnp.maximum(valid.sum(), 1.0), q_a
+
+        td_c, q_a = td(q_c, on_c, tg_c)
+        td_s, _ = td(q_s, on_s, tg_s)
+        e_sg = jax.lax.stop_gradient(e)
+        logits = self._net(params, UDANNet.leader, e_sg, self.visible(ex["pos"], tr.active))
+        bce = leader_loss(logits, self.leader_gains(params, e_sg, ex["pos"], tr.active), tr.active)
+        return td_c + cfg.td_alone_coef * td_s + cfg.leader_coef * bce, q_a
+
+
+def minmax(gain: jax.Array, active: jax.Array) -> jax.Array:
+    """Gains min-max normalised to ``[0, 1]`` over the active slots of each step (0.5 when all equal, 0 if inactive)."""
+    lo = jnp.where(active, gain, jnp.inf).min(-1, keepdims=True)
+    hi = jnp.where(active, gain, -jnp.inf).max(-1, keepdims=True)
+    span = hi - lo
+    y = jnp.where(span > 1e-8, (gain - lo) / jnp.where(span > 1e-8, span, 1.0), 0.5)
+    return jnp.where(active, y, 0.0)
+
+
+def leader_loss(logits: jax.Array, gain: jax.Array, active: jax.Array) -> jax.Array:
+    """Binary cross-entropy of the leader probabilities against the normalised gains (eq. 9), mean over active."""
+    w = active.astype(jnp.float32)
+    bce = optax.sigmoid_binary_cross_entropy(logits, minmax(gain, active))
+    return (bce * w).sum() / jnp.maximum(w.sum(), 1.0)
+
+
+def make_train(config: UDANConfig, env: Env) -> UDANTrainer:
+    """The GCTDE-UDAN learner on ``env``."""
+    return UDANTrainer(config, env)

@@ -16,9 +16,8 @@ from __future__ import annotations
 import functools
 import os
 
-# XLA:CPU's multi-threaded Eigen pool can wedge (every worker parked on a futex) on some CI
-# machines; the tests run one XLA thread per pytest worker and use the cores through
-# pytest-xdist instead. Read when the backend starts, i.e. before the first computation.
+# pytest-xdist runs one worker per core: one XLA intra-op thread each keeps the two from
+# oversubscribing the cores. Read when the backend starts, i.e. before the first computation.
 if "--xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 

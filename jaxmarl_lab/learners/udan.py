@@ -147,17 +147,22 @@ class UDANTrainer(ValueTrainer):
         return members, valid, age
 
     # ----- acting ---------------------------------------------------------------------
+    def forward(self, params, ts, hidden, first):
+        """One step of the agents: Q-values with communication ``[..., n, A]`` and the new carry
+        (``ts`` needs ``obs``, ``pos`` and ``active``)."""
+        lstm, e = self._net(params, UDANNet.encode, hidden["lstm"], self._prep(ts.obs), first)
+        members, valid, age = self.step_groups(params, e, ts, hidden, first)
+        q = self._net(params, UDANNet.q, e, self._talk(params, e, members, valid))
+        return q, {"lstm": lstm, "members": members, "valid": valid, "age": age}
+
     def act(self, params, ts, key, eps, hidden=None, first=None):
         """Epsilon-greedy legal actions ``[E, n]`` with communication, and the new carry."""
         if hidden is None:
             hidden = self.initial_carry(ts.active.shape)
         if first is None:
             first = jnp.ones(ts.active.shape[:-1], bool)
-        lstm, e = self._net(params, UDANNet.encode, hidden["lstm"], self._prep(ts.obs), first)
-        members, valid, age = self.step_groups(params, e, ts, hidden, first)
-        q = self._net(params, UDANNet.q, e, self._talk(params, e, members, valid))
-        action = epsilon_greedy(key, q, ts.action_mask, eps)
-        return action, {"lstm": lstm, "members": members, "valid": valid, "age": age}
+        q, hidden = self.forward(params, ts, hidden, first)
+        return epsilon_greedy(key, q, ts.action_mask, eps), hidden
 
     def _extra(self, ts, nxt, hidden):
         return {"members": hidden["members"], "valid": hidden["valid"], "pos": ts.pos,

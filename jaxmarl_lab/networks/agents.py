@@ -10,6 +10,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from jaxmarl_lab.networks.init import orthogonal
 from jaxmarl_lab.networks.torsos import make_torso, one_hot_ids
 
 
@@ -110,6 +111,7 @@ class RecurrentQ(nn.Module):
             h = jnp.concatenate([h, one_hot_ids(n, h.shape[:-2])], -1)
         reset = first[..., None, None]
         carry = jax.tree.map(lambda c: jnp.where(reset, 0.0, c), carry)
-        cell = nn.OptimizedLSTMCell(self.hidden) if self.cell == "lstm" else nn.GRUCell(self.hidden)
+        kind = nn.OptimizedLSTMCell if self.cell == "lstm" else nn.GRUCell
+        cell = kind(self.hidden, recurrent_kernel_init=orthogonal())
         carry, y = cell(carry, h)
         return carry, nn.Dense(self.num_actions)(y)

@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax.core import ActionSpec, Box, Discrete
+from jaxmarl_lab.networks.init import orthogonal
 from jaxmarl_lab.networks.torsos import make_torso, one_hot_ids
 
 Array = jax.Array
@@ -28,7 +29,7 @@ NEG = -1e9  # the logit of an illegal action
 
 
 def _ortho(scale: float):
-    return nn.initializers.orthogonal(scale)
+    return orthogonal(scale)
 
 
 class Actor(nn.Module):

@@ -12,6 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from jaxmarl_lab.networks.init import orthogonal
 from jaxmarl_lab.networks.torsos import make_torso
 
 
@@ -65,7 +66,7 @@ class Encoder(nn.Module):
     def __call__(self, carry, obs, first):
         h = make_torso(self.torso, self.hidden, self.obs_shape)(obs)
         carry = jax.tree.map(lambda c: jnp.where(first[..., None, None], 0.0, c), carry)
-        return nn.OptimizedLSTMCell(self.hidden)(carry, h)
+        return nn.OptimizedLSTMCell(self.hidden, recurrent_kernel_init=orthogonal())(carry, h)
 
 
 class LeaderHead(nn.Module):
@@ -93,7 +94,8 @@ class GroupTalk(nn.Module):
         half = self.code // 2
         outs = []
         for reverse in (False, True):
-            cell = nn.OptimizedLSTMCell(half, name="backward" if reverse else "forward")
+            cell = nn.OptimizedLSTMCell(half, recurrent_kernel_init=orthogonal(),
+                                        name="backward" if reverse else "forward")
             carry = cell.initialize_carry(jax.random.key(0), x[..., 0, :].shape)
             ys = []
             steps = range(x.shape[-2] - 1, -1, -1) if reverse else range(x.shape[-2])

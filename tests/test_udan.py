@@ -1,0 +1,182 @@
+"""GCTDE-UDAN: permutation equivariance, padding invariance, groups and bridges, the mixer's
+monotonicity, the leader loss by hand, and learning where communication is required."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs_jax
+from envs_jax import AutoReset, EpisodeStats
+from jaxmarl_lab.learners import make_train
+from jaxmarl_lab.learners.udan import UDANConfig, leader_loss, minmax
+from jaxmarl_lab.learners.value import ValueConfig
+from jaxmarl_lab.networks.udan import StatelessMixer, make_groups, nearest, talk
+from jaxmarl_lab.sweep import seed_keys
+
+SMALL = dict(num_envs=4, rollout_len=2, total_steps=64, buffer_size=64, batch_size=4, learning_starts=8,
+             torso="mlp", hidden=16, code=8)
+
+
+def trainer(n_max: int, **kw):
+    cfg = UDANConfig(**{**SMALL, **kw})
+    return make_train(cfg, envs_jax.make("signal", n_agents=(1, n_max), n_max=n_max))
+
+
+def step_inputs(key, n, n_live, obs_dim=3):
+    k1, k2 = jax.random.split(key)
+    active = jnp.arange(n) < n_live
+    obs = jnp.where(active[:, None], jax.random.uniform(k1, (n, obs_dim)), 0.0)
+    pos = jnp.where(active[:, None], jax.random.uniform(k2, (n, 2)), 0.0)
+    return SimpleNamespace(obs=obs, pos=pos, active=active)
+
+
+def forward(tr, params, ts):
+    return tr.forward(params, ts, tr.initial_carry(ts.active.shape), jnp.asarray(True))
+
+
+# ============================================================================ equivariance / padding
+def test_permuting_the_agents_permutes_every_output():
+    tr = trainer(6, group_size=3, max_groups=3)
+    ts = step_inputs(jax.random.key(0), 6, 6)
+    params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
+    perm = np.array([3, 0, 5, 1, 4, 2])
+    q, carry = forward(tr, params, ts)
+    ts_p = SimpleNamespace(obs=ts.obs[perm], pos=ts.pos[perm], active=ts.active[perm])
+    q_p, carry_p = forward(tr, params, ts_p)
+    np.testing.assert_allclose(np.asarray(q_p), np.asarray(q)[perm], rtol=1e-5, atol=1e-6)
+    # the same groups, with members renamed
+    groups = {tuple(m[v]) for m, v in zip(np.asarray(carry["members"]), np.asarray(carry["valid"]), strict=True)}
+    groups_p = {tuple(perm[m[v]]) for m, v in zip(np.asarray(carry_p["members"]), np.asarray(carry_p["valid"]),
+                                                   strict=True)}
+    assert groups == groups_p
+    # the mixer is invariant
+    mixer = StatelessMixer(8, 16)
+    e = jax.random.normal(jax.random.key(3), (6, 16))
+    qs = jax.random.normal(jax.random.key(4), (6,))
+    mp = mixer.init(jax.random.key(5), qs, e, ts.active)
+    np.testing.assert_allclose(mixer.apply(mp, qs[perm], e[perm], ts.active[perm]),
+                               mixer.apply(mp, qs, e, ts.active), rtol=1e-5)
+
+
+def test_padding_with_inactive_slots_changes_nothing():
+    small, big = trainer(3, group_size=2, max_groups=2), trainer(7, group_size=2, max_groups=2)
+    ts = step_inputs(jax.random.key(0), 3, 3)
+    pad = lambda x: jnp.concatenate([x, jnp.zeros((4, *x.shape[1:]), x.dtype)])  # noqa: E731
+    ts_big = SimpleNamespace(obs=pad(ts.obs), pos=pad(ts.pos), active=pad(ts.active))
+    params = small.init_params(jax.random.key(1), jax.random.key(2), ts)
+    q, carry = forward(small, params, ts)
+    q_big, carry_big = forward(big, params, ts_big)  # the same parameters serve any n_max
+    np.testing.assert_allclose(np.asarray(q_big)[:3], np.asarray(q), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(carry_big["members"], carry["members"])
+    np.testing.assert_array_equal(carry_big["valid"], carry["valid"])
+    e = jax.random.normal(jax.random.key(3), (3, 16))
+    qs = jax.random.normal(jax.random.key(4), (3,))
+    tot = small.mixer.apply(params["mixer"], qs, e, ts.active)
+    np.testing.assert_allclose(big.mixer.apply(params["mixer"], pad(qs), pad(e), ts_big.active), tot, rtol=1e-5)
+
+
+# ============================================================================ groups and bridges
+@pytest.mark.parametrize("n_live", [2, 5, 8])
+def test_groups_have_the_configured_size_with_their_leader_first(n_live):
+    n, k, g = 8, 4, 3
+    key = jax.random.key(n_live)
+    logits = jax.random.normal(key, (n,)) * 2
+    ts = step_inputs(jax.random.fold_in(key, 1), n, n_live)
+    members, valid = map(np.asarray, make_groups(logits, ts.pos, ts.active, k, g))
+    p = np.asarray(jax.nn.sigmoid(logits))
+    act = np.asarray(ts.active)
+    lead = act & ((p > 0.5) | (np.arange(n) == np.argmax(np.where(act, p, -1))))
+    n_groups = min(lead.sum(), g)
+    assert valid[:, 0].sum() == n_groups >= 1
+    leaders = members[valid[:, 0], 0]
+    assert set(leaders) <= set(np.flatnonzero(lead))
+    assert list(p[leaders]) == sorted(p[leaders], reverse=True)  # most likely first
+    pos = np.asarray(ts.pos)
+    for m, v in zip(members[:n_groups], valid[:n_groups], strict=True):
+        assert v.sum() == min(k, n_live)  # the configured size (fewer only when fewer are alive)
+        got = m[v]
+        assert len(set(got)) == len(got) and act[got].all()
+        d = np.linalg.norm(pos - pos[got[0]], axis=1)
+        others = np.setdiff1d(np.flatnonzero(act), got)
+        if len(others):  # the members are the leader's nearest
+            assert d[got[1:]].max(initial=0) <= d[others].min()
+    assert not valid[n_groups:].any()
+
+
+def test_nearest_lists_self_first_then_by_distance():
+    pos = jnp.array([[0.0, 0.0], [0.9, 0.0], [0.2, 0.0], [0.5, 0.0]])
+    members, valid = nearest(pos, jnp.array([True, True, True, False]), 3)
+    np.testing.assert_array_equal(members[0], [0, 2, 1])
+    np.testing.assert_array_equal(members[1], [1, 2, 0])
+    assert valid[:3].all() and not valid[3].any()
+
+
+def test_a_bridge_is_updated_in_each_of_its_groups_in_turn():
+    # a group "exchange" that adds 1 to every valid member's code: a bridge in two groups ends at 2
+    def group(x, ok):
+        return jnp.where(ok[..., None], x[..., 4:] + 1.0, 0.0)
+
+    e = jnp.zeros((4, 4))
+    members = jnp.array([[0, 1], [1, 2], [3, 3]])
+    valid = jnp.array([[True, True], [True, True], [False, False]])
+    codes = talk(group, 2, e, members, valid)
+    np.testing.assert_array_equal(codes[:, 0], [1.0, 2.0, 1.0, 0.0])  # agent 1 is the bridge; 3 is in no group
+    # order: group 1 gave the bridge code 1, group 2 took it as input and wrote 1 + 1
+
+
+# ============================================================================ mixer and leader loss
+def test_the_mixer_is_monotonic_in_every_agent_q_and_ignores_absent_agents():
+    mixer = StatelessMixer(8, 16)
+    active = jnp.array([True, True, True, False, True])
+    e = jax.random.normal(jax.random.key(0), (64, 5, 12))
+    qs = jax.random.normal(jax.random.key(1), (64, 5)) * 3
+    params = mixer.init(jax.random.key(2), qs[0], e[0], active)
+    grads = jax.vmap(jax.grad(lambda q, x: mixer.apply(params, q, x, active)))(qs, e)
+    assert (grads[:, active] >= 0).all() and (grads[:, active] > 0).any()
+    assert (grads[:, 3] == 0).all()
+
+
+def test_leader_loss_matches_a_hand_computed_example():
+    gain = jnp.array([1.0, 3.0, 2.0, 9.0])
+    active = jnp.array([True, True, True, False])
+    np.testing.assert_allclose(minmax(gain, active), [0.0, 1.0, 0.5, 0.0])
+    logits = jnp.array([0.0, 2.0, -1.0, 5.0])
+    # -y log s(l) - (1 - y) log(1 - s(l)): log 2, log(1 + e^-2), (log(1 + e) + log(1 + e^-1)) / 2
+    want = (np.log(2) + np.log1p(np.exp(-2)) + 0.5 * (np.log1p(np.e) + np.log1p(np.exp(-1)))) / 3
+    np.testing.assert_allclose(leader_loss(logits, gain, active), want, rtol=1e-6)
+    np.testing.assert_allclose(minmax(jnp.full(4, 2.0), active), [0.5, 0.5, 0.5, 0.0])  # all equal: undecided
+
+
+def test_config_errors_name_the_field():
+    for bad, field in ((dict(group_size=0), "group_size"), (dict(code=7), "code"), (dict(recurrent="gru"),
+                       "recurrent"), (dict(leader_threshold=1.0), "leader_threshold"),
+                       (dict(attn_radius=-1.0), "attn_radius")):
+        with pytest.raises(ValueError, match=field):
+            UDANConfig(**bad)
+    with pytest.raises(ValueError, match="positions"):
+        make_train(UDANConfig(**SMALL), envs_jax.make("matrix"))
+
+
+# ============================================================================ learning
+SIGNAL = dict(num_envs=32, rollout_len=1, total_steps=20_000, buffer_size=4_000, batch_size=64, learning_starts=512,
+              eps_steps=8_000, target_update=20, lr=2e-3, gamma=0.0, torso="mlp", hidden=16)
+
+
+def test_udan_learns_to_communicate_where_independent_dqn_cannot():
+    env = envs_jax.make("signal")
+    key, episodes = jax.random.key(3), 512
+    starts, _ = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, episodes))
+    independent = float(jax.vmap(env.independent_return)(starts.inner).mean())  # ~0.68 for 2-4 agents
+    got = {}
+    for cfg in (UDANConfig(**SIGNAL, code=8), ValueConfig(algo="dqn", **SIGNAL)):
+        tr = make_train(cfg, env)
+        state, _ = jax.jit(jax.vmap(tr.train))(seed_keys(2))
+        got[cfg.algo] = np.asarray(jax.jit(jax.vmap(lambda p, t=tr: t.greedy_returns(p, key, episodes)))(
+            state.params)).mean(1)
+    assert (got["udan"] >= 0.97).all(), got  # every listener names the speaker's bit
+    assert (got["dqn"] <= independent + 0.05).all(), (got, independent)  # chance for the listeners, at best

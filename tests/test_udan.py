@@ -163,8 +163,8 @@ def test_config_errors_name_the_field():
 
 
 # ============================================================================ learning
-SIGNAL = dict(num_envs=32, rollout_len=1, total_steps=20_000, buffer_size=4_000, batch_size=64, learning_starts=512,
-              eps_steps=8_000, target_update=20, lr=2e-3, gamma=0.0, torso="mlp", hidden=16)
+SIGNAL = dict(num_envs=32, rollout_len=1, total_steps=12_000, buffer_size=4_000, batch_size=64, learning_starts=512,
+              eps_steps=6_000, target_update=20, lr=2e-3, gamma=0.0, torso="mlp", hidden=16)
 
 
 def test_udan_learns_to_communicate_where_independent_dqn_cannot():
@@ -173,10 +173,11 @@ def test_udan_learns_to_communicate_where_independent_dqn_cannot():
     starts, _ = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, episodes))
     independent = float(jax.vmap(env.independent_return)(starts.inner).mean())  # ~0.68 for 2-4 agents
     got = {}
-    for cfg in (UDANConfig(**SIGNAL, code=8), ValueConfig(algo="dqn", **SIGNAL)):
+    for cfg in (UDANConfig(**SIGNAL, code=8, max_groups=2), ValueConfig(algo="dqn", **SIGNAL)):
         tr = make_train(cfg, env)
         state, _ = jax.jit(jax.vmap(tr.train))(seed_keys(2))
         got[cfg.algo] = np.asarray(jax.jit(jax.vmap(lambda p, t=tr: t.greedy_returns(p, key, episodes)))(
             state.params)).mean(1)
     assert (got["udan"] >= 0.97).all(), got  # every listener names the speaker's bit
-    assert (got["dqn"] <= independent + 0.05).all(), (got, independent)  # chance for the listeners, at best
+    # trained (the speaker names its bit) but capped at chance for the listeners
+    assert (abs(got["dqn"] - independent) <= 0.05).all(), (got, independent)

@@ -35,7 +35,7 @@ bench-train: $(STAMP)
 gif: $(STAMP)
 	$(BIN)/python -m envs_jax.render pursuit --out pursuit.gif
 
-# Table II of the GCTDE-UDAN paper (full profile, under an hour on 2 cores); FAST=1 for a first look.
+# Table II of the GCTDE-UDAN paper (full profile, ~35 min estimated on 2 cores); FAST=1 for a first look.
 # EXP_ARGS, e.g. "--algos qmix,udan --seeds 4 --out /tmp/pursuit" (python -m experiments.udan_pursuit --help)
 exp-pursuit: $(STAMP)
 	$(BIN)/python -m experiments.udan_pursuit $(if $(FAST),--profile fast,) $(EXP_ARGS)

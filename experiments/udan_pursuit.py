@@ -9,9 +9,12 @@
 DQN, VDN, QMIX and COMA are trained on 10, 15 and 20 wolves (``envs_jax.make("pursuit",
 n_wolves=c, n_max=20)``), GCTDE-UDAN on 8-20 wolves drawn per episode. The seeds of one
 (algorithm, count) train in ONE jitted call (``jax.vmap(trainer.train)``, the seed axis split
-over the host devices), compiled ahead of time so compile time and env-steps/s are reported
-apart. Every seed's greedy policy is evaluated with ``trainer.greedy_returns`` on the same test
-episodes with 8-20 wolves (the paper's test) and, where the parameters allow it, on 25 and 30
+over the host devices). Every training and evaluation program is compiled first, two at a time
+(XLA compiles outside the GIL), so compile time and env-steps/s are reported apart; the command
+line keeps compiled programs in JAX's persistent cache (``experiments/results/.jax_cache``,
+``--no-cache`` to turn off), so a rerun with the same settings skips most of its compile phase.
+Every seed's greedy policy is evaluated with ``trainer.greedy_returns`` on the same test episodes
+with 8-20 wolves (the paper's test) and, where the parameters allow it, on 25 and 30
 wolves (generalisation). ``greedy_returns`` gives the mean per-agent episode return: the paper's
 "average per-wolf episode reward".
 
@@ -24,6 +27,12 @@ Choices (all in ``config.json``):
   1.27-1.55x, COMA 1.38x CPU time), over the 25% this experiment allows. GCTDE-UDAN is trained
   on ``n_max=20`` if its parameters do not depend on ``n_max`` and on ``n_max=30`` otherwise,
   so it is always tested on 25 and 30 wolves;
+* 2 seeds per run in the full profile: an even number splits over the 2 host devices (3 would
+  run on one device at about half the speed), and 4 would take the estimate (``--estimate``, 35
+  minutes with 2) past the hour. The runs call ``trainer.train`` under ``jax.vmap`` like
+  :func:`jaxmarl_lab.runner.train_in_one_call`, but compiled ahead of time (separate compile and
+  training times, compiles in parallel) and returning only parameters and metrics, not the
+  ~400 MB replay buffer of every seed;
 * the budget is in env-steps (summed over the parallel envs); an "episode" on the x axes is
   ``max_steps`` (300) env-steps, so the full profile's 420,000 env-steps are 1,400 episodes;
 * the value learners (DQN/VDN/QMIX) run 8 envs x 30 steps per update, i.e. 1.25 updates (each one
@@ -92,6 +101,7 @@ N_MAX_GEN = 30  # wolf slots of the 25- and 30-wolf tests
 TESTS: dict[str, int | tuple[int, int]] = {"8-20": (8, 20), "25": 25, "30": 30}
 _COST_ORDER = ("udan", "coma", "qmix", "vdn", "dqn")  # programs compile longest first (measured)
 DEFAULT_OUT = Path("experiments/results/udan_pursuit")
+DEFAULT_CACHE = Path("experiments/results/.jax_cache")
 ESTIMATE_UPDATES = 16  # updates per algorithm timed by --estimate
 
 # ----------------------------------------------------------------------------------------------- profiles
@@ -150,7 +160,7 @@ PROFILES: dict[str, Profile] = {
         learner={"dqn": _VALUE_SMOKE, "vdn": _VALUE_SMOKE, "qmix": _VALUE_SMOKE,
                  "coma": dict(total_steps=200, num_envs=4, rollout_len=25, critic_hidden=16, hidden=16),
                  "udan": dict(_VALUE_SMOKE, torso="mlp", total_steps=160, rollout_len=10, buffer_size=400,
-                              batch_size=4, hidden=16)},
+                              batch_size=4, hidden=16, group_size=2, max_groups=2)},  # smaller programs
         fast_compile=True,
     ),
 }
@@ -516,7 +526,7 @@ def _fmt(values: Sequence[float] | None) -> str:
     if values is None or len(values) == 0:
         return "—"
     v = np.asarray(values, np.float64)
-    return f"{v.mean():.2f} ± {v.std():.2f}"
+    return f"{round(float(v.mean()), 2) + 0.0:.2f} ± {v.std():.2f}"  # + 0.0: no "-0.00"
 
 
 def summary(results: list[dict]) -> dict[tuple[str, str, str], list[float]]:
@@ -618,9 +628,14 @@ def write_curves(out: Path, runs: list[Run], profile: Profile) -> None:
         ret = np.asarray(r.metrics["return"], np.float64)  # [S, U]
         spu = r.trainer.steps_per_update
         episodes = np.arange(1, ret.shape[1] + 1) * spu / _max_steps(profile)
+        ended = np.cumsum(np.asarray(r.metrics["episodes"]), axis=1) > 0  # the metric means something
         for s in range(ret.shape[0]):
-            for u in range(ret.shape[1]):
+            for u in np.flatnonzero(ended[s]):
                 buf.write(f"{r.algo},{r.train},{s},{u + 1},{episodes[u]:.4f},{ret[s, u]:.6g}\n")
+        first = int(np.argmax(ended.all(0))) if ended.all(0).any() else ret.shape[1]
+        ret, episodes = ret[:, first:], episodes[first:]
+        if ret.shape[1] == 0:
+            continue
         w = max(1, ret.shape[1] // 50)
         kernel = np.ones(w) / w
         smooth = np.stack([np.convolve(x, kernel, mode="valid") for x in ret])
@@ -813,7 +828,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--no-gif", action="store_true")
     p.add_argument("--estimate", action="store_true", help="time short runs, print the profile's estimate, exit")
+    p.add_argument("--cache", type=Path, metavar="DIR",
+                   help=f"JAX's persistent compilation cache (the command line's default: {DEFAULT_CACHE})")
+    p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     return p
+
+
+def enable_cache(directory: Path) -> None:
+    """Keep compiled XLA programs in ``directory``: a rerun with the same settings skips its compile phase."""
+    directory.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
@@ -834,6 +860,8 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     sets = parse_sets(args.set, algos)
     runs = plan_runs(algos, profile, counts, sets)
     out = Path(args.out)
+    if args.cache is not None and not args.no_cache:
+        enable_cache(args.cache)
 
     devices = jax.devices()
     con.rule(f"[bold]Table II, GCTDE-UDAN on Cooperative Pursuit[/]: profile {profile.name}")
@@ -995,6 +1023,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
         "compile_s": t_compile, "compile_thread_s": compiler.compile_s,
         "evaluations": evals, "skipped": skipped, "gif": gif, "versions": versions(),
         "devices": [str(d) for d in devices], "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "compilation_cache": None if args.no_cache or args.cache is None else str(args.cache),
         "cpu_count": os.cpu_count(), "load_average_start": load_start, "load_average_end": os.getloadavg(),
         "paper": PAPER,
     }
@@ -1008,8 +1037,11 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
 
 def _cli() -> int:
     os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    argv = sys.argv[1:]
+    if not any(a == "--no-cache" or a.startswith("--cache") for a in argv):
+        argv = ["--cache", str(DEFAULT_CACHE), *argv]
     try:
-        main()
+        main(argv)
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
     return 0

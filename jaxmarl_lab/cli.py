@@ -27,7 +27,7 @@ from rich.table import Table
 import envs_jax
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab.config import learner_config, parse_overrides
-from jaxmarl_lab.learners import algorithms, make_train
+from jaxmarl_lab.learners import algorithms, family, make_train
 from jaxmarl_lab.logging import write_json
 from jaxmarl_lab.runner import run
 from jaxmarl_lab.sweep import seed_keys
@@ -48,7 +48,7 @@ def greedy_action(trainer, params, ts, key):
     """The trainer's greedy actions for a batch of time steps (value learners: epsilon 0)."""
     if getattr(trainer, "recurrent", False):
         raise SystemExit("GIFs of recurrent agents are not supported yet")
-    if hasattr(trainer, "epsilon"):
+    if family(trainer.config.algo) == "value":  # epsilon-greedy acting (COMA has an epsilon too, not this act)
         return trainer.act(params, ts, key, 0.0)
     return trainer.act(params, ts, key, greedy=True)
 

@@ -22,6 +22,19 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "ppo": dict(num_envs=16, rollout_len=30, total_steps=420_000, epochs=4, minibatches=4, lr=5e-4,
                     torso="mlp"),
         "coma": dict(num_envs=16, rollout_len=30, total_steps=420_000, torso="mlp"),
+        # the value schedule with 16 envs x 30 steps per update and 8 stored 30-step sequences per
+        # gradient step; group size 4 (the paper's), attention within the wolves' view (5 of 99 cells)
+        "udan": dict(num_envs=16, rollout_len=30, total_steps=420_000, buffer_size=20_000, batch_size=8,
+                     learning_starts=5_000, eps_steps=150_000, target_update=33, lr=5e-4, torso="mlp",
+                     group_size=4, attn_radius=5 / 99),
+    },
+    "signal": {
+        "value": dict(num_envs=32, rollout_len=1, total_steps=12_000, buffer_size=4_000, batch_size=64,
+                      learning_starts=512, eps_steps=6_000, target_update=20, lr=2e-3, gamma=0.0, torso="mlp",
+                      hidden=16),
+        "udan": dict(num_envs=32, rollout_len=1, total_steps=12_000, buffer_size=4_000, batch_size=64,
+                     learning_starts=512, eps_steps=6_000, target_update=20, lr=2e-3, gamma=0.0, torso="mlp",
+                     hidden=16, code=8, max_groups=2),
     },
     "matrix": {
         "value": dict(num_envs=32, rollout_len=1, total_steps=20_000, buffer_size=2_000, batch_size=64,

@@ -8,12 +8,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
 
+import envs_jax
 from jaxmarl_lab import checkpoint
-from jaxmarl_lab.cli import main
+from jaxmarl_lab.cli import greedy_action, main
+from jaxmarl_lab.config import learner_config
+from jaxmarl_lab.learners import make_train
 
 TRAIN = ["train", "--env", "two_step", "--algo", "vdn", "--seeds", "2", "--no-progress", "--set", "total_steps=4000",
          "--eval-episodes", "8", "--chunk", "31", "--checkpoint-every", "1"]
@@ -137,3 +142,12 @@ def test_eval_renders_a_gif_of_a_pursuit_run(tmp_path):
             im.seek(i)
             total += im.info["duration"]
     assert total == 7 * 100  # the reset state and 6 steps (episodes last 10) at 10 frames/s
+
+
+def test_greedy_action_of_coma_is_the_policy_argmax_not_a_sample():
+    env = envs_jax.make("goal", n_agents=(1, 2), n_max=2)
+    tr = make_train(learner_config("goal", "coma", {"num_envs": 4}), env)
+    state = tr.init(jax.random.key(0))
+    want = jnp.argmax(tr.policy(state.params, state.ts.obs, state.ts.action_mask), -1)
+    for seed in range(3):  # a sample would differ between keys somewhere
+        assert (greedy_action(tr, state.params, state.ts, jax.random.key(seed)) == want).all()

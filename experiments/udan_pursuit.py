@@ -537,30 +537,27 @@ def summary(results: list[dict]) -> dict[tuple[str, str, str], list[float]]:
     return out
 
 
-def table_rows(results: list[dict]) -> list[list[str]]:
-    """Table II's rows: per algorithm, ours (mean ± std over seeds, 8-20 test) and the paper's per column."""
+def _rows(results: list[dict], cells) -> list[list[str]]:
+    """Table II's rows: per algorithm, ``cells(ours, paper)`` for every training column (8-20 test)."""
     s = summary(results)
     rows = []
     for algo in ALGOS:
         row = [NAMES[algo]]
         for col in TRAIN_COLUMNS:
             paper = PAPER[algo].get(col)
-            row += ([_fmt(s.get((algo, col, "8-20"))), f"{paper:g}"] if paper is not None else ["", ""])
+            row += cells(s.get((algo, col, "8-20")), paper)
         rows.append(row)
     return rows
+
+
+def table_rows(results: list[dict]) -> list[list[str]]:
+    """Table II's rows for markdown: ours (mean ± std over seeds) and the paper's, two cells per column."""
+    return _rows(results, lambda ours, paper: ["", ""] if paper is None else [_fmt(ours), f"{paper:g}"])
 
 
 def console_rows(results: list[dict]) -> list[list[str]]:
     """Table II for the terminal: one cell per training column, ours over the paper's number."""
-    s = summary(results)
-    rows = []
-    for algo in ALGOS:
-        row = [NAMES[algo]]
-        for col in TRAIN_COLUMNS:
-            paper = PAPER[algo].get(col)
-            row.append("" if paper is None else f"{_fmt(s.get((algo, col, '8-20')))}\n[dim]paper {paper:g}[/]")
-        rows.append(row)
-    return rows
+    return _rows(results, lambda ours, paper: [""] if paper is None else [f"{_fmt(ours)}\n[dim]paper {paper:g}[/]"])
 
 
 def generalisation_rows(runs: list[Run], results: list[dict], tests: Sequence[str] = tuple(TESTS)) -> list[list[str]]:

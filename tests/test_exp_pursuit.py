@@ -20,7 +20,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `experiments` li
 from experiments import udan_pursuit as exp  # noqa: E402
 from jaxmarl_lab.learners import algorithms  # noqa: E402
 
-ALGOS = [a for a in exp.ALGOS if a != "udan" or "udan" in algorithms()]
+# one algorithm per family (the value core, COMA's policy gradient, GCTDE-UDAN): DQN and VDN take
+# QMIX's path through the script, and every training program is one more compile (~10 s) in CI
+ALGOS = [a for a in ("qmix", "coma", "udan") if a in algorithms()]
 SEEDS = exp.PROFILES["smoke"].seeds
 
 

@@ -35,13 +35,14 @@ Choices (all in ``config.json``):
   ~400 MB replay buffer of every seed;
 * the budget is in env-steps (summed over the parallel envs); an "episode" on the x axes is
   ``max_steps`` (300) env-steps, so the full profile's 420,000 env-steps are 1,400 episodes;
-* the value learners (DQN/VDN/QMIX) run 8 envs x 30 steps per update, i.e. 1.25 updates (each one
-  gradient step on 32 transitions) per episode of experience, with the target copied every 67
-  updates (the pursuit preset's 200 updates of 80 env-steps); COMA keeps its preset (16 envs x 30
-  steps, 0.625 updates per episode) with a 64-unit critic; GCTDE-UDAN gets the value preset's
-  schedule and MLP torso with 16 envs x 30 steps (0.625 updates per episode), each update one
-  gradient step on 8 stored 30-step sequences. Every run's updates per episode are printed and
-  written; ``--set [algo:]key=value`` changes any of them;
+* the value learners (DQN/VDN/QMIX) run 8 envs x 30 steps per update, i.e. 1.25 updates per
+  episode of experience, each four gradient steps on 64 transitions (with one step on 32 nothing
+  learns to hunt), with the target copied every 67 updates (the pursuit preset's 200 updates of
+  80 env-steps); COMA keeps its preset (16 envs x 30 steps, 0.625 updates per episode) with a
+  64-unit critic; GCTDE-UDAN gets the value preset's schedule and MLP torso with 16 envs x 30
+  steps (0.625 updates per episode), each update one gradient step on 8 stored 30-step
+  sequences. Every run's updates per episode are printed and written; ``--set
+  [algo:]key=value`` changes any of them;
 * the learning curves plot each update's training return metric (mean per-agent return of the
   episodes that ended in that update, the last one carried over otherwise), averaged over seeds
   with the spread over seeds shaded;
@@ -106,7 +107,11 @@ ESTIMATE_UPDATES = 16  # updates per algorithm timed by --estimate
 
 # ----------------------------------------------------------------------------------------------- profiles
 
-_VALUE_FULL = dict(total_steps=420_000, num_envs=8, rollout_len=30, target_update=67)
+# 4 gradient steps on 64 transitions per update: with the preset's 1 step on 32 no value learner finds the
+# hunt in 1,400 episodes (all greedy returns 0.00, measured); QMIX on 10 wolves, 2 seeds, 8-20 test, measured:
+# 1 x 32 -> 0.00, 4 x 64 -> 32.7 +- 11.5 (2:50 per run), 8 x 64 -> 50.5 +- 1.8 (5:05 per run, over the budget
+# for all nine value runs; `--set qmix:grad_steps=8` for QMIX alone)
+_VALUE_FULL = dict(total_steps=420_000, num_envs=8, rollout_len=30, target_update=67, grad_steps=4, batch_size=64)
 # GCTDE-UDAN: the value preset's schedule (exploration over 150k env-steps, learning from 5k, target copied
 # every ~16k env-steps, MLP torso as every baseline's pursuit preset) with 16 envs x 30 steps per update
 # and 8 stored sequences (240 transitions) per gradient step; its own defaults (CNN torso, 8 x 8 steps,

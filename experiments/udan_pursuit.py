@@ -40,7 +40,7 @@ Choices (all in ``config.json``):
   learns to hunt), with the target copied every 67 updates (the pursuit preset's 200 updates of
   80 env-steps); COMA keeps its preset (16 envs x 30 steps, 0.625 updates per episode) with a
   64-unit critic; GCTDE-UDAN gets the value preset's schedule and MLP torso with 16 envs x 30
-  steps (0.625 updates per episode), each update one gradient step on 8 stored 30-step
+  steps (0.625 updates per episode), each update four gradient steps on 8 stored 30-step
   sequences. Every run's updates per episode are printed and written; ``--set
   [algo:]key=value`` changes any of them;
 * the learning curves plot each update's training return metric (mean per-agent return of the
@@ -116,8 +116,10 @@ _VALUE_FULL = dict(total_steps=420_000, num_envs=8, rollout_len=30, target_updat
 # every ~16k env-steps, MLP torso as every baseline's pursuit preset) with 16 envs x 30 steps per update
 # and 8 stored sequences (240 transitions) per gradient step; its own defaults (CNN torso, 8 x 8 steps,
 # 32 sequences) would take ~4.5 hours here (measured 2.5 s per update of 64 env-steps for 2 seeds).
+# 4 gradient steps per update as the value learners (1 step: greedy return 0.00 in the first full run; --estimate
+# with 4: 11:26 of training)
 _UDAN_FULL = dict(total_steps=420_000, torso="mlp", num_envs=16, rollout_len=30, batch_size=8, target_update=33,
-                  learning_starts=5_000, eps_steps=150_000, buffer_size=20_000)
+                  learning_starts=5_000, eps_steps=150_000, buffer_size=20_000, grad_steps=4)
 _VALUE_FAST = dict(total_steps=48_000, num_envs=8, rollout_len=30, target_update=20, learning_starts=2_400,
                    eps_steps=18_000)
 _VALUE_SMOKE = dict(total_steps=800, num_envs=4, rollout_len=25, target_update=2, learning_starts=100,

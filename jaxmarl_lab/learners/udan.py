@@ -53,7 +53,15 @@ import optax
 
 from envs_jax.core import Env
 from jaxmarl_lab.learners.value import ValueConfig, ValueTrainer, epsilon_greedy
-from jaxmarl_lab.networks.udan import StatelessMixer, UDANNet, make_groups, nearest, talk, talk_alone
+from jaxmarl_lab.networks.udan import (
+    StatelessMixer,
+    UDANNet,
+    make_groups,
+    nearest,
+    still_valid,
+    talk,
+    talk_alone,
+)
 
 
 @dataclass(frozen=True)
@@ -139,8 +147,7 @@ class UDANTrainer(ValueTrainer):
         logits = self._net(params, UDANNet.leader, e, self.visible(ts.pos, ts.active))
         members, valid = make_groups(logits, ts.pos, ts.active, self.k, self.g, self.config.leader_threshold)
         rebuild = first | (carry["age"] >= self.config.group_interval)
-        keep_valid = carry["valid"] & jnp.take_along_axis(ts.active[..., None, :], carry["members"].reshape(
-            *carry["members"].shape[:-2], 1, -1), -1).reshape(carry["valid"].shape)
+        keep_valid = still_valid(carry["members"], carry["valid"], ts.active)
         members = jnp.where(rebuild[..., None, None], members, carry["members"])
         valid = jnp.where(rebuild[..., None, None], valid, keep_valid)
         age = jnp.where(rebuild, 1, carry["age"] + 1)
@@ -206,9 +213,7 @@ class UDANTrainer(ValueTrainer):
         te_next = self._encode_seq(target, batch)[1]
         act = tr.active.astype(jnp.float32)
         nxt_act = tr.next_active.astype(jnp.float32)
-        in_next = jnp.take_along_axis(tr.next_active[..., None, :], ex["members"].reshape(
-            *ex["members"].shape[:-2], 1, -1), -1).reshape(ex["valid"].shape)
-        next_valid = ex["valid"] & in_next
+        next_valid = still_valid(ex["members"], ex["valid"], tr.next_active)
         q_c, q_s = self._qs(params, e, ex["members"], ex["valid"])
         on_c, on_s = self._qs(params, e_next, ex["members"], next_valid)
         tg_c, tg_s = self._qs(target, te_next, ex["members"], next_valid)

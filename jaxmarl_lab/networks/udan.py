@@ -42,6 +42,12 @@ def make_groups(logits, pos, active, group_size: int, max_groups: int, threshold
     return members, valid
 
 
+def still_valid(members, valid, active):
+    """``valid [..., G, k]`` less the members no longer ``active [..., n]`` (agents that left)."""
+    flat = members.reshape(*members.shape[:-2], 1, -1)
+    return valid & jnp.take_along_axis(active[..., None, :], flat, -1).reshape(valid.shape)
+
+
 def nearest(pos, active, k: int):
     """Every slot's group if it led: itself then its ``k - 1`` nearest active agents, ``([..., n, k], [..., n, k])``."""
     n = pos.shape[-2]

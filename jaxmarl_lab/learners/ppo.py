@@ -21,7 +21,28 @@ passes of ``minibatches`` clipped-surrogate steps.
 * every loss and statistic is a mean over the active slots only; advantages are
   standardised over active slots per minibatch; clipped value loss; entropy bonus;
   linear learning-rate annealing;
-* ``reward_alpha`` mixes each agent's reward as ``alpha * own + (1 - alpha) * team mean``.
+* ``reward_alpha`` mixes each agent's reward as ``alpha * own + (1 - alpha) * team mean``;
+* ``norm_obs``: the actor's and critic's inputs (observations cast to float first, so
+  ``uint8`` grids too; MAPPO's critic input ``[state | obs]`` has statistics of its own) are
+  standardised per feature with masked running statistics
+  (:class:`~jaxmarl_lab.learners.onpolicy.RunningStats`) and clipped to +-10. The statistics
+  start from the active slots of the first reset, are fixed during an update (its rollout
+  and its loss see the same inputs, so the first epoch's ratio is 1) and take in the rollout's
+  active slots after its gradient steps. They live in ``params["norm"]`` (not trained), so
+  greedy evaluation, checkpoints and curricula use them with the weights;
+* ``norm_value``: the critic learns normalised returns (a simple value normalisation, no
+  PopArt output correction): before the gradient steps the running statistics of the
+  rollout's returns over the active slots are updated; the targets and the old values of the
+  clipped value loss are normalised with them, and the critic's output is de-normalised for
+  GAE. ``value_loss`` is then reported in normalised units;
+* ``recurrent="gru"``: a GRU actor and a separate GRU critic (:class:`RecurrentActor`,
+  :class:`RecurrentCritic`: torso -> agent id -> GRU -> head, no shared torso, as MAPPO's
+  separate actor and critic RNNs). Their hidden states are reset where an episode starts,
+  carried across rollouts in the trainer state, and stored at the start of every rollout;
+  the loss re-unrolls both networks over each env's whole rollout from that stored state
+  (minibatches split over envs, not time steps, so ``num_envs`` must be divisible by
+  ``minibatches``). Truncated episodes bootstrap from the critic stepped once more on
+  their true last observation. Greedy evaluation carries the actor's hidden state.
 """
 
 from __future__ import annotations
@@ -37,15 +58,28 @@ from flax import struct
 from envs_jax.core import Discrete, Env, mask_size
 from envs_jax.wrappers import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import evaluate
-from jaxmarl_lab.learners.onpolicy import gae, masked_mean, masked_normalise, mix_rewards
+from jaxmarl_lab.learners.onpolicy import (
+    RunningStats,
+    denormalise,
+    gae,
+    masked_mean,
+    masked_normalise,
+    mix_rewards,
+    normalise,
+    running_stats,
+    update_stats,
+)
 from jaxmarl_lab.networks.policy import (
     NEG,
     Actor,
     Categorical,
     Critic,
+    RecurrentActor,
+    RecurrentCritic,
     SpecActor,
     clip_to_spec,
     entropy,
+    first_step,
     log_prob,
     mask_dists,
     mode,
@@ -53,6 +87,8 @@ from jaxmarl_lab.networks.policy import (
 )
 
 ALGOS = ("ippo", "mappo")
+RECURRENT = ("none", "gru")
+TRAINED = ("actor", "critic")  # the entries of params the optimiser updates ("norm" is not trained)
 
 
 @dataclass(frozen=True)
@@ -79,6 +115,9 @@ class PPOConfig:
     agent_id: bool = True
     reward_alpha: float = 1.0
     log_std_init: float = 0.0  # initial log-std of the Gaussian heads (Box actions)
+    norm_obs: bool = False  # standardise actor/critic inputs with masked running statistics
+    norm_value: bool = False  # the critic learns returns standardised with masked running statistics
+    recurrent: str = "none"  # none | gru: GRU actor and critic, re-unrolled over each env's rollout
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -95,6 +134,14 @@ class PPOConfig:
                 raise ValueError(f"{f} must be in [{lo}, {hi}], got {getattr(self, f)}")
         if self.lr <= 0 or self.clip <= 0:
             raise ValueError(f"lr and clip must be > 0, got lr={self.lr}, clip={self.clip}")
+        for f in ("norm_obs", "norm_value"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"{f} must be True or False, got {getattr(self, f)!r}")
+        if self.recurrent not in RECURRENT:
+            raise ValueError(f"recurrent must be one of {RECURRENT}, got {self.recurrent!r}")
+        if self.recurrent != "none" and self.num_envs % self.minibatches:
+            raise ValueError(f"recurrent PPO splits minibatches over envs: num_envs ({self.num_envs}) must be "
+                             f"divisible by minibatches ({self.minibatches})")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -112,6 +159,8 @@ class Rollout:
     active: jax.Array
     adv: jax.Array
     ret: jax.Array
+    first: Any = None  # [T, E] the obs starts an episode (recurrent only)
+    h0: Any = None  # {"actor", "critic"}: [E, n, H] hidden states at the rollout's start (recurrent only)
 
 
 @struct.dataclass
@@ -125,6 +174,8 @@ class PPOState:
     steps: jax.Array
     last_return: jax.Array
     hp: dict
+    hidden: Any = None  # {"actor", "critic"}: [E, n, H] carries of the recurrent networks (None otherwise)
+    first: Any = None  # [E] the current obs starts an episode (recurrent only)
 
 
 def masked_logits(logits, mask):
@@ -142,24 +193,28 @@ class PPOTrainer:
         self.steps_per_update = cfg.num_envs * cfg.rollout_len
         self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
         self.update_offset = 0
+        self.recurrent = cfg.recurrent != "none"
         obs_shape = tuple(env.obs_shape)
         self.spec = env.action_spec
         if mask_size(self.spec) != env.num_actions:
             raise ValueError(f"{env.name}: num_actions={env.num_actions} does not match its action spec {self.spec!r}")
         self.discrete = isinstance(self.spec, Discrete)
-        if self.discrete:
+        if self.recurrent:
+            self.actor = RecurrentActor(self.spec, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, cfg.log_std_init)
+        elif self.discrete:
             self.actor = Actor(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
         else:
             self.actor = SpecActor(self.spec, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, cfg.log_std_init)
+        critic_cls = RecurrentCritic if self.recurrent else Critic
         if cfg.algo == "mappo":
             import numpy as np
 
             s = int(np.prod(env.state_shape)) if env.state_shape else int(np.prod(obs_shape))
             self.critic_shape = (s + int(np.prod(obs_shape)),)
-            self.critic = Critic(self.critic_shape, "mlp", cfg.hidden, cfg.agent_id)
+            self.critic = critic_cls(self.critic_shape, "mlp", cfg.hidden, cfg.agent_id)
         else:
             self.critic_shape = obs_shape
-            self.critic = Critic(obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+            self.critic = critic_cls(obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
         total = self.num_updates * cfg.epochs * cfg.minibatches
         self.total_grad_steps = total
 
@@ -174,7 +229,8 @@ class PPOTrainer:
         return obs.astype(jnp.float32) * self.base.obs_scale
 
     def critic_input(self, obs, state, active):
-        """Per-agent critic inputs: the observation (IPPO) or ``[state | own obs]`` (MAPPO)."""
+        """Per-agent critic inputs: the observation (IPPO) or ``[state | own obs]`` (MAPPO), before
+        normalisation."""
         x = self._prep(obs)
         if self.config.algo == "ippo":
             return x
@@ -187,15 +243,56 @@ class PPOTrainer:
         g = jnp.broadcast_to(g[..., None, :], (*flat.shape[:-1], g.shape[-1]))
         return jnp.concatenate([g, flat], -1)
 
-    def policy(self, params, obs, mask):
-        """Action distributions of the spec's structure; the mask enters the Discrete leaf."""
-        out = self.actor.apply(params["actor"], self._prep(obs))
-        if self.discrete:
+    def _critic_stats_key(self) -> str:
+        return "obs" if self.config.algo == "ippo" else "critic"
+
+    def actor_input(self, params, obs):
+        """The actor's input: float observations, standardised when ``norm_obs``."""
+        x = self._prep(obs)
+        return normalise(params["norm"]["obs"], x) if self.config.norm_obs else x
+
+    def critic_in(self, params, obs, state, active):
+        """The critic's input: :meth:`critic_input`, standardised when ``norm_obs``."""
+        x = self.critic_input(obs, state, active)
+        return normalise(params["norm"][self._critic_stats_key()], x) if self.config.norm_obs else x
+
+    def _dists(self, out, mask):
+        if not self.recurrent and self.discrete:
             return Categorical.from_logits(masked_logits(out, mask))
         return mask_dists(out, mask)
 
+    def policy(self, params, obs, mask):
+        """Action distributions of the spec's structure (feed-forward); the mask enters the Discrete leaf."""
+        return self._dists(self.actor.apply(params["actor"], self.actor_input(params, obs)), mask)
+
+    def policy_step(self, params, carry, obs, mask, first):
+        """One step of the recurrent actor: ``(carry, distributions)``."""
+        carry, out = self.actor.apply(params["actor"], carry, self.actor_input(params, obs)[None],
+                                      jnp.asarray(first)[None])
+        return carry, self._dists(first_step(out), mask)
+
+    def _denorm_value(self, params, v):
+        return denormalise(params["norm"]["ret"], v) if self.config.norm_value else v
+
     def value(self, params, obs, state, active):
-        return self.critic.apply(params["critic"], self.critic_input(obs, state, active))
+        """Values ``[..., n]`` of the feed-forward critic (de-normalised when ``norm_value``)."""
+        return self._denorm_value(params, self.critic.apply(params["critic"], self.critic_in(params, obs, state,
+                                                                                               active)))
+
+    def value_step(self, params, carry, obs, state, active, first, raw: bool = False):
+        """One step of the recurrent critic: ``(carry, values)`` (``raw``: as the network outputs them)."""
+        x = self.critic_in(params, obs, state, active)
+        carry, v = self.critic.apply(params["critic"], carry, x[None], jnp.asarray(first)[None])
+        return carry, (v[0] if raw else self._denorm_value(params, v[0]))
+
+    def initial_carry(self, lead: tuple[int, ...]) -> dict:
+        """Zero hidden states of the recurrent actor and critic for ``lead = (*batch, n)`` slots."""
+        return {"actor": self.actor.initial_carry(lead), "critic": self.critic.initial_carry(lead)}
+
+    @staticmethod
+    def trained(params) -> dict:
+        """The entries of ``params`` the optimiser updates (the networks, not the normalisation statistics)."""
+        return {k: params[k] for k in TRAINED}
 
     # ----- runner protocol --------------------------------------------------------------
     def init(self, key: jax.Array, hp: dict | None = None, params: Any = None) -> PPOState:
@@ -208,24 +305,52 @@ class PPOTrainer:
         if params is None:
             obs1 = self._prep(ts.obs[0])
             state1 = None if ts.state is None else ts.state[0]
-            params = {"actor": self.actor.init(k_a, obs1),
-                      "critic": self.critic.init(k_c, self.critic_input(ts.obs[0], state1, ts.active[0]))}
-        opt = self.tx.init(params)
+            crit1 = self.critic_input(ts.obs[0], state1, ts.active[0])
+            if self.recurrent:
+                h1, first1 = self.initial_carry((self.n,)), jnp.ones((1,), bool)  # a one-step sequence
+                params = {"actor": self.actor.init(k_a, h1["actor"], obs1[None], first1),
+                          "critic": self.critic.init(k_c, h1["critic"], crit1[None], first1)}
+            else:
+                params = {"actor": self.actor.init(k_a, obs1), "critic": self.critic.init(k_c, crit1)}
+        if (cfg.norm_obs or cfg.norm_value) and "norm" not in params:
+            params = {**params, "norm": self.init_norm(ts)}
+        opt = self.tx.init(self.trained(params))
         opt[1].hyperparams["learning_rate"] = hp["lr"]
         zero = jnp.zeros((), jnp.int32)
+        hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
+        first = jnp.ones(cfg.num_envs, bool) if self.recurrent else None
         return PPOState(params=params, opt=opt, env_state=env_state, ts=ts, key=key, update=zero, steps=zero,
-                        last_return=jnp.zeros((), jnp.float32), hp=hp)
+                        last_return=jnp.zeros((), jnp.float32), hp=hp, hidden=hidden, first=first)
+
+    def init_norm(self, ts) -> dict:
+        """Normalisation statistics: those of the inputs from the active slots of the time steps ``ts``
+        (``[E, n, ...]``, the first reset) when ``norm_obs``, empty ones for the returns when ``norm_value``."""
+        cfg = self.config
+        norm: dict[str, RunningStats] = {}
+        if cfg.norm_obs:
+            norm["obs"] = update_stats(running_stats(tuple(self.base.obs_shape)), self._prep(ts.obs), ts.active)
+            if cfg.algo == "mappo":
+                norm["critic"] = update_stats(running_stats(self.critic_shape),
+                                              self.critic_input(ts.obs, ts.state, ts.active), ts.active)
+        if cfg.norm_value:
+            norm["ret"] = running_stats(())
+        return norm
 
     def _rollout(self, s: PPOState):
         cfg = self.config
 
         def step(carry, key):
-            env_state, ts = carry
+            env_state, ts, hidden, first = carry
             k_act, k_env = jax.random.split(key)
-            dist = self.policy(s.params, ts.obs, ts.action_mask)
+            if self.recurrent:
+                h_a, dist = self.policy_step(s.params, hidden["actor"], ts.obs, ts.action_mask, first)
+                h_c, value = self.value_step(s.params, hidden["critic"], ts.obs, ts.state, ts.active, first)
+                hidden = {"actor": h_a, "critic": h_c}
+            else:
+                dist = self.policy(s.params, ts.obs, ts.action_mask)
+                value = self.value(s.params, ts.obs, ts.state, ts.active)
             action = sample(dist, k_act)
             logp = log_prob(dist, action)
-            value = self.value(s.params, ts.obs, ts.state, ts.active)
             env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state,
                                                      clip_to_spec(self.spec, action))
             final = nxt.info["final"]
@@ -233,12 +358,21 @@ class PPOTrainer:
             out = dict(obs=ts.obs, state=ts.state, action=action, mask=ts.action_mask, logp=logp, value=value,
                        reward=nxt.reward, active=ts.active, final=final, terminated=nxt.terminated,
                        done=nxt.done, ep_done=ep["done"], ep_ret=ep["mean_return"])
-            return (env_state, nxt), out
+            if self.recurrent:  # the value of this step's own next (true last) observation, same episode
+                out["next_value"] = self.value_step(s.params, hidden["critic"], final.obs, final.state, final.active,
+                                                    jnp.zeros_like(first))[1]
+                out["first"] = first
+                first = nxt.done
+            return (env_state, nxt, hidden, first), out
 
         key, sub = jax.random.split(s.key)
-        (env_state, ts), tr = jax.lax.scan(step, (s.env_state, s.ts), jax.random.split(sub, cfg.rollout_len))
+        init = (s.env_state, s.ts, s.hidden, s.first)
+        (env_state, ts, hidden, first), tr = jax.lax.scan(step, init, jax.random.split(sub, cfg.rollout_len))
         final = tr["final"]
-        next_value = self.value(s.params, final.obs, final.state, final.active)
+        if self.recurrent:
+            next_value = tr["next_value"]
+        else:
+            next_value = self.value(s.params, final.obs, final.state, final.active)
         active = tr["active"]
         left = active & ~final.active  # the agent's part of the episode ended this step
         terminal = (tr["terminated"][..., None] | left).astype(jnp.float32)
@@ -247,56 +381,110 @@ class PPOTrainer:
         adv, ret = gae(reward, tr["value"], next_value, terminal, cut, s.hp.get("gamma", cfg.gamma),
                        cfg.gae_lambda)
         batch = Rollout(obs=tr["obs"], state=tr["state"], action=tr["action"], mask=tr["mask"], logp=tr["logp"],
-                        value=tr["value"], reward=reward, active=active, adv=adv, ret=ret)
+                        value=tr["value"], reward=reward, active=active, adv=adv, ret=ret,
+                        first=tr.get("first"), h0=s.hidden)
         n_done = tr["ep_done"].sum()
         mean_ret = jnp.where(n_done > 0, (tr["ep_ret"] * tr["ep_done"]).sum() / jnp.maximum(n_done, 1),
                              s.last_return)
-        return s.replace(env_state=env_state, ts=ts, key=key), batch, mean_ret, n_done
+        return s.replace(env_state=env_state, ts=ts, key=key, hidden=hidden, first=first), batch, mean_ret, n_done
+
+    def _unroll(self, params, mb: Rollout):
+        """Log-probabilities of the taken actions, entropies and raw values ``[T, B, n]`` of a recurrent
+        minibatch (time-major ``[T, B, ...]``), both networks unrolled from the stored ``mb.h0`` (the
+        torsos batched over the steps, only the GRU cells in a scan)."""
+        _, out = self.actor.apply(params["actor"], mb.h0["actor"], self.actor_input(params, mb.obs), mb.first)
+        dist = mask_dists(out, mb.mask)
+        _, v = self.critic.apply(params["critic"], mb.h0["critic"],
+                                 self.critic_in(params, mb.obs, mb.state, mb.active), mb.first)
+        return log_prob(dist, mb.action), entropy(dist), v
 
     def loss(self, params, mb: Rollout):
-        """Clipped PPO loss of a minibatch ``[B, n, ...]`` over its active slots."""
+        """Clipped PPO loss of a minibatch over its active slots: ``[B, n, ...]`` (feed-forward) or
+        time-major ``[T, B, n, ...]`` with ``first`` and ``h0`` (recurrent)."""
         cfg = self.config
-        dist = self.policy(params, mb.obs, mb.mask)
-        logp, ent = log_prob(dist, mb.action), entropy(dist)
+        if self.recurrent:
+            logp, ent, v = self._unroll(params, mb)
+        else:
+            dist = self.policy(params, mb.obs, mb.mask)
+            logp, ent = log_prob(dist, mb.action), entropy(dist)
+            v = self.critic.apply(params["critic"], self.critic_in(params, mb.obs, mb.state, mb.active))
         act = mb.active
         adv = masked_normalise(mb.adv, act)
         ratio = jnp.exp(logp - mb.logp)
         pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv)
-        v = self.value(params, mb.obs, mb.state, act)
-        v_loss = (v - mb.ret) ** 2
+        ret, old = mb.ret, mb.value  # the critic's space: normalised returns and old values when norm_value
+        if cfg.norm_value:
+            st = params["norm"]["ret"]
+            ret, old = normalise(st, ret, clip=None), normalise(st, old, clip=None)
+        v_loss = (v - ret) ** 2
         if cfg.clip_value:
-            v_clip = mb.value + jnp.clip(v - mb.value, -cfg.clip, cfg.clip)
-            v_loss = jnp.maximum(v_loss, (v_clip - mb.ret) ** 2)
+            v_clip = old + jnp.clip(v - old, -cfg.clip, cfg.clip)
+            v_loss = jnp.maximum(v_loss, (v_clip - ret) ** 2)
         pg_l, v_l, ent_l = masked_mean(pg, act), 0.5 * masked_mean(v_loss, act), masked_mean(ent, act)
         total = pg_l + cfg.vf_coef * v_l - cfg.ent_coef * ent_l
         return total, {"policy_loss": pg_l, "value_loss": v_l, "entropy": ent_l}
 
+    def _minibatches(self, batch: Rollout, key: jax.Array) -> Rollout:
+        """One epoch's minibatches ``[M, ...]``: time steps and envs shuffled together (feed-forward,
+        ``[M, T*E/M, n, ...]``) or whole env rollouts (recurrent, ``[M, T, E/M, n, ...]``)."""
+        m = self.config.minibatches
+        if not self.recurrent:
+            flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), batch)  # [T*E, n, ...]
+            perm = jax.random.permutation(key, flat.active.shape[0])
+            return jax.tree.map(lambda x: x[perm].reshape(m, -1, *x.shape[1:]), flat)
+        e = batch.active.shape[1]
+        perm = jax.random.permutation(key, e)
+
+        def time_major(x):  # [T, E, ...] -> [M, T, E/M, ...]
+            x = x[:, perm].reshape(x.shape[0], m, e // m, *x.shape[2:])
+            return jnp.swapaxes(x, 0, 1)
+
+        h0 = jax.tree.map(lambda x: x[perm].reshape(m, e // m, *x.shape[1:]), batch.h0)
+        return jax.tree.map(time_major, batch.replace(h0=None)).replace(h0=h0)
+
+    def learn(self, params, opt, batch: Rollout, key: jax.Array):
+        """The learning half of an update on a time-major rollout ``[T, E, ...]``: the return statistics
+        take in the rollout's active slots (``norm_value``), ``epochs`` passes of ``minibatches``
+        gradient steps, then the input statistics take in its active slots (``norm_obs``).
+        Returns ``(params, opt, info)``."""
+        cfg = self.config
+        if cfg.norm_value:
+            params = {**params, "norm": {**params["norm"],
+                                         "ret": update_stats(params["norm"]["ret"], batch.ret, batch.active)}}
+
+        def epoch(carry, key):
+            params, opt = carry
+
+            def mb_step(carry, mb):
+                params, opt = carry
+                trained = self.trained(params)
+                (loss, aux), grads = jax.value_and_grad(lambda p: self.loss({**params, **p}, mb),
+                                                        has_aux=True)(trained)
+                updates, opt = self.tx.update(grads, opt, trained)
+                return ({**params, **optax.apply_updates(trained, updates)}, opt), {"loss": loss, **aux}
+
+            return jax.lax.scan(mb_step, (params, opt), self._minibatches(batch, key))
+
+        (params, opt), info = jax.lax.scan(epoch, (params, opt), jax.random.split(key, cfg.epochs))
+        if cfg.norm_obs:
+            norm = dict(params["norm"])
+            norm["obs"] = update_stats(norm["obs"], self._prep(batch.obs), batch.active)
+            if cfg.algo == "mappo":
+                norm["critic"] = update_stats(norm["critic"], self.critic_input(batch.obs, batch.state, batch.active),
+                                              batch.active)
+            params = {**params, "norm": norm}
+        return params, opt, info
+
     def update(self, s: PPOState) -> tuple[PPOState, dict]:
         cfg = self.config
         s, batch, mean_ret, n_done = self._rollout(s)
-        flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), batch)  # [T*E, n, ...]
-        size = self.steps_per_update
         if cfg.anneal_lr:
             # update_offset: where this trainer's updates start in a longer run (a curriculum stage)
             frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
             s.opt[1].hyperparams["learning_rate"] = s.hp["lr"] * frac
-
-        def epoch(carry, key):
-            params, opt = carry
-            perm = jax.random.permutation(key, size)
-            mbs = jax.tree.map(lambda x: x[perm].reshape(cfg.minibatches, -1, *x.shape[1:]), flat)
-
-            def mb_step(carry, mb):
-                params, opt = carry
-                (loss, aux), grads = jax.value_and_grad(self.loss, has_aux=True)(params, mb)
-                updates, opt = self.tx.update(grads, opt, params)
-                return (optax.apply_updates(params, updates), opt), {"loss": loss, **aux}
-
-            return jax.lax.scan(mb_step, (params, opt), mbs)
-
         key, sub = jax.random.split(s.key)
-        (params, opt), info = jax.lax.scan(epoch, (s.params, s.opt), jax.random.split(sub, cfg.epochs))
-        steps = s.steps + size
+        params, opt, info = self.learn(s.params, s.opt, batch, sub)
+        steps = s.steps + self.steps_per_update
         s = s.replace(params=params, opt=opt, key=key, update=s.update + 1, steps=steps, last_return=mean_ret)
         metrics = {k: v.mean() for k, v in info.items()}
         metrics.update({"return": mean_ret, "episodes": n_done.astype(jnp.float32)})
@@ -306,19 +494,28 @@ class PPOTrainer:
         """The whole run of one seed as one scan."""
         return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
 
-    def act(self, params, ts, key, greedy: bool = False):
-        """Actions for the world (Box leaves clipped to their bounds): sampled, or the argmax / mean."""
-        dist = self.policy(params, ts.obs, ts.action_mask)
-        return clip_to_spec(self.spec, mode(dist) if greedy else sample(dist, key))
+    def act(self, params, ts, key, greedy: bool = False, carry=None, first=None):
+        """Actions for the world (Box leaves clipped to their bounds): sampled, or the argmax / mean.
+        Recurrent: give the actor's ``carry`` and the ``first`` flags; returns ``(actions, carry)``."""
+        if self.recurrent:
+            carry, dist = self.policy_step(params, carry, ts.obs, ts.action_mask, first)
+        else:
+            dist = self.policy(params, ts.obs, ts.action_mask)
+        action = clip_to_spec(self.spec, mode(dist) if greedy else sample(dist, key))
+        return (action, carry) if self.recurrent else action
 
     def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
         """Mean per-agent return ``[episodes]`` of episodes with the most likely actions (on ``env`` or the
-        training world), see :func:`jaxmarl_lab.learners.evaluate.greedy_returns`."""
+        training world; recurrent actors carry their hidden state), see
+        :func:`jaxmarl_lab.learners.evaluate.greedy_returns`."""
 
         def act(ts, k, carry, first):
+            if self.recurrent:
+                return self.act(params, ts, k, True, carry, first)
             return self.act(params, ts, k, True), carry
 
-        return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes)
+        carry = self.actor.initial_carry((episodes, self.n)) if self.recurrent else None
+        return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes, carry)
 
 
 def make_train(config: PPOConfig, env: Env) -> PPOTrainer:

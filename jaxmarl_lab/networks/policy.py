@@ -7,6 +7,11 @@ leaf; a mixed spec's log-probability and entropy are sums over its leaves
 (:func:`log_prob`, :func:`entropy`). Gaussian samples are unbounded; the log-probability
 is that of the unclipped sample and :func:`clip_to_spec` clips it to the bounds only on its
 way to the world (the usual PPO choice, no tanh squashing).
+
+:class:`RecurrentActor` and :class:`RecurrentCritic` are their GRU versions (recurrent PPO):
+torso -> agent id -> GRU cell -> heads over a time-major sequence per call (one step to act, a
+whole rollout in the loss: the torso and heads batched over the steps, only the cell in a scan),
+the carry reset where an episode starts.
 """
 
 from __future__ import annotations
@@ -232,12 +237,112 @@ class SpecActor(nn.Module):
         if self.agent_id:
             h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
             h = nn.tanh(nn.Dense(self.hidden, kernel_init=_ortho(np.sqrt(2)))(h))
+        return _spec_heads(self.spec, h, self.log_std_init)
 
-        def head(leaf, name):
-            if isinstance(leaf, Discrete):
-                return CategoricalHead(leaf.n, name=name)(h)
-            return GaussianHead(leaf.shape, self.log_std_init, name=name)(h)
 
-        if isinstance(self.spec, Mapping):
-            return {k: head(self.spec[k], k) for k in sorted(self.spec)}
-        return head(self.spec, "head")
+def _spec_heads(spec: Any, h: Array, log_std_init: float) -> Any:
+    """One head per leaf of ``spec`` on features ``h`` (call inside a compact method: the heads
+    become submodules of the caller, named ``"head"`` or by the spec's keys)."""
+
+    def head(leaf, name):
+        if isinstance(leaf, Discrete):
+            return CategoricalHead(leaf.n, name=name)(h)
+        return GaussianHead(leaf.shape, log_std_init, name=name)(h)
+
+    if isinstance(spec, Mapping):
+        return {k: head(spec[k], k) for k in sorted(spec)}
+    return head(spec, "head")
+
+
+# ----------------------------------------------------------------------------- recurrent actor and critic
+class _ResetGRU(nn.Module):
+    """One GRU step whose carry is reset to zeros first where ``first`` holds (broadcast over agents)."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, carry, inp):
+        h, first = inp
+        carry = jnp.where(jnp.asarray(first)[..., None, None], 0.0, carry)
+        return nn.GRUCell(self.hidden, recurrent_kernel_init=orthogonal(), name="cell")(carry, h)
+
+
+class _GRUTorso(nn.Module):
+    """torso -> (one-hot agent id) -> GRU over a time-major sequence.
+
+    ``(carry [..., n, hidden], x [T, ..., n, *in_shape], first [T, ...]) -> (carry, features [T, ..., n,
+    hidden])``: the torso runs batched over all ``T`` steps, only the cell in a scan; the carry of the
+    slots whose input is the first of an episode is reset to zeros before that step. The GRU's
+    recurrent kernel uses the LAPACK-free orthogonal initialiser.
+    """
+
+    in_shape: tuple[int, ...]
+    torso: str = "auto"
+    hidden: int = 64
+    agent_id: bool = True
+
+    @nn.compact
+    def __call__(self, carry, x, first):
+        h = make_torso(self.torso, self.hidden, self.in_shape)(x)
+        if self.agent_id:
+            h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
+        scan = nn.scan(_ResetGRU, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0)
+        return scan(self.hidden, name="gru")(carry, (h, first))
+
+
+def zero_carry(hidden: int, lead: tuple[int, ...]) -> Array:
+    """The zero GRU carry ``[*lead, hidden]`` (``lead = (*batch, n)``)."""
+    return jnp.zeros((*lead, hidden), jnp.float32)
+
+
+class RecurrentActor(nn.Module):
+    """A GRU policy for any action spec: :class:`_GRUTorso`, then :class:`SpecActor`'s heads.
+
+    ``__call__(carry, obs [T, ..., n, *obs_shape], first [T, ...]) -> (carry, dists [T, ...])`` over a
+    time-major sequence (``T = 1`` to act; :func:`first_step` drops that axis); the Categorical leaf
+    is unmasked (see :func:`mask_dists`).
+    """
+
+    spec: Any
+    obs_shape: tuple[int, ...]
+    torso: str = "auto"
+    hidden: int = 64
+    agent_id: bool = True
+    log_std_init: float = 0.0
+
+    def initial_carry(self, lead: tuple[int, ...]) -> Array:
+        return zero_carry(self.hidden, lead)
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        carry, h = _GRUTorso(self.obs_shape, self.torso, self.hidden, self.agent_id, name="core")(carry, obs, first)
+        return carry, _spec_heads(self.spec, h, self.log_std_init)
+
+
+class RecurrentCritic(nn.Module):
+    """A GRU critic: ``(carry, x [T, ..., n, *in_shape], first [T, ...]) -> (carry, values [T, ..., n])``."""
+
+    in_shape: tuple[int, ...]
+    torso: str = "auto"
+    hidden: int = 64
+    agent_id: bool = True
+
+    def initial_carry(self, lead: tuple[int, ...]) -> Array:
+        return zero_carry(self.hidden, lead)
+
+    @nn.compact
+    def __call__(self, carry, x, first):
+        carry, h = _GRUTorso(self.in_shape, self.torso, self.hidden, self.agent_id, name="core")(carry, x, first)
+        return carry, nn.Dense(1, kernel_init=_ortho(1.0))(h)[..., 0]
+
+
+def first_step(dists: Any) -> Any:
+    """Distributions of a length-1 sequence ``[1, ...]`` as those of its one step (the leading axis
+    dropped; a Gaussian's state-independent ``log_std`` has none)."""
+
+    def one(d):
+        if isinstance(d, Categorical):
+            return Categorical(logits=d.logits[0], logp=d.logp[0])
+        return d.replace(mean=d.mean[0])
+
+    return jax.tree.map(one, dists, is_leaf=is_dist)

@@ -79,6 +79,10 @@ def test_padding_with_inactive_slots_changes_nothing():
     tot = small.mixer.apply(params["mixer"], qs, e, ts.active)
     np.testing.assert_allclose(big.mixer.apply(params["mixer"], pad(qs), pad(e), ts_big.active), tot, rtol=1e-5)
 
+    # a model trained on 3 slots is evaluated on a world with 7 (its carry sized by the test world)
+    ret = jax.jit(lambda p, k: small.greedy_returns(p, k, 4, big.base))(params, jax.random.key(6))
+    np.testing.assert_allclose(ret, big.greedy_returns(params, jax.random.key(6), 4), rtol=1e-6)
+
 
 # ============================================================================ groups and bridges
 @pytest.mark.parametrize("n_live", [2, 5, 8])

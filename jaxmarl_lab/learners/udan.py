@@ -231,12 +231,15 @@ class UDANTrainer(ValueTrainer):
             y = jax.lax.stop_gradient(reward + cont * nxt)
             return (((y - q_tot) * valid) ** 2).sum() / jnp.maximum(valid.sum(), 1.0), q_a
 
-        td_c, q_a = td(q_c, on_c, tg_c)
-        td_s, _ = td(q_s, on_s, tg_s)
-        e_sg = jax.lax.stop_gradient(e)
-        logits = self._net(params, UDANNet.leader, e_sg, self.visible(ex["pos"], tr.active))
-        bce = leader_loss(logits, self.leader_gains(params, e_sg, ex["pos"], tr.active), tr.active)
-        return td_c + cfg.td_alone_coef * td_s + cfg.leader_coef * bce, q_a
+        total, q_a = td(q_c, on_c, tg_c)
+        if cfg.td_alone_coef:  # a zero weight skips the term's work (known when tracing)
+            total = total + cfg.td_alone_coef * td(q_s, on_s, tg_s)[0]
+        if cfg.leader_coef:
+            e_sg = jax.lax.stop_gradient(e)
+            logits = self._net(params, UDANNet.leader, e_sg, self.visible(ex["pos"], tr.active))
+            bce = leader_loss(logits, self.leader_gains(params, e_sg, ex["pos"], tr.active), tr.active)
+            total = total + cfg.leader_coef * bce
+        return total, q_a
 
 
 def minmax(gain: jax.Array, active: jax.Array) -> jax.Array:

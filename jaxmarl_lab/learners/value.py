@@ -417,8 +417,9 @@ class ValueTrainer:
                 return self.act(params, ts, k, 0.0, hidden, first)
             return self.act(params, ts, k, 0.0), hidden
 
-        hidden = self.initial_carry((episodes, self.n)) if self.recurrent else None
-        return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes, hidden)
+        env = env if env is not None else self.base
+        hidden = self.initial_carry((episodes, env.n_max)) if self.recurrent else None  # slots of the test world
+        return evaluate.greedy_returns(env, act, key, episodes, hidden)
 
 
 def epsilon_greedy(key: jax.Array, q: jax.Array, mask: jax.Array, eps) -> jax.Array:

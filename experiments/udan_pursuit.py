@@ -6,6 +6,8 @@
     python -m experiments.udan_pursuit --estimate         # time short runs, extrapolate the profile, exit
     make exp-pursuit                                      # = full; FAST=1 make exp-pursuit = fast
 
+Killed or interrupted? Run the same command again: the finished runs are reused, the rest is trained.
+
 DQN, VDN, QMIX and COMA are trained on 10, 15 and 20 wolves (``envs_jax.make("pursuit",
 n_wolves=c, n_max=20)``), GCTDE-UDAN on 8-20 wolves drawn per episode. The seeds of one
 (algorithm, count) train in ONE jitted call (``jax.vmap(trainer.train)``, the seed axis split
@@ -17,6 +19,21 @@ Every seed's greedy policy is evaluated with ``trainer.greedy_returns`` on the s
 with 8-20 wolves (the paper's test) and, where the parameters allow it, on 25 and 30
 wolves (generalisation). ``greedy_returns`` gives the mean per-agent episode return: the paper's
 "average per-wolf episode reward".
+
+Resuming: each (algorithm, training setting) run is saved under ``<out>/runs/<algo>_<setting>/``
+as soon as it has trained and been evaluated (``run.json``: its config, schedule, timings,
+per-seed test returns and skipped tests; ``results.csv`` and ``curves.csv``: its rows of the
+experiment's files; ``metrics.npz``: its training metrics; ``params.npz``: every seed's
+parameters, for the GIF), written to a temporary directory and then renamed, so a killed
+experiment loses at most the run in progress. On start, every saved run whose config (profile,
+world overrides, learner config, seeds, test episodes and settings) equals what this command would
+run is reused ("reused" on its console line) and the rest is trained; the tables, curves, CSV and
+GIF are built from all of them, saved runs outside ``--algos``/``--counts`` included (``--algos
+qmix`` then ``--algos udan`` gives the full table; ``--set`` is compared as if their algorithm had
+been asked for). A saved run with other settings is an error naming it and the differing keys;
+``--fresh`` discards the saved runs. The last console line gives this invocation's wall time and
+the sum of the runs' recorded times (each run's share of its compile phase, its training and its
+evaluation) plus the GIF: the experiment's time when it was run in pieces.
 
 Choices (all in ``config.json``):
 
@@ -60,6 +77,7 @@ import io
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -189,10 +207,20 @@ class Run:
     metrics: dict[str, np.ndarray] | None = None
     timing: dict[str, float] = field(default_factory=dict)
     status: str = "planned"
+    results: list[dict] = field(default_factory=list)  # per seed and test: the greedy return
+    evals: list[dict] = field(default_factory=list)  # per test: evaluation timings
+    skipped: list[dict] = field(default_factory=list)  # tests the run could not be evaluated on, and why
+    reused: bool = False  # finished in an earlier invocation: loaded from ``<out>/runs/<name>/``
+    selected: bool = True  # asked for by this invocation's --algos/--counts (else a saved run it includes)
 
     @property
     def label(self) -> str:
         return f"{NAMES[self.algo]} on {self.train} wolves"
+
+    @property
+    def name(self) -> str:
+        """The run's directory under ``<out>/runs/``."""
+        return f"{self.algo}_{self.train}"
 
 
 def parse_algos(text: str | Sequence[str] | None, available: Sequence[str] | None = None,
@@ -615,6 +643,24 @@ def write_results_csv(path: Path, results: list[dict]) -> None:
             w.writerow({k: r[k] for k in cols})
 
 
+CURVES_HEAD = "algo,train,seed,update,episodes,return\n"
+
+
+def _curve(r: Run, profile: Profile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(training return [S, U], episodes [U] at the end of each update, [S, U] whether an episode has ended)``."""
+    ret = np.asarray(r.metrics["return"], np.float64)  # [S, U]
+    episodes = np.arange(1, ret.shape[1] + 1) * r.trainer.steps_per_update / _max_steps(profile)
+    ended = np.cumsum(np.asarray(r.metrics["episodes"]), axis=1) > 0  # the metric means something
+    return ret, episodes, ended
+
+
+def curve_rows(r: Run, profile: Profile) -> str:
+    """``curves.csv``'s rows of one run (no header): every seed's training return per update, once one has ended."""
+    ret, episodes, ended = _curve(r, profile)
+    return "".join(f"{r.algo},{r.train},{s},{u + 1},{episodes[u]:.4f},{ret[s, u]:.6g}\n"
+                   for s in range(ret.shape[0]) for u in np.flatnonzero(ended[s]))
+
+
 def write_curves(out: Path, runs: list[Run], profile: Profile) -> None:
     """``curves.png`` (Fig. 5(a)-style learning curves) and ``curves.csv`` (the numbers behind them)."""
     import matplotlib
@@ -626,16 +672,11 @@ def write_curves(out: Path, runs: list[Run], profile: Profile) -> None:
     styles = {"10": ":", "15": "--", "20": "-"}
     fig, ax = plt.subplots(figsize=(9, 5.5))
     buf = io.StringIO()
-    buf.write("algo,train,seed,update,episodes,return\n")
+    buf.write(CURVES_HEAD)
     done = [r for r in runs if r.status == "done"]
     for r in done:
-        ret = np.asarray(r.metrics["return"], np.float64)  # [S, U]
-        spu = r.trainer.steps_per_update
-        episodes = np.arange(1, ret.shape[1] + 1) * spu / _max_steps(profile)
-        ended = np.cumsum(np.asarray(r.metrics["episodes"]), axis=1) > 0  # the metric means something
-        for s in range(ret.shape[0]):
-            for u in np.flatnonzero(ended[s]):
-                buf.write(f"{r.algo},{r.train},{s},{u + 1},{episodes[u]:.4f},{ret[s, u]:.6g}\n")
+        ret, episodes, ended = _curve(r, profile)
+        buf.write(curve_rows(r, profile))
         first = int(np.argmax(ended.all(0))) if ended.all(0).any() else ret.shape[1]
         ret, episodes = ret[:, first:], episodes[first:]
         if ret.shape[1] == 0:
@@ -788,12 +829,14 @@ def _eval_targets(run: Run, profile: Profile) -> list[tuple[str, Any, Any]]:
 
 
 def _eval_jobs(runs: list[Run], profile: Profile, episodes: int, seeds: int,
-               compiler: Compiler) -> tuple[list[dict], list[dict]]:
-    """Submit one evaluation program per (algorithm, train n_max, test) over all of its runs' seeds.
+               compiler: Compiler) -> dict[tuple[str, int, str], dict]:
+    """Submit one evaluation program of ``seeds`` models per (algorithm, train n_max, test) of the runs to train.
 
-    Tests whose world needs other parameter shapes than the runs have are listed as skipped.
+    Every run of that algorithm and ``n_max`` is evaluated with it on its own, right after its
+    training (so that a finished run can be saved). Tests whose world needs other parameter shapes
+    than the runs have go to the runs' ``skipped``.
     """
-    jobs, skipped = [], []
+    jobs: dict[tuple[str, int, str], dict] = {}
     groups: dict[tuple[str, int], list[Run]] = {}
     for r in runs:
         if r.status == "planned":
@@ -802,19 +845,221 @@ def _eval_jobs(runs: list[Run], profile: Profile, episodes: int, seeds: int,
         shapes = _shapes(abstract_params(members[0].trainer))
         for test, env, trainer in _eval_targets(members[0], profile):
             if not _same_shapes(_shapes(abstract_params(trainer)), shapes):
-                skipped.extend({"algo": algo, "train": r.train, "test": test,
-                                "why": f"parameter shapes depend on n_max ({n_max} -> {env.n_max})"} for r in members)
+                for r in members:
+                    r.skipped.append({"algo": algo, "train": r.train, "test": test,
+                                      "why": f"parameter shapes depend on n_max ({n_max} -> {env.n_max})"})
                 continue
             try:
-                future = compiler.submit(*_flat(eval_program(trainer, env, episodes, len(members) * seeds)))
+                future = compiler.submit(*_flat(eval_program(trainer, env, episodes, seeds)))
             except Exception as err:
-                skipped.extend({"algo": algo, "train": r.train, "test": test,
-                                "why": f"evaluation failed to trace: {type(err).__name__}: {err}"} for r in members)
+                for r in members:
+                    r.skipped.append({"algo": algo, "train": r.train, "test": test,
+                                      "why": f"evaluation failed to trace: {type(err).__name__}: {err}"})
                 continue
-            jobs.append({"algo": algo, "test": test, "env": env, "trainer": trainer, "members": members,
-                         "future": future})
-    jobs.sort(key=lambda j: (ALGOS.index(j["algo"]), list(TESTS).index(j["test"])))
-    return jobs, skipped
+            jobs[(algo, n_max, test)] = {"algo": algo, "test": test, "env": env, "trainer": trainer,
+                                         "members": members, "future": future}
+    return jobs
+
+
+def evaluate_run(r: Run, jobs: dict[tuple[str, int, str], dict], profile: Profile, episodes: int,
+                 console: Console, prefix: str = "") -> None:
+    """Every seed of a trained run on each test setting with the compiled programs of :func:`_eval_jobs`.
+
+    Fills ``r.results`` (per seed and test), ``r.evals`` (per test: its share of the program's compile
+    time and its evaluation time) and ``r.skipped``; every model plays the same test episodes.
+    """
+    for test in profile.tests:
+        job = jobs.get((r.algo, r.n_max, test))
+        if job is None:  # skipped when the programs were traced
+            continue
+        if job.get("compiled") is None:
+            r.skipped.append({"algo": r.algo, "train": r.train, "test": test,
+                              "why": f"evaluation failed to compile: {job.get('error')}"})
+            continue
+        with console.status(f"{prefix}evaluating {r.label} on {test} wolves ..."):
+            ret, t_eval = run_eval(job["compiled"], r.params, 10_000 + list(TESTS).index(test))
+        r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": job["env"].n_max,
+                        "models": len(ret), "compile_s": job["compile_s"] / job.get("users", 1), "eval_s": t_eval})
+        r.results.extend({"algo": r.algo, "train": r.train, "seed": sd, "test": test, "return": float(ret[sd]),
+                          "n_max": job["env"].n_max, "episodes": episodes} for sd in range(len(ret)))
+
+
+# ----------------------------------------------------------------------------------------------- resuming
+
+RUNS_DIR = "runs"  # <out>/runs/<algo>_<setting>/: one finished (trained and evaluated) run each
+RUN_FILES = ("run.json", "results.csv", "curves.csv", "metrics.npz", "params.npz")
+
+
+def _plain(x: Any) -> Any:
+    """``x`` as it reads back from JSON (tuples are lists)."""
+    return json.loads(json.dumps(x, default=_json_default))
+
+
+def run_config(r: Run, profile: Profile, seeds: int, episodes: int) -> dict:
+    """What a finished run was trained and evaluated with; a saved run is reused only if this is equal."""
+    return _plain({"profile": profile.name, "world": profile.world, "algo": r.algo, "train": r.train,
+                   "n_wolves": r.n_wolves, "n_max": r.n_max, "learner": _to_dict(r.config), "seeds": seeds,
+                   "base_seed": 0, "eval_episodes": episodes, "tests": list(profile.tests)})
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_diff(saved: dict, now: dict) -> list[str]:
+    """``"key (saved X, now Y)"`` for every dotted key (``learner.lr``) whose value differs."""
+    a, b = _flatten(saved), _flatten(now)
+    unset = object()
+
+    def show(v: Any) -> str:
+        return "unset" if v is unset else json.dumps(v)
+
+    return [f"{k} (saved {show(a.get(k, unset))}, now {show(b.get(k, unset))})"
+            for k in sorted(set(a) | set(b)) if a.get(k, unset) != b.get(k, unset)]
+
+
+def load_saved(store: Path, console: Console) -> dict[str, dict]:
+    """``{name: run.json}`` of every finished run under ``store``; leftovers of a killed save are removed."""
+    saved: dict[str, dict] = {}
+    if not store.is_dir():
+        return saved
+    for d in sorted(store.iterdir()):
+        if d.name.startswith("."):
+            if d.is_dir() and ".tmp-" in d.name:
+                shutil.rmtree(d, ignore_errors=True)
+            continue
+        if not d.is_dir():
+            continue
+        try:
+            meta = json.loads((d / "run.json").read_text())
+            missing = [f for f in RUN_FILES if not (d / f).is_file()]
+            if missing or meta.get("name") != d.name:
+                raise ValueError(f"missing {', '.join(missing)}" if missing else "a run.json of another run")
+        except (OSError, ValueError) as err:
+            console.print(f"[yellow]{d} is not a finished run ({type(err).__name__}: {err}); it is trained again "
+                          f"if this invocation plans it[/]")
+            continue
+        saved[d.name] = meta
+    return saved
+
+
+def save_run(r: Run, store: Path, profile: Profile, seeds: int, episodes: int, stamp: dict | None = None) -> Path:
+    """Write a trained and evaluated run to ``store/<name>/`` atomically (a temporary directory, then a rename).
+
+    ``run.json`` (its config as :func:`run_config`, schedule, timings, results, evaluations, skipped tests),
+    ``results.csv`` and ``curves.csv`` (its rows of the experiment's files), ``metrics.npz`` (every
+    training metric ``[seeds, updates]``) and ``params.npz`` (every seed's parameters, the leaves of
+    the parameter pytree in order, leading axis seeds).
+    """
+    store.mkdir(parents=True, exist_ok=True)
+    final, tmp = store / r.name, store / f".{r.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    leaves = jax.tree.leaves(r.params)
+    with (tmp / "params.npz").open("wb") as f:
+        np.savez(f, **{f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
+    with (tmp / "metrics.npz").open("wb") as f:
+        np.savez(f, **{k: np.asarray(v) for k, v in r.metrics.items()})
+    write_results_csv(tmp / "results.csv", r.results)
+    (tmp / "curves.csv").write_text(CURVES_HEAD + curve_rows(r, profile))
+    meta = {"name": r.name, "algo": r.algo, "train": r.train, "n_wolves": r.n_wolves, "n_max": r.n_max,
+            "status": r.status, "config": run_config(r, profile, seeds, episodes), "schedule": schedule(r, profile),
+            "timing": r.timing, "results": r.results, "evaluations": r.evals, "skipped": r.skipped,
+            "params": {"leaves": len(leaves), "tree": str(jax.tree.structure(r.params))},
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **(stamp or {})}
+    (tmp / "run.json").write_text(json.dumps(meta, indent=2, default=_json_default))
+    if final.exists():  # an unfinished or broken copy (load_saved did not take it)
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def load_run(r: Run, meta: dict, directory: Path) -> None:
+    """Fill ``r`` from a saved run (its parameters stay on disk: :func:`load_params`)."""
+    r.status, r.reused = "done", True
+    r.timing = dict(meta["timing"])
+    r.results, r.evals, r.skipped = list(meta["results"]), list(meta["evaluations"]), list(meta["skipped"])
+    with np.load(directory / "metrics.npz") as z:
+        r.metrics = {k: z[k] for k in z.files}
+
+
+def load_params(r: Run, directory: Path) -> Any:
+    """Every seed's saved parameters (leading axis seeds), in the structure of ``r.trainer``'s parameters."""
+    abstract = abstract_params(r.trainer)
+    want, treedef = jax.tree.flatten(abstract)
+    with np.load(directory / "params.npz") as z:
+        if len(z.files) != len(want):
+            raise ValueError(f"{directory}: {len(z.files)} saved parameter arrays, the trainer has {len(want)}")
+        leaves = [z[f"leaf_{i:04d}"] for i in range(len(want))]
+    for i, (x, a) in enumerate(zip(leaves, want, strict=True)):
+        if tuple(x.shape[1:]) != tuple(a.shape):
+            raise ValueError(f"{directory}: saved parameter {i} has shape {x.shape[1:]}, the trainer's {a.shape}")
+        if x.dtype != a.dtype:
+            leaves[i] = x.view(a.dtype) if x.dtype.itemsize == np.dtype(a.dtype).itemsize else x.astype(a.dtype)
+    return jax.tree.unflatten(treedef, leaves)
+
+
+def resume(runs: list[Run], profile: Profile, seeds: int, episodes: int, set_items: Sequence[str] | None,
+           out: Path, fresh: bool, console: Console) -> list[Run]:
+    """Every run of the outputs: this invocation's ``runs`` and the finished runs saved under ``<out>/runs``.
+
+    A saved run of this invocation whose :func:`run_config` is equal is loaded and marked reused
+    (it is not trained again). A saved run outside ``--algos``/``--counts`` is compared with the
+    config this command would give it (``--set`` as if its algorithm were asked for) and, when
+    equal, joins the tables. Any saved run that differs raises ``ValueError`` naming the run and the
+    differing keys; ``fresh`` discards every saved run instead.
+    """
+    store = out / RUNS_DIR
+    if fresh:
+        if store.is_dir():
+            shutil.rmtree(store)
+        return runs
+    saved = load_saved(store, console)
+    if not saved:
+        return runs
+    available = [a for a in ALGOS if a in algorithms()]
+    sets_all = parse_sets(set_items, available)
+    by_name = {r.name: r for r in runs}
+    errors, pairs, extra = [], [], []
+    for name, meta in saved.items():
+        r = by_name.get(name)
+        if r is None:
+            algo, train = meta.get("algo"), str(meta.get("train"))
+            if algo not in available:
+                console.print(f"[yellow]{store / name}: algorithm {algo!r} is not available; left out[/]")
+                continue
+            if algo == "udan":
+                (r,) = plan_runs([algo], profile, (), sets_all)
+            elif train.isdigit() and 1 <= int(train) <= N_MAX:
+                (r,) = plan_runs([algo], profile, [int(train)], sets_all)
+            else:
+                r = None
+            if r is None or r.name != name:
+                errors.append(f"{store / name}: not a run of profile {profile.name} "
+                              f"({NAMES[algo]} trains on {r.train if r else f'1-{N_MAX}'} wolves)")
+                continue
+            r.selected = False
+            extra.append(r)
+        diff = config_diff(meta.get("config", {}), run_config(r, profile, seeds, episodes))
+        if diff:
+            errors.append(f"{store / name}: {'; '.join(diff)}")
+        else:
+            pairs.append((r, meta, store / name))
+    if errors:
+        raise ValueError("finished runs in " + str(store) + " were made with other settings than this command's:\n  "
+                         + "\n  ".join(errors) + "\npass --fresh to discard the saved runs (or choose another --out)")
+    for r, meta, directory in pairs:
+        load_run(r, meta, directory)
+    # Table II's order; this invocation's runs keep theirs, saved ones outside it follow their algorithm's
+    return sorted([*runs, *extra], key=lambda r: (ALGOS.index(r.algo), not r.selected,
+                                                  0 if r.selected else int(r.train.split("-")[0])))
 
 
 # ----------------------------------------------------------------------------------------------- main
@@ -835,6 +1080,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", type=Path, metavar="DIR",
                    help=f"JAX's persistent compilation cache (the command line's default: {DEFAULT_CACHE})")
     p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+    p.add_argument("--fresh", action="store_true",
+                   help=f"discard the finished runs saved in OUT/{RUNS_DIR}/ (default: reuse those made with the "
+                        "same settings, train the rest)")
     return p
 
 
@@ -847,7 +1095,11 @@ def enable_cache(directory: Path) -> None:
 
 
 def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
-    """Run the experiment; returns a summary (the output paths, rows of the tables, wall time)."""
+    """Run the experiment; returns a summary (the output paths, rows of the tables, wall time).
+
+    Every run is saved under ``<out>/runs/`` once trained and evaluated; the same command again
+    reuses the saved runs (see :func:`resume`) and trains only the missing ones.
+    """
     t_start = time.perf_counter()
     load_start = os.getloadavg()
     con = console or Console()
@@ -864,14 +1116,21 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     sets = parse_sets(args.set, algos)
     runs = plan_runs(algos, profile, counts, sets)
     out = Path(args.out)
+    store = out / RUNS_DIR
+    if not args.estimate:
+        runs = resume(runs, profile, seeds, episodes, args.set, out, args.fresh, con)
     if args.cache is not None and not args.no_cache:
         enable_cache(args.cache)
 
     devices = jax.devices()
+    n_reused = sum(r.reused for r in runs)
     con.rule(f"[bold]Table II, GCTDE-UDAN on Cooperative Pursuit[/]: profile {profile.name}")
     con.print(f"{len(runs)} runs x {seeds} seeds on {len(devices)} {devices[0].platform} device(s); "
               f"budget {_hms(profile.budget_s)}; test: {episodes} episodes per model on "
               f"{', '.join(profile.tests)} wolves -> {out}")
+    if n_reused:
+        con.print(f"{n_reused} of them finished earlier (reused from {store}), "
+                  f"{len(runs) - n_reused} to train")
     plan = Table(title="schedule (an episode = max_steps env-steps)")
     for c in ("algorithm", "train wolves", "n_max", "env-steps/update", "updates", "episodes", "updates/episode"):
         plan.add_column(c, justify="right")
@@ -889,40 +1148,61 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
         return {"estimate": est}
 
     out.mkdir(parents=True, exist_ok=True)
-    # ---- compile every training and evaluation program first, two at a time
+    # ---- compile every training and evaluation program of the runs to train first, two at a time
     compiler = Compiler(profile.fast_compile)
     t0 = time.perf_counter()
     programs: dict[int, tuple[Future | None, jax.Array | None]] = {}
-    with con.status(f"compiling {len(runs)} training programs and their evaluations ..."):
-        for i, r in sorted(enumerate(runs), key=lambda ir: _COST_ORDER.index(ir[1].algo)):  # longest first
-            try:
-                fn, keys = train_program(r.trainer, seeds)
-                programs[i] = (compiler.submit(fn, keys), keys)
-            except Exception as err:  # one broken learner must not stop the others
-                r.status = f"failed to trace: {type(err).__name__}: {err}"
-        jobs, skipped = _eval_jobs(runs, profile, episodes, seeds, compiler)
-        compiled: dict[int, Any] = {}
-        for i, (future, _) in programs.items():
-            try:
-                compiled[i], runs[i].timing["compile_s"] = future.result()
-            except Exception as err:
-                runs[i].status = f"failed to compile: {type(err).__name__}: {err}"
-        for job in jobs:
-            try:
-                job["compiled"], job["compile_s"] = job.pop("future").result()
-            except Exception as err:
-                job["compiled"], job["error"] = None, f"{type(err).__name__}: {err}"
+    compiled: dict[int, Any] = {}
+    jobs: dict[tuple[str, int, str], dict] = {}
+    todo = [i for i, r in enumerate(runs) if not r.reused]
+    if todo:
+        with con.status(f"compiling {len(todo)} training programs and their evaluations ..."):
+            for i in sorted(todo, key=lambda i: _COST_ORDER.index(runs[i].algo)):  # longest first
+                r = runs[i]
+                try:
+                    fn, keys = train_program(r.trainer, seeds)
+                    programs[i] = (compiler.submit(fn, keys), keys)
+                except Exception as err:  # one broken learner must not stop the others
+                    r.status = f"failed to trace: {type(err).__name__}: {err}"
+            jobs = _eval_jobs(runs, profile, episodes, seeds, compiler)
+            for i, (future, _) in programs.items():
+                try:
+                    compiled[i], runs[i].timing["compile_s"] = future.result()
+                except Exception as err:
+                    runs[i].status = f"failed to compile: {type(err).__name__}: {err}"
+            for job in jobs.values():
+                try:
+                    job["compiled"], job["compile_s"] = job.pop("future").result()
+                except Exception as err:
+                    job["compiled"], job["compile_s"], job["error"] = None, 0.0, f"{type(err).__name__}: {err}"
+                job["users"] = max(1, sum(r.status == "planned" for r in job["members"]))
     t_compile = time.perf_counter() - t0
-    con.print(f"compiled {len(compiled)} training and {len(jobs)} evaluation programs in {_hms(t_compile)} "
-              f"({compiler.compile_s:.0f} s of compiling on 2 threads)")
+    for i in compiled:  # each run's share of the compile phase's wall time (by its programs' compile time)
+        r = runs[i]
+        r.timing["eval_compile_s"] = sum(j["compile_s"] / j["users"] for j in jobs.values()
+                                         if any(m is r for m in j["members"]))
+        r.timing["compile_wall_s"] = t_compile * (r.timing["compile_s"] + r.timing["eval_compile_s"]) / max(
+            compiler.compile_s, 1e-9)
+    if todo:
+        con.print(f"compiled {len(compiled)} training and {len(jobs)} evaluation programs in {_hms(t_compile)} "
+                  f"({compiler.compile_s:.0f} s of compiling on 2 threads)")
 
-    # ---- train
-    measured: dict[str, float] = {}
+    # ---- train, evaluate and save each run; reuse the finished ones
+    stamp = {"versions": versions()} if todo else {}
+    measured: dict[str, float] = {r.algo: r.timing.get("train_s", 0.0) for r in runs if r.reused}
+    t_eval = 0.0
     for i, r in enumerate(runs):
-        if i not in compiled:
-            con.print(f"[bold red][{i + 1}/{len(runs)}] {r.label} {r.status}[/]")
+        tag = f"[{i + 1}/{len(runs)}]"
+        if r.reused:
+            ret = r.metrics["return"][:, -max(1, r.metrics["return"].shape[1] // 20):].mean()
+            con.print(f"{tag} [bold]{r.label}[/]: reused (trained in {_hms(r.timing.get('train_s', 0.0))} at "
+                      f"{r.timing.get('env_steps_per_s', 0.0):,.0f} env-steps/s, {seeds} seeds), final training "
+                      f"return {ret:.2f}")
             continue
-        with con.status(f"[{i + 1}/{len(runs)}] training {r.label}: {seeds} seeds in one call ..."):
+        if i not in compiled:
+            con.print(f"[bold red]{tag} {r.label} {r.status}[/]")
+            continue
+        with con.status(f"{tag} training {r.label}: {seeds} seeds in one call ..."):
             try:
                 r.params, r.metrics, timing = run_training(compiled.pop(i), programs[i][1], r.trainer)
                 r.timing.update(timing)
@@ -930,45 +1210,36 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
             except FloatingPointError as err:
                 r.status = f"failed: {err}"
         measured[r.algo] = r.timing.get("train_s", 0.0)
+        if r.status == "done":
+            evaluate_run(r, jobs, profile, episodes, con, f"{tag} ")
+            r.timing["eval_s"] = sum(e["eval_s"] for e in r.evals)
+            r.timing["wall_s"] = r.timing["compile_wall_s"] + r.timing["train_s"] + r.timing["eval_s"]
+            t_eval += r.timing["eval_s"]
+            save_run(r, store, profile, seeds, episodes, stamp)
         left = [x for x in runs[i + 1:] if x.status == "planned"]
         eta = sum(measured.get(x.algo, 0.0) for x in left)
         unknown = sum(x.algo not in measured for x in left)
         elapsed = time.perf_counter() - t_start
         if r.status == "done":
             ret = r.metrics["return"][:, -max(1, r.metrics["return"].shape[1] // 20):].mean()
-            con.print(f"[{i + 1}/{len(runs)}] [bold]{r.label}[/]: {_hms(r.timing['train_s'])}, "
+            con.print(f"{tag} [bold]{r.label}[/]: {_hms(r.timing['train_s'])}, "
                       f"{r.timing['env_steps_per_s']:,.0f} env-steps/s ({seeds} seeds), final training return "
                       f"{ret:.2f}; elapsed {_hms(elapsed)}, ETA {_hms(eta)}"
                       + (f" + {unknown} run(s) not yet timed" if unknown else ""))
         else:
-            con.print(f"[bold red][{i + 1}/{len(runs)}] {r.label} {r.status}[/]")
-
-    # ---- evaluate: one call per (algorithm, test) over every count and seed of that algorithm
-    results: list[dict] = []
-    evals: list[dict] = []
-    for job in jobs:
-        members = [r for r in job["members"] if r.status == "done"]
-        if not members or job["compiled"] is None:
-            continue
-        params = _stack([r.params for r in members])
-        seed = 10_000 + list(TESTS).index(job["test"])
-        with con.status(f"evaluating {NAMES[job['algo']]} on {job['test']} wolves ..."):
-            if len(members) == len(job["members"]):
-                ret, t_eval = run_eval(job["compiled"], params, seed)
-            else:  # a run failed: fewer models than compiled for
-                ret, te = evaluate(job["trainer"], params, job["env"], episodes, seed, profile.fast_compile)
-                t_eval = te["compile_s"] + te["eval_s"]
-        evals.append({"algo": job["algo"], "test": job["test"], "n_max": job["env"].n_max, "models": len(ret),
-                      "compile_s": job.get("compile_s"), "eval_s": t_eval})
-        for j, r in enumerate(members):
-            for sd in range(seeds):
-                results.append({"algo": r.algo, "train": r.train, "seed": sd, "test": job["test"],
-                                "return": float(ret[j * seeds + sd]), "n_max": job["env"].n_max,
-                                "episodes": episodes})
+            con.print(f"[bold red]{tag} {r.label} {r.status}[/]")
     compiler.close()
+
+    # ---- every finished run's results, in Table II's order (algorithm, test, training setting, seed)
+    order = [(ALGOS.index(row["algo"]), list(TESTS).index(row["test"]), k, row["seed"], row)
+             for k, r in enumerate(runs) if r.status == "done" for row in r.results]
+    results = [o[-1] for o in sorted(order, key=lambda o: o[:4])]
+    evals = [e for r in runs if r.status == "done" for e in r.evals]
+    skipped = [x for r in runs for x in r.skipped]
     s = summary(results)
-    t_eval = sum(e["eval_s"] for e in evals)
-    con.print(f"evaluated {len(results)} (model, test) pairs in {_hms(t_eval)}")
+    n_new = sum(len(r.results) for r in runs if r.status == "done" and not r.reused)
+    con.print(f"evaluated {n_new} (model, test) pairs in {_hms(t_eval)}"
+              + (f"; {len(results) - n_new} reused" if len(results) > n_new else ""))
 
     # ---- tables
     main_table = Table(title=f"Table II: average per-wolf episode reward on 8-20 test wolves (ours: mean ± std over "
@@ -1004,7 +1275,8 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
             from envs_jax.render import frame, save_gif
 
             with con.status(f"rendering {r.label} (seed {seed}) ..."):
-                states = play(r.trainer, _index(r.params, seed), env, jax.random.key(7), profile.gif_steps,
+                params = r.params if r.params is not None else load_params(r, store / r.name)
+                states = play(r.trainer, _index(params, seed), env, jax.random.key(7), profile.gif_steps,
                               profile.fast_compile)
                 frames = save_gif([frame(env, st, cell=4) for st in states], out / "wolves.gif")
             gif = {"file": "wolves.gif", "algo": algo, "train": train, "seed": seed, "steps": len(states) - 1,
@@ -1012,18 +1284,25 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
             con.print(f"wrote {out / 'wolves.gif'}: {r.label}, seed {seed}, {len(states) - 1} steps")
 
     wall = time.perf_counter() - t_start
+    done = [r for r in runs if r.status == "done"]
+    runs_wall = sum(r.timing.get("wall_s", 0.0) for r in done)  # recorded when each was trained
+    experiment_wall = runs_wall + (gif["wall_s"] if gif else 0.0)
     algo_info = {}
     for r in runs:
         algo_info.setdefault(r.algo, {"config": _to_dict(r.config), **schedule(r, profile)})
     config = {
         "experiment": "GCTDE-UDAN Table II, Cooperative Pursuit", "command": sys.argv if argv is None else argv,
         "profile": profile.to_dict(), "budget_s": profile.budget_s, "wall_s": wall,
-        "within_budget": wall <= profile.budget_s, "seeds": seeds, "base_seed": 0, "eval_episodes": episodes,
+        "within_budget": wall <= profile.budget_s, "runs_wall_s": runs_wall, "experiment_wall_s": experiment_wall,
+        "experiment_within_budget": experiment_wall <= profile.budget_s,
+        "reused_runs": [r.name for r in runs if r.reused],
+        "trained_runs": [r.name for r in done if not r.reused], "seeds": seeds, "base_seed": 0,
+        "eval_episodes": episodes,
         "tests": {k: list(v) if isinstance(v, tuple) else v for k, v in TESTS.items() if k in profile.tests},
         "world": {**profile.world, "n_max_train": N_MAX, "n_max_generalisation": N_MAX_GEN},
         "algorithms": algo_info,
         "runs": [{"algo": r.algo, "train": r.train, "n_wolves": r.n_wolves, "n_max": r.n_max, "status": r.status,
-                  **r.timing} for r in runs],
+                  "reused": r.reused, **r.timing} for r in runs],
         "compile_s": t_compile, "compile_thread_s": compiler.compile_s,
         "evaluations": evals, "skipped": skipped, "gif": gif, "versions": versions(),
         "devices": [str(d) for d in devices], "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -1033,10 +1312,15 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     }
     (out / "config.json").write_text(json.dumps(config, indent=2, default=_json_default))
     colour = "green" if wall <= profile.budget_s else "red"
-    con.print(f"[bold {colour}]total wall time {_hms(wall)}[/] (budget {_hms(profile.budget_s)}); files in {out}")
-    return {"out": str(out), "wall_s": wall, "budget_s": profile.budget_s, "results": results,
+    colour_all = "green" if experiment_wall <= profile.budget_s else "red"
+    con.print(f"[bold {colour}]total wall time {_hms(wall)}[/] this invocation (budget {_hms(profile.budget_s)}); "
+              f"[bold {colour_all}]{_hms(experiment_wall)}[/] summed over the {len(done)} runs' recorded compile, "
+              f"training and evaluation times" + (f" ({n_reused} reused)" if n_reused else "")
+              + (" and the GIF" if gif else "") + f"; files in {out}")
+    return {"out": str(out), "wall_s": wall, "runs_wall_s": runs_wall, "experiment_wall_s": experiment_wall,
+            "budget_s": profile.budget_s, "results": results,
             "table": table_rows(results), "generalisation": gen_rows, "gif": gif,
-            "runs": [(r.algo, r.train, r.status) for r in runs]}
+            "runs": [(r.algo, r.train, r.status) for r in runs], "reused": [r.name for r in runs if r.reused]}
 
 
 def _cli() -> int:

@@ -1,12 +1,16 @@
 """The flagship experiment (Table II of the GCTDE-UDAN paper) on its smoke profile: every file is
 written, the CSV has one row per model and test, the returns are finite, the markdown table carries
-the paper's numbers; bad arguments raise ``ValueError`` before anything trains."""
+the paper's numbers; bad arguments raise ``ValueError`` before anything trains. Resuming: every
+finished run is saved under ``<out>/runs/``, a second invocation reuses them all (nothing trains,
+same files), runs trained in pieces give the same table as all at once, and saved runs made with
+other settings are an error unless ``--fresh``."""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -24,6 +28,7 @@ from jaxmarl_lab.learners import algorithms  # noqa: E402
 # QMIX's path through the script, and every training program is one more compile (~10 s) in CI
 ALGOS = [a for a in ("qmix", "coma", "udan") if a in algorithms()]
 SEEDS = exp.PROFILES["smoke"].seeds
+NAMES = [f"{a}_{'8-20' if a == 'udan' else '10'}" for a in ALGOS]  # the runs' directories under <out>/runs
 
 
 @pytest.fixture(scope="module")
@@ -133,3 +138,118 @@ def test_set_targets_one_algorithm_or_every_one_that_has_the_option():
     sets = exp.parse_sets(["lr=1e-3", "coma:critic_hidden=32"], ["dqn", "coma"])
     assert sets == {"dqn": {"lr": 1e-3}, "coma": {"lr": 1e-3, "critic_hidden": 32}}
     assert exp.parse_sets(["rollout_len=5"], ["qmix"]) == {"qmix": {"rollout_len": 5}}
+
+
+# ----------------------------------------------------------------------------------------------- resuming
+
+
+def _run(out: Path, *argv: str) -> tuple[dict, str]:
+    buf = io.StringIO()
+    summary = exp.main(["--profile", "smoke", "--out", str(out), *argv], console=Console(file=buf, width=200))
+    return summary, buf.getvalue()
+
+
+def _copy_runs(src: Path, dst: Path, names: list[str]) -> None:
+    for name in names:
+        shutil.copytree(src / "runs" / name, dst / "runs" / name)
+
+
+def _files(out: Path) -> dict[str, bytes]:
+    return {name: (out / name).read_bytes() for name in ("results.csv", "table.md", "curves.csv")}
+
+
+class _Trained(BaseException):
+    """Raised by a patched training function (not an ``Exception``: the script does not catch it)."""
+
+
+def _no_training(*args, **kwargs):
+    raise _Trained("the experiment trained or evaluated again")
+
+
+def test_every_finished_run_is_saved(smoke):
+    out, summary = smoke
+    assert sorted(d.name for d in (out / "runs").iterdir()) == sorted(NAMES)  # no temporary leftovers
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    for name in NAMES:
+        d = out / "runs" / name
+        assert all((d / f).is_file() for f in exp.RUN_FILES), name
+        meta = json.loads((d / "run.json").read_text())
+        cfg = meta["config"]
+        assert cfg["profile"] == "smoke" and cfg["seeds"] == SEEDS and cfg["tests"] == list(exp.PROFILES["smoke"].tests)
+        assert cfg["learner"]["algo"] == meta["algo"] and cfg["world"] == exp.PROFILES["smoke"].world
+        assert {"compile_s", "train_s", "env_steps_per_s", "eval_s", "wall_s"} <= set(meta["timing"])
+        assert list(csv.DictReader((d / "results.csv").open())) == [r for r in rows if
+                                                                    f"{r['algo']}_{r['train']}" == name]
+    config = json.loads((out / "config.json").read_text())
+    assert config["reused_runs"] == [] and sorted(config["trained_runs"]) == sorted(NAMES)
+    assert 0 < config["runs_wall_s"] <= config["experiment_wall_s"] <= config["wall_s"] * 1.01
+    assert summary["reused"] == []
+
+
+def test_a_second_invocation_reuses_every_run(smoke, tmp_path, monkeypatch):
+    out, first = smoke
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    for name in ("train_program", "run_training", "eval_program", "run_eval"):
+        monkeypatch.setattr(exp, name, _no_training)
+    summary, text = _run(again, "--algos", ",".join(ALGOS))
+    assert sorted(summary["reused"]) == sorted(NAMES) and all(st == "done" for _, _, st in summary["runs"])
+    assert text.count(": reused (") == len(ALGOS) and f"{len(ALGOS)} of them finished earlier" in text
+    assert _files(again) == _files(out)  # same results.csv, table and curves
+    assert summary["runs_wall_s"] == first["runs_wall_s"] and summary["wall_s"] < first["wall_s"] / 2
+    assert summary["gif"]["algo"] == first["gif"]["algo"] and summary["gif"]["seed"] == first["gif"]["seed"]
+    assert "this invocation" in text and f"summed over the {len(ALGOS)} runs' recorded" in text
+
+
+def test_algos_in_pieces_give_the_same_table_as_all_at_once(smoke, tmp_path):
+    out, first = smoke
+    pieces = tmp_path / "pieces"
+    rest = [n for n in NAMES if not n.startswith("qmix")]
+    _copy_runs(out, pieces, rest)  # the other runs, finished earlier
+    summary, text = _run(pieces, "--algos", "qmix", "--no-gif")  # trains QMIX alone
+    assert sorted(summary["reused"]) == sorted(rest) and "reused (" in text
+    assert [r[:2] for r in summary["runs"]] == [r[:2] for r in first["runs"]]
+    assert _files(pieces) == _files(out)  # bitwise: training and evaluation are deterministic
+    assert summary["table"] == first["table"]
+    if "udan" in ALGOS:  # --algos udan on a directory of finished baselines: the full Table II
+        summary, _ = _run(pieces, "--algos", "udan", "--no-gif")
+        assert sorted(summary["reused"]) == sorted(NAMES) and summary["table"] == first["table"]
+        assert _files(pieces) == _files(out)
+
+
+def test_other_settings_are_an_error_unless_fresh(smoke, tmp_path, monkeypatch):
+    out, _ = smoke
+    d = tmp_path / "changed"
+    _copy_runs(out, d, ["qmix_10"])
+    with pytest.raises(ValueError, match=r"qmix_10: learner\.lr \(saved 0\.0005, now 0\.001\)(.|\n)*--fresh"):
+        _run(d, "--algos", "qmix", "--set", "qmix:lr=1e-3")
+    with pytest.raises(ValueError, match=r"qmix_10: eval_episodes \(saved 2, now 3\)"):
+        _run(d, "--algos", "qmix", "--episodes", "3")
+    with pytest.raises(ValueError, match=r"qmix_10: learner\.lr"):  # a saved run outside --algos: --set reaches it
+        _run(d, "--algos", "coma", "--set", "lr=1e-3")
+    assert (d / "runs" / "qmix_10" / "run.json").is_file()  # nothing discarded
+    monkeypatch.setattr(exp, "train_program", _no_training)
+    with pytest.raises(_Trained):  # --fresh: no error, the saved runs are gone and QMIX trains again
+        _run(d, "--algos", "qmix", "--set", "qmix:lr=1e-3", "--fresh", "--no-gif")
+    assert not (d / "runs").exists()
+
+
+def test_unfinished_saves_are_not_reused(smoke, tmp_path):
+    out, _ = smoke
+    store = tmp_path / "runs"
+    _copy_runs(out, tmp_path, ["qmix_10"])
+    (store / ".coma_10.tmp-12345").mkdir()  # a save killed before its rename
+    (store / ".coma_10.tmp-12345" / "params.npz").write_bytes(b"")
+    (store / "coma_10").mkdir()  # a directory without run.json
+    buf = io.StringIO()
+    assert list(exp.load_saved(store, Console(file=buf, width=200))) == ["qmix_10"]
+    assert not (store / ".coma_10.tmp-12345").exists() and "not a finished run" in buf.getvalue()
+
+
+def test_config_diff_names_the_dotted_keys():
+    saved = {"seeds": 2, "world": {"map_size": 40}, "learner": {"lr": 5e-4, "hidden": 16}}
+    now = {"seeds": 2, "world": {}, "learner": {"lr": 1e-3, "hidden": 16, "new": True}}
+    assert exp.config_diff(saved, saved) == []
+    assert exp.config_diff(saved, now) == [
+        "learner.lr (saved 0.0005, now 0.001)", "learner.new (saved unset, now true)",
+        "world.map_size (saved 40, now unset)"]

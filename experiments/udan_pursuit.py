@@ -56,10 +56,11 @@ Choices (all in ``config.json``):
   episode of experience, each four gradient steps on 64 transitions (with one step on 32 nothing
   learns to hunt), with the target copied every 67 updates (the pursuit preset's 200 updates of
   80 env-steps); COMA keeps its preset (16 envs x 30 steps, 0.625 updates per episode) with a
-  64-unit critic; GCTDE-UDAN gets the value preset's schedule and MLP torso with 16 envs x 30
-  steps (0.625 updates per episode), each update four gradient steps on 8 stored 30-step
-  sequences. Every run's updates per episode are printed and written; ``--set
-  [algo:]key=value`` changes any of them;
+  64-unit critic; GCTDE-UDAN gets the value learners' schedule and MLP torso (8 envs x 30
+  steps, 1.25 updates per episode), each update four gradient steps on 8 stored 30-step
+  sequences (with 16 envs, half the gradient steps per episode, it never learned to hunt).
+  Every run's updates per episode are printed and written; ``--set [algo:]key=value``
+  changes any of them;
 * the learning curves plot each update's training return metric (mean per-agent return of the
   episodes that ended in that update, the last one carried over otherwise), averaged over seeds
   with the spread over seeds shaded;
@@ -131,12 +132,13 @@ ESTIMATE_UPDATES = 16  # updates per algorithm timed by --estimate
 # for all nine value runs; `--set qmix:grad_steps=8` for QMIX alone)
 _VALUE_FULL = dict(total_steps=420_000, num_envs=8, rollout_len=30, target_update=67, grad_steps=4, batch_size=64)
 # GCTDE-UDAN: the value preset's schedule (exploration over 150k env-steps, learning from 5k, target copied
-# every ~16k env-steps, MLP torso as every baseline's pursuit preset) with 16 envs x 30 steps per update
+# every ~16k env-steps, MLP torso as every baseline's pursuit preset) with 8 envs x 30 steps per update
 # and 8 stored sequences (240 transitions) per gradient step; its own defaults (CNN torso, 8 x 8 steps,
 # 32 sequences) would take ~4.5 hours here (measured 2.5 s per update of 64 env-steps for 2 seeds).
-# 4 gradient steps per update as the value learners (1 step: greedy return 0.00 in the first full run; --estimate
-# with 4: 11:26 of training)
-_UDAN_FULL = dict(total_steps=420_000, torso="mlp", num_envs=16, rollout_len=30, batch_size=8, target_update=33,
+# 4 gradient steps per update of 8 envs x 30 steps, as the value learners: with 16 envs (half the gradient steps per
+# env-step) the greedy return stays 0.00 on 8-20, 25 and 30 wolves (1 or 4 steps, full runs); with 8 envs, trained on
+# 10 wolves: 51.1 (39.3, 62.9 for the 2 seeds) on the 8-20 test (measured, 2846 s under a load average of ~6)
+_UDAN_FULL = dict(total_steps=420_000, torso="mlp", num_envs=8, rollout_len=30, batch_size=8, target_update=67,
                   learning_starts=5_000, eps_steps=150_000, buffer_size=20_000, grad_steps=4)
 _VALUE_FAST = dict(total_steps=48_000, num_envs=8, rollout_len=30, target_update=20, learning_starts=2_400,
                    eps_steps=18_000)

@@ -27,10 +27,12 @@ bench: bench-env bench-train
 bench-env: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_env
 
-# BENCH_ARGS, e.g. "--jaxmarl-repo /path/to/JaxMARL --quick" (part b needs a checkout of FLAIROx/JaxMARL)
+# BENCH_ARGS, e.g. "--jaxmarl-repo /path/to/JaxMARL --quick" (part b needs a checkout of FLAIROx/JaxMARL), go to
+# both modules; PPO_ARGS only to bench_ppo (IPPO), e.g. "--torsos cnn,mlp --seeds 2" (python -m benchmarks.bench_ppo -h)
 bench-train: $(STAMP)
-	$(BIN)/python -c "import jaxmarl, hydra, omegaconf, six" 2>/dev/null || $(BIN)/pip install -q -e ".[bench]"
+	$(BIN)/python -c "import jaxmarl, hydra, omegaconf, six, distrax" 2>/dev/null || $(BIN)/pip install -q -e ".[bench]"
 	$(BIN)/python -m benchmarks.bench_train $(BENCH_ARGS)
+	$(BIN)/python -m benchmarks.bench_ppo $(BENCH_ARGS) $(PPO_ARGS)
 
 gif: $(STAMP)
 	$(BIN)/python -m envs_jax.render pursuit --out pursuit.gif

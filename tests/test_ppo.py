@@ -92,6 +92,28 @@ def test_padding_with_inactive_slots_changes_nothing(algo):
 
 
 @pytest.mark.parametrize("algo", ["ippo", "mappo"])
+def test_networks_applied_per_row_match_the_batched_ones(algo):
+    # without agent ids the feed-forward actor and critic run on 2-D inputs: same loss, gradients and values
+    cfg = PPOConfig(algo=algo, agent_id=False, num_envs=2, rollout_len=4, minibatches=1, torso="mlp")
+    tr = make_train(cfg, envs_jax.make("pursuit", map_size=20, n_max=3, n_wolves=2))
+    assert tr.flat_actor and tr.flat_critic
+    params = jax.jit(tr.init)(jax.random.key(0)).params
+    mb = _batch(tr.base, 2, 1, jax.random.key(1))
+    obs = mb.obs.reshape(2, 4, *mb.obs.shape[1:])  # [2, 4, n, ...]: two leading axes
+
+    def outputs():
+        loss, grads = jax.value_and_grad(lambda p: tr.loss(p, mb)[0])(params)
+        dist = tr.policy(params, obs, jnp.ones((*obs.shape[:3], tr.base.num_actions), bool))
+        return loss, grads, dist.logits, tr.value(params, obs, None, jnp.ones(obs.shape[:3], bool))
+
+    flat = outputs()
+    tr.flat_actor = tr.flat_critic = False
+    batched = outputs()
+    for a, b in zip(jax.tree.leaves(flat), jax.tree.leaves(batched), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("algo", ["ippo", "mappo"])
 def test_learns_the_two_step_optimum(algo):
     env = envs_jax.make("two_step")
     tr = make_train(learner_config("two_step", algo), env)

@@ -215,6 +215,10 @@ class PPOTrainer:
         else:
             self.critic_shape = obs_shape
             self.critic = critic_cls(obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+        # without agent ids the feed-forward networks act on each (sample, agent) row alone: apply them on 2-D
+        # inputs (faster gradients on CPU, same values); the Gaussian heads' shared log-std keeps SpecActor as is
+        self.flat_actor = not self.recurrent and not cfg.agent_id and self.discrete
+        self.flat_critic = not self.recurrent and not cfg.agent_id
         total = self.num_updates * cfg.epochs * cfg.minibatches
         self.total_grad_steps = total
 
@@ -261,9 +265,28 @@ class PPOTrainer:
             return Categorical.from_logits(masked_logits(out, mask))
         return mask_dists(out, mask)
 
+    @staticmethod
+    def _per_row(net, params, x, in_ndim: int):
+        """``net.apply(params, x)`` on ``x [..., *in]`` with the leading axes flattened into one and restored.
+        Only for networks that act on each row alone (feed-forward, no agent ids): XLA on CPU differentiates
+        2-D matmuls ~30% faster than the same matmuls with a ``[batch, agent]`` pair of leading axes."""
+        lead = x.shape[: x.ndim - in_ndim]
+        out = net.apply(params, x.reshape(-1, *x.shape[x.ndim - in_ndim:]))
+        return out.reshape(*lead, *out.shape[1:])
+
+    def _actor_out(self, params, x):
+        if self.flat_actor:
+            return self._per_row(self.actor, params["actor"], x, len(self.base.obs_shape))
+        return self.actor.apply(params["actor"], x)
+
+    def _critic_out(self, params, x):
+        if self.flat_critic:
+            return self._per_row(self.critic, params["critic"], x, len(self.critic_shape))
+        return self.critic.apply(params["critic"], x)
+
     def policy(self, params, obs, mask):
         """Action distributions of the spec's structure (feed-forward); the mask enters the Discrete leaf."""
-        return self._dists(self.actor.apply(params["actor"], self.actor_input(params, obs)), mask)
+        return self._dists(self._actor_out(params, self.actor_input(params, obs)), mask)
 
     def policy_step(self, params, carry, obs, mask, first):
         """One step of the recurrent actor: ``(carry, distributions)``."""
@@ -276,8 +299,7 @@ class PPOTrainer:
 
     def value(self, params, obs, state, active):
         """Values ``[..., n]`` of the feed-forward critic (de-normalised when ``norm_value``)."""
-        return self._denorm_value(params, self.critic.apply(params["critic"], self.critic_in(params, obs, state,
-                                                                                               active)))
+        return self._denorm_value(params, self._critic_out(params, self.critic_in(params, obs, state, active)))
 
     def value_step(self, params, carry, obs, state, active, first, raw: bool = False):
         """One step of the recurrent critic: ``(carry, values)`` (``raw``: as the network outputs them)."""
@@ -407,7 +429,7 @@ class PPOTrainer:
         else:
             dist = self.policy(params, mb.obs, mb.mask)
             logp, ent = log_prob(dist, mb.action), entropy(dist)
-            v = self.critic.apply(params["critic"], self.critic_in(params, mb.obs, mb.state, mb.active))
+            v = self._critic_out(params, self.critic_in(params, mb.obs, mb.state, mb.active))
         act = mb.active
         adv = masked_normalise(mb.adv, act)
         ratio = jnp.exp(logp - mb.logp)

@@ -21,7 +21,7 @@ import pytest
 import envs_jax
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab.config import learner_config
-from jaxmarl_lab.learners.value import Transition, ValueConfig, ValueTrainer, make_train
+from jaxmarl_lab.learners.value import Sequence, Transition, ValueConfig, ValueTrainer, make_train
 from jaxmarl_lab.networks import QMixer
 from jaxmarl_lab.runner import run, train_in_one_call
 from jaxmarl_lab.sweep import seed_keys
@@ -440,6 +440,80 @@ def test_nan_guard_stops_a_diverging_run_naming_the_update(tmp_path):
     assert not np.isfinite(rows[seed][first - 1][name])
 
 
+def _recurrent_seq_batch(tr: ValueTrainer, first: np.ndarray, terminated: np.ndarray, seed: int = 1) -> Sequence:
+    """Stored sequences ``[B, T]`` of the goal world as the rollout builds them: ``next_obs[t] = obs[t + 1]``
+    unless an episode ended at ``t`` (``first[t + 1]``: ``next_obs[t]`` is that episode's last observation)."""
+    rng = np.random.default_rng(seed)
+    b, t = first.shape
+    obs = rng.random((b, t, N, 4)).astype(np.float32)
+    last = rng.random((b, t, N, 4)).astype(np.float32)
+    ends = np.concatenate([first[:, 1:], np.ones((b, 1), bool)], 1)
+    nxt = np.where(ends[..., None, None], last, np.roll(obs, -1, 1))
+    a = tr.base.num_actions
+    trans = Transition(obs=obs, action=rng.integers(0, a, (b, t, N)).astype(np.int32),
+                       reward=rng.normal(size=(b, t, N)).astype(np.float32), active=np.ones((b, t, N), bool),
+                       next_obs=nxt, next_active=np.ones((b, t, N), bool), next_mask=np.ones((b, t, N, a), bool),
+                       terminated=terminated, first=first, state=obs.reshape(b, t, -1),
+                       next_state=nxt.reshape(b, t, -1))
+    h0 = jax.tree.map(lambda z: z + 0.1, tr.initial_carry((b, N)))
+    return Sequence(trans=jax.tree.map(jnp.asarray, trans), h0=h0)
+
+
+@pytest.mark.parametrize("cell", ["gru", "lstm"])
+def test_recurrent_shifted_targets_equal_exact_ones_without_truncations_inside(cell):
+    """seq_targets="shifted" bootstraps from the next stored step: the same loss and gradient as "exact" where
+    episodes end only at sequence ends or by termination; a truncated episode end inside a sequence gets no loss."""
+    kw = dict(algo="qmix", recurrent=cell, hidden=8, mixer_embed=4, hyper_embed=8, num_envs=2, rollout_len=5,
+              buffer_size=40, batch_size=2, torso="mlp")
+    exact = make_train(ValueConfig(**kw), _goal(N))
+    shifted = make_train(ValueConfig(**kw, seq_targets="shifted"), _goal(N))
+    params = exact.init_params(jax.random.key(3), jax.random.key(4), exact.base.reset(jax.random.key(0))[1])
+    target = exact.init_params(jax.random.key(5), jax.random.key(6), exact.base.reset(jax.random.key(0))[1])
+    b, t = 3, 5
+    first = np.zeros((b, t), bool)
+    first[:, 0] = True
+    first[1, 3] = True  # an episode of sequence 1 ends at step 2 ...
+    terminated = np.zeros((b, t), bool)
+    terminated[1, 2] = True  # ... by termination: no bootstrap needed
+    seq = _recurrent_seq_batch(exact, first, terminated)
+    q_e, qn_e = exact._unroll(params, seq)
+    q_s, qn_s = shifted._unroll(params, seq, shifted=True)
+    np.testing.assert_allclose(q_s, q_e, rtol=1e-6, atol=1e-6)
+    keep = np.ones((b, t), bool)
+    keep[1, 2] = False  # the shifted one bootstraps that step from the next episode's first step
+    np.testing.assert_allclose(np.asarray(qn_s)[keep], np.asarray(qn_e)[keep], rtol=1e-5, atol=1e-6)
+    assert exact._unroll(params, seq, with_next=False)[1] is None
+    zero = jax.grad(lambda p: shifted._unroll(p, seq, shifted=True)[1].sum())(params)  # Q_next: no gradient
+    assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(zero))
+    for model in (exact, shifted):
+        assert float(model.loss(params, target, seq, 0.9)[0]) > 0
+    (l_e, _), g_e = jax.value_and_grad(exact.loss, has_aux=True)(params, target, seq, 0.9)
+    (l_s, _), g_s = jax.value_and_grad(shifted.loss, has_aux=True)(params, target, seq, 0.9)
+    np.testing.assert_allclose(l_s, l_e, rtol=1e-5)
+    _assert_trees_close(g_s, g_e, rtol=1e-4, atol=1e-6)
+
+    truncated = _recurrent_seq_batch(exact, first, np.zeros((b, t), bool))  # the same end, now a time limit
+    l_e = float(exact.loss(params, target, truncated, 0.9)[0])
+    l_s = float(shifted.loss(params, target, truncated, 0.9)[0])
+    assert not np.isclose(l_s, l_e, rtol=1e-4)
+    # shifted drops that step: its loss is exact's loss over the other steps (the mean of b * t - 1 squared errors)
+    ok = np.ones((b, t), np.float32)
+    ok[1, 2] = 0.0
+
+    def per_step(model):
+        tr = truncated.trans
+        q, q_next = model._unroll(params, truncated, shifted=model.config.seq_targets == "shifted")
+        q_a = jnp.take_along_axis(q, tr.action[..., None], -1)[..., 0]
+        best = jnp.argmax(q_next, -1)
+        q_t = model._unroll(target, truncated, shifted=model.config.seq_targets == "shifted")[1]
+        q_nt = jnp.take_along_axis(q_t, best[..., None], -1)[..., 0]
+        act = tr.active.astype(jnp.float32)
+        y = tr.reward.sum(-1) + 0.9 * model.mix(target, q_nt, tr.next_obs, tr.next_state, act)
+        return (y - model.mix(params, q_a, tr.obs, tr.state, act)) ** 2
+
+    np.testing.assert_allclose(l_s, float((per_step(exact) * ok).sum() / ok.sum()), rtol=1e-5)
+
+
 # ============================================================================ bad configs
 
 
@@ -460,6 +534,17 @@ def test_nan_guard_stops_a_diverging_run_naming_the_update(tmp_path):
         ({"eps_start": 0.1, "eps_end": 0.5}, "eps_end"),
         ({"target_update": 0}, "target_update"),
         ({"eps_schedule": "cosine"}, "eps_schedule"),
+        ({"optimizer": "radamw"}, "optimizer"),
+        ({"anneal_lr": 1}, "anneal_lr"),
+        ({"mixer_init_scale": 0.0}, "mixer_init_scale"),
+        ({"mixer_init_scale": -1e-3}, "mixer_init_scale"),
+        ({"mlp_layers": 0}, "mlp_layers"),
+        ({"seq_targets": "next"}, "seq_targets"),
+        ({"seq_targets": "shifted"}, "seq_targets"),  # recurrent="none"
+        ({"agent_init": "xavier"}, "agent_init"),
+        ({"agent_id_at": "input"}, "agent_id_at"),
+        ({"agent_init": "orthogonal", "algo": "manager"}, "agent_init"),
+        ({"agent_id_at": "obs", "algo": "dqn", "share_params": False}, "agent_id_at"),
     ],
 )
 def test_bad_config_values_raise_naming_the_field(kwargs, field):
@@ -487,6 +572,57 @@ def test_bad_torso_is_refused_when_building():
 def test_trainer_counts_updates_from_the_config():
     tr = ValueTrainer(ValueConfig(num_envs=4, rollout_len=8, total_steps=1000), envs_jax.make("two_step"))
     assert (tr.steps_per_update, tr.num_updates, tr.n) == (32, 31, 2)
+
+
+def test_radam_and_annealed_lr_decay_linearly_to_zero_from_the_swept_lr():
+    cfg = ValueConfig(algo="vdn", optimizer="radam", anneal_lr=True, num_envs=4, rollout_len=2, total_steps=4 * 2 * 8,
+                      buffer_size=64, batch_size=4, learning_starts=0, torso="mlp", hidden=8)
+    tr = make_train(cfg, envs_jax.make("two_step"))
+    state, metrics = jax.jit(tr.train)(jax.random.key(0), {"lr": 2e-3})
+    assert np.isfinite(np.asarray(metrics["loss"])).all()
+    # the lr the last update stepped with: 2e-3 * (1 - 7 / 8); the state's swept lr itself is kept
+    np.testing.assert_allclose(float(state.opt[1].hyperparams["learning_rate"]), 2e-3 / 8, rtol=1e-5)
+    np.testing.assert_allclose(float(state.hp["lr"]), 2e-3, rtol=1e-6)
+    plain = make_train(dataclasses.replace(cfg, anneal_lr=False), envs_jax.make("two_step"))
+    np.testing.assert_allclose(float(jax.jit(plain.train)(jax.random.key(0), {"lr": 2e-3})[0]
+                                     .opt[1].hyperparams["learning_rate"]), 2e-3, rtol=1e-6)
+
+
+def test_agent_ids_in_the_observation_and_orthogonal_agent_kernels():
+    env = _goal(N)
+    ts = env.reset(jax.random.key(0))[1]
+    for rec in ("none", "gru"):
+        tr = make_train(ValueConfig(algo="vdn", recurrent=rec, torso="mlp", hidden=16, mlp_layers=1,
+                                    agent_init="orthogonal", agent_id_at="obs"), env)
+        p = tr.init_params(jax.random.key(1), jax.random.key(2), ts)["agent"]["params"]
+        first = p["MLP_0"]["Dense_0"]["kernel"]
+        assert first.shape == (4 + N, 16)  # the observation and the one-hot id, into the first layer
+        np.testing.assert_allclose(first @ first.T, np.eye(4 + N), atol=1e-5)  # orthogonal(1.0): orthonormal rows
+        head = p["Dense_0"]["kernel"]
+        np.testing.assert_allclose(head.T @ head, np.eye(head.shape[1]), atol=1e-5)
+        assert len(p["MLP_0"]) == 1 and ("GRUCell_0" in p) == (rec == "gru")
+        q = tr.q_values({"agent": {"params": p}}, ts.obs, ts.active) if rec == "none" else tr.q_step(
+            {"agent": {"params": p}}, tr.initial_carry((N,)), ts.obs, jnp.asarray(True))[1]
+        assert q.shape == (N, env.num_actions) and not np.allclose(q[0], q[1])  # same obs layout, other ids
+    with pytest.raises(ValueError, match="agent_id_at"):
+        make_train(ValueConfig(algo="dqn", agent_id_at="obs", torso="cnn"), envs_jax.make("pursuit", n_wolves=2))
+
+
+def test_mixer_init_scale_and_mlp_layers():
+    env = _goal(N)
+    base = dict(algo="qmix", torso="mlp", hidden=16, mixer_embed=8, hyper_embed=12)
+    ts = env.reset(jax.random.key(0))[1]
+    flax_init = make_train(ValueConfig(**base), env).init_params(jax.random.key(1), jax.random.key(2), ts)
+    small = make_train(ValueConfig(**base, mixer_init_scale=1e-3, mlp_layers=1), env)
+    params = small.init_params(jax.random.key(1), jax.random.key(2), ts)
+    kernels = [x for path, x in jax.tree_util.tree_flatten_with_path(params["mixer"])[0]
+               if jax.tree_util.keystr(path).endswith("['kernel']")]
+    assert len(kernels) == 7  # W1 and W2 hypernetworks (2 layers each), b1, V (2 layers)
+    for k in kernels:  # orthogonal of scale 1e-3: the smaller side's vectors have norm 1e-3 and are orthogonal
+        m = k if k.shape[0] >= k.shape[1] else k.T
+        np.testing.assert_allclose(m.T @ m, 1e-6 * np.eye(m.shape[1]), atol=1e-9)
+    assert jax.tree.structure(params["mixer"]) == jax.tree.structure(flax_init["mixer"])
+    assert len(params["agent"]["params"]["MLP_0"]) == 1 and len(flax_init["agent"]["params"]["MLP_0"]) == 2
 
 
 # ============================================================================ packaging

@@ -28,7 +28,12 @@ rollout of ``rollout_len`` steps as one sequence with the hidden state the agent
 at its start (R2D2's stored state); the loss unrolls the online and target networks
 over the sequence from that state, resetting at episode starts, and bootstraps each
 step from the cell applied to its own next observation (the true last observation of
-an episode, not the next episode's first).
+an episode, not the next episode's first). ``seq_targets="shifted"`` bootstraps from the
+next stored step instead (R2D2 / JaxMARL: one cell step per stored step, not two; the
+same loss where sequences hold no time-limit end before their last step).
+
+Optimisers: ``adam``, ``rmsprop`` or ``radam``, gradients clipped by global norm;
+``anneal_lr`` decays the learning rate linearly to 0 over the run's updates.
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ from jaxmarl_lab.learners import evaluate
 from jaxmarl_lab.learners.common import clipped_optimizer
 from jaxmarl_lab.learners.onpolicy import masked_mean
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
+from jaxmarl_lab.networks.agents import ID_AT, INITS
+from jaxmarl_lab.networks.torsos import torso_kind
 
 ALGOS = ("dqn", "vdn", "qmix", "manager")
 
@@ -66,7 +73,8 @@ class ValueConfig:
     learning_starts: int = 1_000  # env-steps before learning
     gamma: float = 0.99
     lr: float = 5e-4
-    optimizer: str = "adam"  # adam | rmsprop
+    optimizer: str = "adam"  # adam | rmsprop | radam
+    anneal_lr: bool = False  # decay the learning rate linearly to 0 over the run's updates
     max_grad_norm: float = 10.0
     eps_start: float = 1.0
     eps_end: float = 0.05
@@ -80,14 +88,24 @@ class ValueConfig:
     hidden: int = 64
     mixer_embed: int = 32
     hyper_embed: int = 64
+    mixer_init_scale: float | None = None  # qmix: orthogonal init of this scale for the mixer's kernels; None: flax's
+    mlp_layers: int = 2  # dense layers of the MLP torso
+    agent_init: str = "lecun"  # shared agents' torso and Q-head kernels: lecun (flax's lecun_normal) | orthogonal
+    agent_id_at: str = "features"  # shared agents' one-hot id joins: features (the torso's output) | obs (MLP torso)
     recurrent: str = "none"  # none | gru | lstm
+    # recurrent: what each stored step bootstraps from. "exact": the agents' cell applied to the step's own next
+    # observation (also at episode ends inside a sequence); "shifted": the next stored step of the sequence
+    # (R2D2 / JaxMARL; one cell application per step instead of two), the last step its own next observation, and
+    # a step whose episode was truncated before the sequence's last step gets no loss. Both give the same loss
+    # where stored sequences never hold a truncated episode end before their last step.
+    seq_targets: str = "exact"
     algos: ClassVar[tuple[str, ...]] = ALGOS  # the algo names this config accepts
 
     def __post_init__(self) -> None:
         if self.algo not in self.algos:
             raise ValueError(f"algo must be one of {self.algos}, got {self.algo!r}")
         for f in ("num_envs", "rollout_len", "total_steps", "buffer_size", "batch_size", "grad_steps", "hidden",
-                  "eps_steps"):
+                  "eps_steps", "mlp_layers"):
             v = getattr(self, f)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{f} must be a positive integer, got {v!r}")
@@ -95,8 +113,13 @@ class ValueConfig:
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.optimizer not in ("adam", "rmsprop"):
-            raise ValueError(f"optimizer must be 'adam' or 'rmsprop', got {self.optimizer!r}")
+        if self.optimizer not in ("adam", "rmsprop", "radam"):
+            raise ValueError(f"optimizer must be 'adam', 'rmsprop' or 'radam', got {self.optimizer!r}")
+        if not isinstance(self.anneal_lr, bool):
+            raise ValueError(f"anneal_lr must be True or False, got {self.anneal_lr!r}")
+        if self.mixer_init_scale is not None and not (isinstance(self.mixer_init_scale, int | float)
+                                                      and self.mixer_init_scale > 0):
+            raise ValueError(f"mixer_init_scale must be None or > 0, got {self.mixer_init_scale!r}")
         if self.eps_schedule not in ("linear", "exponential"):
             raise ValueError(f"eps_schedule must be 'linear' or 'exponential', got {self.eps_schedule!r}")
         if not (0 <= self.eps_end <= self.eps_start <= 1):
@@ -109,6 +132,18 @@ class ValueConfig:
             raise ValueError("share_params=False is only supported with algo='dqn'")
         if self.recurrent not in ("none", "gru", "lstm"):
             raise ValueError(f"recurrent must be 'none', 'gru' or 'lstm', got {self.recurrent!r}")
+        if self.agent_init not in INITS:
+            raise ValueError(f"agent_init must be one of {INITS}, got {self.agent_init!r}")
+        if self.agent_id_at not in ID_AT:
+            raise ValueError(f"agent_id_at must be one of {ID_AT}, got {self.agent_id_at!r}")
+        if (self.agent_init, self.agent_id_at) != ("lecun", "features") and (self.algo == "manager"
+                                                                            or not self.share_params):
+            raise ValueError("agent_init / agent_id_at are for the shared agent networks (share_params=True, "
+                             "algo in dqn/vdn/qmix)")
+        if self.seq_targets not in ("exact", "shifted"):
+            raise ValueError(f"seq_targets must be 'exact' or 'shifted', got {self.seq_targets!r}")
+        if self.seq_targets == "shifted" and self.recurrent == "none":
+            raise ValueError("seq_targets='shifted' is for recurrent agents (recurrent='gru' or 'lstm')")
         if self.recurrent != "none" and (self.algo == "manager" or not self.share_params):
             raise ValueError("recurrent agents need share_params=True and algo in dqn/vdn/qmix")
 
@@ -169,17 +204,24 @@ class ValueTrainer:
         self.n = env.n_max
         self.steps_per_update = cfg.num_envs * cfg.rollout_len
         self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
+        self.update_offset = 0  # where this trainer's updates start in a longer run (anneal_lr restarts per stage)
         obs_shape = tuple(env.obs_shape)
         self.recurrent = cfg.recurrent != "none"
+        layers = cfg.mlp_layers
+        if cfg.agent_id_at == "obs" and torso_kind(cfg.torso, obs_shape) != "mlp":
+            raise ValueError(f"agent_id_at='obs' needs the MLP torso; torso={cfg.torso!r} on observations "
+                             f"{obs_shape} is not")
+        shared = dict(kernels=cfg.agent_init, id_at=cfg.agent_id_at)
         if cfg.algo == "manager":
-            self.net = ManagerQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden)
+            self.net = ManagerQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, layers)
         elif self.recurrent:
-            self.net = RecurrentQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, cfg.recurrent)
+            self.net = RecurrentQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, cfg.recurrent,
+                                  layers, **shared)
         elif cfg.share_params:
-            self.net = AgentQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+            self.net = AgentQ(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, layers, **shared)
         else:
-            self.net = PerAgentQ(env.num_actions, obs_shape, self.n, cfg.torso, cfg.hidden)
-        self.mixer = QMixer(cfg.mixer_embed, cfg.hyper_embed) if cfg.algo == "qmix" else None
+            self.net = PerAgentQ(env.num_actions, obs_shape, self.n, cfg.torso, cfg.hidden, layers)
+        self.mixer = QMixer(cfg.mixer_embed, cfg.hyper_embed, cfg.mixer_init_scale) if cfg.algo == "qmix" else None
         # rmsprop with optax's default decay 0.9 (COMA has pymarl's 0.99)
         self.tx = clipped_optimizer(cfg.optimizer, cfg.lr, cfg.max_grad_norm, rmsprop_decay=0.9)
         items = cfg.buffer_size // cfg.rollout_len if self.recurrent else cfg.buffer_size  # sequences or steps
@@ -319,26 +361,41 @@ class ValueTrainer:
             items = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), trans)
         return s.replace(env_state=env_state, ts=ts, key=key, hidden=hidden, first=first), items, mean_ret, n_done
 
-    def _unroll(self, params, seq: Sequence):
-        """Q of every step and of every step's own next observation, ``[B, T, n, A]`` twice."""
+    def _unroll(self, params, seq: Sequence, with_next: bool = True, shifted: bool = False):
+        """Q of every step ``[B, T, n, A]`` and, without gradient, of every step's own next observation
+        (``shifted``: of the next stored step, and the last step's own next observation; ``None`` without
+        ``with_next``). One step at a time: on 2 CPU cores the small per-step matmuls run faster inside the
+        scan than the same work batched over every step outside it (measured)."""
         tr = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq.trans)  # time-major
+        no_reset = jnp.zeros_like(tr.first[0])
 
         def f(carry, x):
             obs, first, nxt = x
             carry, q = self.q_step(params, carry, obs, first)
-            _, q_next = self.q_step(params, carry, nxt, jnp.zeros_like(first))
-            return carry, (q, q_next)
+            if shifted or not with_next:
+                return carry, (q, None)
+            return carry, (q, jax.lax.stop_gradient(self.q_step(params, carry, nxt, no_reset)[1]))
 
-        _, (q, q_next) = jax.lax.scan(f, seq.h0, (tr.obs, tr.first, tr.next_obs))
-        return jnp.swapaxes(q, 0, 1), jnp.swapaxes(q_next, 0, 1)
+        nxt = None if shifted or not with_next else tr.next_obs
+        carry, (q, q_next) = jax.lax.scan(f, seq.h0, (tr.obs, tr.first, nxt))
+        if with_next and shifted:
+            last = self.q_step(params, carry, tr.next_obs[-1], no_reset)[1]
+            q_next = jax.lax.stop_gradient(jnp.concatenate([q[1:], last[None]], 0))
+        batch_major = lambda x: None if x is None else jnp.swapaxes(x, 0, 1)  # noqa: E731
+        return batch_major(q), batch_major(q_next)
 
     def loss(self, params, target, batch, gamma):
         """Masked TD loss of one sampled batch: ``Transition``s ``[B, n, ...]`` or ``Sequence``s ``[B, T, ...]``."""
         cfg = self.config
+        ok = None  # [B, T] steps that get a loss (seq_targets="shifted")
         if self.recurrent:
-            q, q_next_online = self._unroll(params, batch)
-            q_next_t = self._unroll(target, batch)[1]
+            shifted = cfg.seq_targets == "shifted"
+            q, q_next_online = self._unroll(params, batch, with_next=cfg.double_q, shifted=shifted)
+            q_next_t = self._unroll(target, batch, shifted=shifted)[1]
             batch = batch.trans
+            if shifted:  # a truncated episode end before the last step: its bootstrap is not in the sequence
+                cut = batch.first[:, 1:] & ~batch.terminated[:, :-1]
+                ok = jnp.concatenate([~cut, jnp.ones_like(cut[:, :1])], 1).astype(jnp.float32)
         else:
             q = self.q_values(params, batch.obs, batch.active)
             q_next_t = self.q_values(target, batch.next_obs, batch.next_active)
@@ -352,13 +409,14 @@ class ValueTrainer:
         cont = gamma * (1.0 - batch.terminated.astype(jnp.float32))
         if cfg.algo == "dqn":
             y = batch.reward + cont[..., None] * nxt_act * q_next
-            td = (y - q_a) * act
-            return (td**2).sum() / jnp.maximum(act.sum(), 1.0), q_a
+            w = act if ok is None else act * ok[..., None]
+            td = (y - q_a) * w
+            return (td**2).sum() / jnp.maximum(w.sum(), 1.0), q_a
         q_tot = self.mix(params, q_a, batch.obs, batch.state, act)
         q_tot_next = jax.lax.stop_gradient(
             self.mix(target, q_next, batch.next_obs, batch.next_state, nxt_act))
         y = (batch.reward * act).sum(-1) + cont * q_tot_next
-        valid = act.max(-1)
+        valid = act.max(-1) if ok is None else act.max(-1) * ok
         return (((y - q_tot) * valid) ** 2).sum() / jnp.maximum(valid.sum(), 1.0), q_a
 
     @staticmethod
@@ -370,6 +428,9 @@ class ValueTrainer:
     def update(self, s: ValueState) -> tuple[ValueState, dict]:
         """One update: rollout, store, ``grad_steps`` gradient steps, target update."""
         cfg = self.config
+        if cfg.anneal_lr:  # linear to 0 over this trainer's updates, from the state's (maybe swept) lr
+            frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
+            s.opt[1].hyperparams["learning_rate"] = s.hp["lr"] * frac
         s, trans, mean_ret, n_done = self._rollout(s)
         buffer = self.buffer.add(s.buffer, trans)
         steps = s.steps + self.steps_per_update

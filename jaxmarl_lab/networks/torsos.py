@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -13,12 +13,14 @@ class MLP(nn.Module):
 
     hidden: Sequence[int] = (64, 64)
     obs_ndim: int = 1
+    kernel_init: Callable | None = None  # None: flax's default (lecun_normal)
 
     @nn.compact
     def __call__(self, x):
         x = x.reshape(*x.shape[: x.ndim - self.obs_ndim], -1)
+        kw = {} if self.kernel_init is None else {"kernel_init": self.kernel_init}
         for h in self.hidden:
-            x = nn.relu(nn.Dense(h)(x))
+            x = nn.relu(nn.Dense(h, **kw)(x))
         return x
 
 
@@ -55,12 +57,18 @@ class CNN(nn.Module):
         return nn.relu(nn.Dense(self.hidden)(x))
 
 
-def make_torso(kind: str, hidden: int, obs_shape: tuple[int, ...]) -> nn.Module:
-    """``"mlp"`` (any observation) or ``"cnn"`` (``[H, W, C]`` views); ``"auto"`` picks by rank."""
-    if kind == "auto":
-        kind = "cnn" if len(obs_shape) == 3 else "mlp"
+def torso_kind(kind: str, obs_shape: tuple[int, ...]) -> str:
+    """``kind`` with ``"auto"`` resolved by the observations' rank (``"cnn"`` for ``[H, W, C]``)."""
+    return ("cnn" if len(obs_shape) == 3 else "mlp") if kind == "auto" else kind
+
+
+def make_torso(kind: str, hidden: int, obs_shape: tuple[int, ...], mlp_layers: int = 2,
+               kernel_init: Callable | None = None) -> nn.Module:
+    """``"mlp"`` (any observation; ``mlp_layers`` dense layers of ``hidden`` units, ``kernel_init`` for
+    their kernels, None: flax's) or ``"cnn"`` (``[H, W, C]`` views); ``"auto"`` picks by rank."""
+    kind = torso_kind(kind, obs_shape)
     if kind == "mlp":
-        return MLP(hidden=(hidden, hidden), obs_ndim=len(obs_shape))
+        return MLP(hidden=(hidden,) * mlp_layers, obs_ndim=len(obs_shape), kernel_init=kernel_init)
     if kind == "cnn":
         if len(obs_shape) != 3:
             raise ValueError(f"torso='cnn' needs [H, W, C] observations, got shape {obs_shape}")

@@ -24,7 +24,9 @@ b. JaxMARL's own ``baselines/QLearning/qmix_rnn.py`` (from a checkout given with
    512 greedy episodes at the end. Things JaxMARL's config uses that our config space
    lacks are listed in the results.
 
-Results go to ``benchmarks/results/train.json`` (written atomically).
+Results go to ``benchmarks/results/train.json`` (written atomically, with the load average
+before and after each part-b run). ``--skip-a`` / ``--skip-b`` run one part and keep the other
+part's last results (``kept_from_previous_run``: the machine state they were measured in).
 """
 
 from __future__ import annotations
@@ -196,7 +198,7 @@ def jaxmarl_alg_config(repo: Path) -> dict:
 
 
 def mapped_config(jm: dict, total: int) -> tuple[ValueConfig, list[str]]:
-    """Our QMIX-GRU config with JaxMARL's hyperparameters, and what could not be mapped."""
+    """Our QMIX-GRU config with JaxMARL's hyperparameters, and what could not be mapped (or differs)."""
     steps = int(jm["NUM_STEPS"])
     cfg = ValueConfig(
         algo="qmix", recurrent="gru", torso="mlp", agent_id=True, double_q=True,
@@ -204,26 +206,32 @@ def mapped_config(jm: dict, total: int) -> tuple[ValueConfig, list[str]]:
         buffer_size=int(jm["BUFFER_SIZE"]) * steps,  # JaxMARL's BUFFER_SIZE counts rollouts of NUM_STEPS steps
         batch_size=int(jm["BUFFER_BATCH_SIZE"]),  # rollouts (sequences) per batch in both
         grad_steps=int(jm["NUM_EPOCHS"]), learning_starts=int(jm["LEARNING_STARTS"]),
-        gamma=float(jm["GAMMA"]), lr=float(jm["LR"]), optimizer="adam", max_grad_norm=float(jm["MAX_GRAD_NORM"]),
+        gamma=float(jm["GAMMA"]), lr=float(jm["LR"]), optimizer="radam",
+        anneal_lr=bool(jm.get("LR_LINEAR_DECAY", False)), max_grad_norm=float(jm["MAX_GRAD_NORM"]),
         eps_start=float(jm["EPS_START"]), eps_end=float(jm["EPS_FINISH"]),
         eps_steps=max(1, int(float(jm["EPS_DECAY"]) * total)), eps_schedule="linear",
         target_update=float(jm["TARGET_UPDATE_INTERVAL"]) if float(jm["TAU"]) == 1.0 else float(jm["TAU"]),
         hidden=int(jm["HIDDEN_SIZE"]), mixer_embed=int(jm["MIXER_EMBEDDING_DIM"]),
         hyper_embed=int(jm["MIXER_HYPERNET_HIDDEN_DIM"]),
+        mixer_init_scale=float(jm["MIXER_INIT_SCALE"]) if jm.get("MIXER_INIT_SCALE") else None,
+        # JaxMARL's RNNQNetwork: the one-hot id appended to the obs, one orthogonal(1.0) dense layer, the GRU
+        # (flax's initialisers), an orthogonal(1.0) Q head
+        mlp_layers=1, agent_id_at="obs", agent_init="orthogonal",
+        # JaxMARL bootstraps each step from the next step of the same rollout; on MPE every stored sequence is one
+        # whole 26-step episode (rollout_len = episode length, from a reset), so "shifted" gives the same loss as
+        # "exact" with one GRU step per stored step instead of two
+        seq_targets="shifted",
     )
     gaps = [
-        "optimizer: JaxMARL uses optax.radam; ours has adam/rmsprop (adam used)",
-        f"LR_LINEAR_DECAY={jm.get('LR_LINEAR_DECAY')}: JaxMARL decays lr linearly to 1e-10; ours is constant",
-        f"MIXER_INIT_SCALE={jm.get('MIXER_INIT_SCALE')}: JaxMARL's orthogonal init (agent and mixer) is not "
-        "configurable here (flax defaults)",
-        "rollouts: JaxMARL resets every env at the start of each update (one whole episode per rollout); ours "
-        "keeps the envs running across updates (auto-reset) and stores rollout_len-step sequences with their "
-        "start carry",
-        "time limit: JaxMARL's targets treat the MPE time limit as terminal; ours bootstraps it (truncated)",
-        "loss: JaxMARL averages over every step of the rollout; ours masks by active agents (all active in MPE)",
-        "agent ids: JaxMARL appends the one-hot id to the obs before the first layer; ours joins it after the torso",
+        "time limit: JaxMARL drops the last step of every 26-step episode from its loss (rewards[:-1] against "
+        "Q_tot[1:]); ours keeps it and bootstraps it from its final observation (truncated)",
+        f"LR_LINEAR_DECAY: JaxMARL's schedule counts gradient steps (from LEARNING_STARTS) to 1e-10; anneal_lr "
+        f"counts updates to 0 (lr {100 * int(jm['LEARNING_STARTS']) / max(total, 1):.0f}% of LR lower throughout)",
         "TEST_DURING_TRAINING: JaxMARL evaluates 512 greedy episodes every 5% of updates inside its timed run "
         "(~20 x 512 x 30 forward-only env-steps); ours evaluates once after training, untimed",
+        "equivalent on MPE, not a gap: JaxMARL resets every env at the start of each update, ours keeps the envs "
+        "running (auto-reset), which with rollout_len = episode length also starts every rollout at a reset; "
+        "JaxMARL averages the loss over all steps, ours over active agents (all active in MPE)",
     ]
     if jm.get("REW_SCALE", 1) != 1:
         gaps.append(f"REW_SCALE={jm['REW_SCALE']} has no counterpart")
@@ -338,11 +346,15 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
                                      f"updates, and {GREEDY_EPISODES} greedy episodes at the end"}
     if repo is not None:
         con.print(f"  JaxMARL qmix_rnn.py, ql_rnn_mpe, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s) ...")
+        load0 = os.getloadavg()
         out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds)
+        theirs["load_average_before"], theirs["load_average_after"] = load0, os.getloadavg()
         con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
                   f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
     con.print(f"  ours QMIX-GRU on JaxMARLEnv({MPE}), same budget ...")
+    load0 = os.getloadavg()
     out["ours"] = ours = run_ours(cfg, seeds)
+    ours["load_average_before"], ours["load_average_after"] = load0, os.getloadavg()
     con.print(f"    {ours['env_steps_per_s']:,.0f} env-steps/s, run {ours['run_s']:.1f}s "
               f"(compile {ours['compile_s']:.1f}s), return {ours['train_return']:.2f}")
     if "jaxmarl" in out:
@@ -388,6 +400,14 @@ def main(argv: list[str] | None = None) -> dict:
         "memory_note": "peak_rss_mb: ru_maxrss of a child process running only that learner (jax's "
                        "memory_stats() is None on CPU); xla_*_mb: compiled.memory_analysis() of the chunk",
     }
+    # a run of one part keeps the other part's last results (with the machine state they were measured in)
+    previous = json.loads(RESULTS.read_text()) if (args.skip_a or args.skip_b) and RESULTS.exists() else {}
+    for key, skipped in (("pursuit", args.skip_a), ("vs_jaxmarl", args.skip_b)):
+        if skipped and key in previous:
+            results[key] = previous[key]
+            kept = previous.get("kept_from_previous_run", {}).get(key) or {
+                "machine": previous.get("machine"), "load_average_end": previous.get("load_average_end")}
+            results.setdefault("kept_from_previous_run", {})[key] = kept
     learners = [] if args.skip_a else [n for n in args.learners.split(",") if n]
     rows = []
     for name in learners:
@@ -398,7 +418,8 @@ def main(argv: list[str] | None = None) -> dict:
         rows.append(r)
         con.print(f"    {r['agent_steps_per_s']:,.0f} agent-steps/s, {r['updates_per_s']:.2f} updates/s, "
                   f"compile {r['compile_s']:.1f}s, peak RSS {r['peak_rss_mb']:,.0f} MB")
-    results["pursuit"] = rows
+    if not args.skip_a:
+        results["pursuit"] = rows
     if rows:
         _write(results)
         t = Table(title=f"training on pursuit, 20 wolves, {rows[0]['config']['num_envs']} envs x "

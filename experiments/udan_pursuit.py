@@ -172,7 +172,7 @@ PROFILES: dict[str, Profile] = {
         name="full", seeds=2, counts=(10, 15, 20), udan_wolves=(8, 20), eval_episodes=32, budget_s=3600,
         gif_steps=300,
         learner={"dqn": _VALUE_FULL, "vdn": _VALUE_FULL, "qmix": _VALUE_FULL,
-                 "coma": dict(total_steps=420_000, critic_hidden=64), "udan": _UDAN_FULL},
+                 "coma": dict(total_steps=420_000, critic_hidden=32), "udan": _UDAN_FULL},
     ),
     "fast": Profile(
         name="fast", seeds=2, counts=(10,), udan_wolves=(8, 20), eval_episodes=16, budget_s=180, gif_steps=100,
@@ -1327,6 +1327,8 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
 
 def _cli() -> int:
     os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    if "--xla_cpu_multi_thread_eigen" not in os.environ["XLA_FLAGS"]:  # one thread per seed's device: 5-9% faster
+        os.environ["XLA_FLAGS"] += " --xla_cpu_multi_thread_eigen=false"  # updates (measured, full profile)
     argv = sys.argv[1:]
     if not any(a == "--no-cache" or a.startswith("--cache") for a in argv):
         argv = ["--cache", str(DEFAULT_CACHE), *argv]

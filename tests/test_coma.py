@@ -148,6 +148,9 @@ def test_critic_input_zeroes_own_and_inactive_action_blocks():
     assert not np.allclose(q[1], q_own[1])  # agent 1 sees it
     q_off = qv(jnp.asarray([1, 3, 0]))  # inactive agent 2's action changes
     np.testing.assert_array_equal(q_off, q)
+    # the block-by-block first layer is the critic on the concatenated input
+    np.testing.assert_allclose(q, tr.critic.apply(params, tr.critic_input(obs, state, action, active)), rtol=1e-5,
+                               atol=1e-6)
 
 
 # ============================================================================ TD(lambda) targets

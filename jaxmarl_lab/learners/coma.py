@@ -188,6 +188,15 @@ class COMATrainer:
     def _prep(self, obs):
         return obs.astype(jnp.float32) * self.base.obs_scale
 
+    def _critic_parts(self, obs, state, active):
+        """The critic's observation blocks: ``state [..., S]`` (or the masked mean of the observations)
+        and the flat own observations ``[..., n, F]``."""
+        flat = self._prep(obs).reshape(*obs.shape[: obs.ndim - len(self.base.obs_shape)], -1)  # [..., n, F]
+        if state is None:
+            w = active[..., None].astype(jnp.float32)
+            return (flat * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0), flat
+        return state.reshape(*state.shape[: state.ndim - len(self.base.state_shape)], -1).astype(jnp.float32), flat
+
     def critic_input(self, obs, state, action, active):
         """Per-agent critic inputs ``[..., n, critic_dim]``: ``[state | own obs | others' actions | id]``.
 
@@ -195,13 +204,8 @@ class COMATrainer:
         mean of the observations), ``action`` int ``[..., n]``, ``active`` bool ``[..., n]``.
         """
         n, a_dim = self.n, self.num_actions
-        flat = self._prep(obs).reshape(*obs.shape[: obs.ndim - len(self.base.obs_shape)], -1)  # [..., n, F]
+        g, flat = self._critic_parts(obs, state, active)
         lead = flat.shape[:-2]
-        if state is None:
-            w = active[..., None].astype(jnp.float32)
-            g = (flat * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
-        else:
-            g = state.reshape(*state.shape[: state.ndim - len(self.base.state_shape)], -1).astype(jnp.float32)
         g = jnp.broadcast_to(g[..., None, :], (*lead, n, g.shape[-1]))
         joint = jax.nn.one_hot(action, a_dim) * active[..., None].astype(jnp.float32)  # [..., n, A]
         others = (1.0 - jnp.eye(n))[:, :, None] * joint[..., None, :, :]  # [..., n (who), n (whose), A]
@@ -210,8 +214,17 @@ class COMATrainer:
         return jnp.concatenate([g, flat, others, ids], -1)
 
     def q_values(self, critic_params, obs, state, action, active):
-        """``Q_i(s, u^{-i}, .)`` of every slot, ``[..., n, A]``."""
-        return self.critic.apply(critic_params, self.critic_input(obs, state, action, active))
+        """``Q_i(s, u^{-i}, .)`` of every slot, ``[..., n, A]``: the critic on :meth:`critic_input`,
+        its first layer computed block by block (the state once per step, the one-hot blocks as
+        kernel rows; 2.4x fewer multiply-adds in pursuit) rather than on the concatenation."""
+        n, a_dim = self.n, self.num_actions
+        kernel, bias = QCritic.first_layer(critic_params)
+        k_g, k_o, k_a, k_id = jnp.split(kernel, np.cumsum([self.state_dim, self.obs_dim, n * a_dim]))
+        g, flat = self._critic_parts(obs, state, active)
+        acted = k_a.reshape(n, a_dim, -1)[jnp.arange(n), action] * active[..., None]  # [..., n (whose), H]
+        others = jnp.einsum("ij,...jh->...ih", 1.0 - jnp.eye(n), acted)  # own and inactive blocks add exact zeros
+        pre = (g @ k_g)[..., None, :] + flat @ k_o + others + k_id + bias
+        return QCritic.head(critic_params, pre)
 
     def policy(self, params, obs, mask, eps=0.0):
         """Log-probabilities ``[..., n, A]`` of the (epsilon-mixed) policy."""
@@ -320,7 +333,10 @@ class COMATrainer:
             updates, opt = self.tx_critic.update(grads, opt, params)
             return (optax.apply_updates(params, updates), opt), loss
 
-        (critic, opt_c), c_l = jax.lax.scan(c_step, (s.params["critic"], s.opt["critic"]), None, cfg.critic_steps)
+        if cfg.critic_steps == 1:  # no scan: XLA shares the loss's forward pass with ``q`` above
+            (critic, opt_c), c_l = c_step((s.params["critic"], s.opt["critic"]), None)
+        else:
+            (critic, opt_c), c_l = jax.lax.scan(c_step, (s.params["critic"], s.opt["critic"]), None, cfg.critic_steps)
         update = s.update + 1
         copy = update % cfg.target_update == 0
         target = jax.tree.map(lambda t, p: jnp.where(copy, p, t), s.target, critic)

@@ -33,7 +33,9 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
   ``max_a Q(o_j, c_j) - max_a Q(o_j, 0)``; gains are min-max normalised over the active agents
   of each step (0.5 for all when they are equal). The classifier gets no gradient into the
   encoder (it is a separate net trained by its own loss, as in the paper); ``leader_coef``
-  weighs it.
+  weighs it. It is trained on every ``leader_every``-th stored step (default T: leaders only
+  matter where groups are rebuilt, and the gain of every would-be leader costs ~20 group
+  exchanges per step against 5 for acting; 19% of a gradient step in pursuit, measured).
 
 Choices where the paper is silent (configurable): ``group_size`` 4 (the paper's pursuit
 value), T = ``group_interval`` 10 steps, ``max_groups`` 5, the gain averaged over a group's
@@ -78,13 +80,15 @@ class UDANConfig(ValueConfig):
     attn_radius: float | None = None  # attention over agents within this distance (positions in [0, 1]); None: all
     leader_coef: float = 1.0
     td_alone_coef: float = 1.0
+    leader_every: int | None = None  # leader loss on every k-th stored step of a sequence; None: group_interval
     algos: ClassVar[tuple[str, ...]] = ("udan",)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.recurrent != "lstm":
             raise ValueError(f"udan's encoder is an LSTM: recurrent must be 'lstm', got {self.recurrent!r}")
-        for f in ("code", "group_size", "group_interval", "max_groups"):
+        for f in ("code", "group_size", "group_interval", "max_groups") + (() if self.leader_every is None
+                                                                          else ("leader_every",)):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{f} must be a positive integer, got {v!r}")
@@ -177,16 +181,19 @@ class UDANTrainer(ValueTrainer):
 
     # ----- learning -------------------------------------------------------------------
     def _encode_seq(self, params, seq):
-        """Encodings of every step and of every step's own next observation, ``[B, T, n, H]`` twice."""
+        """Encodings of every step and of every step's own next observation, ``[B, T, n, H]`` twice.
+
+        Only the LSTM cell is scanned over time: the torso runs once over all observations and
+        the next observations' cell step once over the stored carries (measured 2x faster)."""
         tr = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq.trans)  # time-major
+        h, h_next = (self._net(params, UDANNet.features, self._prep(o)) for o in (tr.obs, tr.next_obs))
 
         def f(carry, x):
-            obs, first, nxt = x
-            carry, e = self._net(params, UDANNet.encode, carry, self._prep(obs), first)
-            _, e_next = self._net(params, UDANNet.encode, carry, self._prep(nxt), jnp.zeros_like(first))
-            return carry, (e, e_next)
+            carry, e = self._net(params, UDANNet.encode_step, carry, *x)
+            return carry, (carry, e)
 
-        _, (e, e_next) = jax.lax.scan(f, seq.h0["lstm"], (tr.obs, tr.first, tr.next_obs))
+        _, (carries, e) = jax.lax.scan(f, seq.h0["lstm"], (h, tr.first))
+        _, e_next = self._net(params, UDANNet.encode_step, carries, h_next, jnp.zeros_like(tr.first))  # batched
         return jnp.swapaxes(e, 0, 1), jnp.swapaxes(e_next, 0, 1)
 
     def _qs(self, params, e, members, valid):
@@ -234,10 +241,11 @@ class UDANTrainer(ValueTrainer):
         total, q_a = td(q_c, on_c, tg_c)
         if cfg.td_alone_coef:  # a zero weight skips the term's work (known when tracing)
             total = total + cfg.td_alone_coef * td(q_s, on_s, tg_s)[0]
-        if cfg.leader_coef:
-            e_sg = jax.lax.stop_gradient(e)
-            logits = self._net(params, UDANNet.leader, e_sg, self.visible(ex["pos"], tr.active))
-            bce = leader_loss(logits, self.leader_gains(params, e_sg, ex["pos"], tr.active), tr.active)
+        if cfg.leader_coef:  # on every k-th step: leaders only act at group rebuilds (every T steps)
+            every = cfg.group_interval if cfg.leader_every is None else cfg.leader_every
+            e_sg, pos, active = (x[:, ::every] for x in (jax.lax.stop_gradient(e), ex["pos"], tr.active))
+            logits = self._net(params, UDANNet.leader, e_sg, self.visible(pos, active))
+            bce = leader_loss(logits, self.leader_gains(params, e_sg, pos, active), active)
             total = total + cfg.leader_coef * bce
         return total, q_a
 

@@ -76,6 +76,9 @@ class QCritic(nn.Module):
     """Per-agent action values ``[..., n, A]`` from flat per-agent inputs ``[..., n, D]`` (COMA's critic).
 
     A ReLU MLP of ``layers`` x ``hidden`` units, then one output per action of the agent.
+    :meth:`first_layer` and :meth:`head` split its parameters at the first layer's
+    pre-activation, for a caller whose inputs are made of blocks (shared by all agents,
+    one-hot) to compute that layer block by block instead of on the concatenated input.
     """
 
     num_actions: int
@@ -88,6 +91,21 @@ class QCritic(nn.Module):
         for _ in range(self.layers):
             h = nn.relu(nn.Dense(self.hidden)(h))
         return nn.Dense(self.num_actions)(h)
+
+    @staticmethod
+    def first_layer(params: Mapping) -> tuple[Array, Array]:
+        """The first layer's ``(kernel [D, hidden], bias [hidden])`` in ``params`` (from ``init``)."""
+        p = params["params"]["Dense_0"]
+        return p["kernel"], p["bias"]
+
+    @staticmethod
+    def head(params: Mapping, pre: Array) -> Array:
+        """Action values from the first layer's pre-activation ``pre [..., hidden]``."""
+        p = params["params"]
+        h = pre
+        for i in range(1, len(p)):
+            h = jax.nn.relu(h) @ p[f"Dense_{i}"]["kernel"] + p[f"Dense_{i}"]["bias"]
+        return h
 
 
 # ----------------------------------------------------------------------------- action heads for any action spec

@@ -62,17 +62,28 @@ def nearest(pos, active, k: int):
 
 
 class Encoder(nn.Module):
-    """Torso then an LSTM cell, one step: ``(carry, obs, first) -> (carry, e [..., n, H])``."""
+    """Torso then an LSTM cell, one step: ``(carry, obs, first) -> (carry, e [..., n, H])``.
+
+    ``features`` (the torso) and ``step`` (the cell) are also methods of their own, so a
+    sequence runs its torso over every step in one batched call and scans only the cell
+    (the torso's gradient inside the scan was 10x the forward pass, measured).
+    """
 
     obs_shape: tuple[int, ...]
     torso: str = "auto"
     hidden: int = 64
 
-    @nn.compact
-    def __call__(self, carry, obs, first):
-        h = make_torso(self.torso, self.hidden, self.obs_shape)(obs)
+    def setup(self):
+        self.features = make_torso(self.torso, self.hidden, self.obs_shape)
+        self.cell = nn.OptimizedLSTMCell(self.hidden, recurrent_kernel_init=orthogonal())
+
+    def step(self, carry, h, first):
+        """The cell on torso features ``h``, the carry reset where ``first``."""
         carry = jax.tree.map(lambda c: jnp.where(first[..., None, None], 0.0, c), carry)
-        return nn.OptimizedLSTMCell(self.hidden, recurrent_kernel_init=orthogonal())(carry, h)
+        return self.cell(carry, h)
+
+    def __call__(self, carry, obs, first):
+        return self.step(carry, self.features(obs), first)
 
 
 class LeaderHead(nn.Module):
@@ -175,6 +186,12 @@ class UDANNet(nn.Module):
 
     def encode(self, carry, obs, first):
         return self.encoder(carry, obs, first)
+
+    def features(self, obs):
+        return self.encoder.features(obs)
+
+    def encode_step(self, carry, h, first):
+        return self.encoder.step(carry, h, first)
 
     def leader(self, e, visible):
         return self.leader_head(e, visible)

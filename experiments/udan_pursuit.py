@@ -56,7 +56,8 @@ Choices (all in ``config.json``):
   episode of experience, each four gradient steps on 64 transitions (with one step on 32 nothing
   learns to hunt), with the target copied every 67 updates (the pursuit preset's 200 updates of
   80 env-steps); COMA keeps its preset (16 envs x 30 steps, 0.625 updates per episode) with a
-  64-unit critic; GCTDE-UDAN gets the value learners' schedule and MLP torso (8 envs x 30
+  32-unit critic (its per-agent first layer is most of COMA's cost: 64 units would take the
+  estimate past the hour); GCTDE-UDAN gets the value learners' schedule and MLP torso (8 envs x 30
   steps, 1.25 updates per episode), each update four gradient steps on 8 stored 30-step
   sequences (with 16 envs, half the gradient steps per episode, it never learned to hunt).
   Every run's updates per episode are printed and written; ``--set [algo:]key=value``

@@ -159,7 +159,7 @@ def test_leader_loss_matches_a_hand_computed_example():
 def test_config_errors_name_the_field():
     for bad, field in ((dict(group_size=0), "group_size"), (dict(code=7), "code"), (dict(recurrent="gru"),
                        "recurrent"), (dict(leader_threshold=1.0), "leader_threshold"),
-                       (dict(attn_radius=-1.0), "attn_radius")):
+                       (dict(attn_radius=-1.0), "attn_radius"), (dict(leader_every=0), "leader_every")):
         with pytest.raises(ValueError, match=field):
             UDANConfig(**bad)
     with pytest.raises(ValueError, match="positions"):

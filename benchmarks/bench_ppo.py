@@ -38,10 +38,13 @@ Results go to ``benchmarks/results/ppo.json`` (written atomically; ``train.json`
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
-import os
 import platform  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
@@ -59,7 +62,6 @@ from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE, _jaxmarl_version  # noqa: E402
-from benchmarks.xla_env import peer_env  # noqa: E402 (sets XLA_FLAGS, read when JAX starts its backend)
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -278,7 +280,7 @@ def run_jaxmarl(repo: Path, total: int, seeds: int, extra: tuple[str, ...] = (),
         runner.write_text(_JAXMARL_RUNNER)
         overrides = [f"TOTAL_TIMESTEPS={total}", f"NUM_SEEDS={seeds}", f"ENV_NAME={MPE}", "WANDB_MODE=disabled",
                      *extra]
-        env = peer_env(BENCH_LAST=str(LAST))
+        env = {**os.environ, "BENCH_LAST": str(LAST)}
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, str(runner), str(repo), str(out), str(GREEDY_EPISODES), str(repeats),
                                *overrides],

@@ -31,9 +31,12 @@ part's last results (``kept_from_previous_run``: the machine state they were mea
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+
 import argparse  # noqa: E402
 import json  # noqa: E402
-import os
 import platform  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
@@ -50,7 +53,6 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.xla_env import peer_env  # noqa: E402 (sets XLA_FLAGS, read when JAX starts its backend)
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -243,7 +245,7 @@ def run_jaxmarl(repo: Path, total: int, seeds: int) -> dict:
         runner.write_text(_JAXMARL_RUNNER)
         overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={MPE}", "WANDB_MODE=disabled",
                      f"NUM_SEEDS={seeds}", "SEED=0"]
-        env = peer_env(BENCH_LAST=str(LAST))
+        env = {**os.environ, "BENCH_LAST": str(LAST)}
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, str(runner), str(repo), str(out), *overrides], cwd=tmp, env=env,
                               capture_output=True, text=True)

@@ -23,7 +23,6 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -37,6 +36,7 @@ from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks import peers  # noqa: E402
+from benchmarks.common import write_json  # noqa: E402
 from envs_jax.wrappers import AutoReset  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "env.json"
@@ -112,10 +112,7 @@ def time_ours(batch: int, map_size: int = 100, n: int = 20, opponent: str = "ran
 
 
 def _write(results: dict) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    os.replace(tmp, RESULTS)
+    write_json(RESULTS, results)
 
 
 def main(argv: list[str] | None = None) -> dict:

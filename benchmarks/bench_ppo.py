@@ -62,6 +62,7 @@ from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE, _jaxmarl_version  # noqa: E402
+from benchmarks.common import run_child, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -121,14 +122,7 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
 
 def time_ippo_in_child(torso: str, **kw: Any) -> dict:
     """:func:`time_ippo` in a fresh process (its own peak RSS, no compilations of the others)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "r.json"
-        cmd = [sys.executable, "-m", "benchmarks.bench_ppo", "--child", torso, "--child-out", str(out),
-               "--child-kw", json.dumps(kw)]
-        proc = subprocess.run(cmd, cwd=Path(__file__).parent.parent, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"ippo-{torso} failed:\n{proc.stderr[-3000:]}")
-        return json.loads(out.read_text())
+    return run_child("benchmarks.bench_ppo", torso, kw)
 
 
 # ------------------------------------------------------------------------------------------ part b: vs JaxMARL
@@ -420,10 +414,7 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int, profile: int
 
 
 def _write(results: dict) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    os.replace(tmp, RESULTS)
+    write_json(RESULTS, results)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -53,6 +53,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
+from benchmarks.common import run_child, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -122,14 +123,7 @@ def time_learner(name: str, num_envs: int = 256, rollout_len: int = 4, chunk: in
 
 def time_learner_in_child(name: str, **kw: Any) -> dict:
     """:func:`time_learner` in a fresh process (its own peak RSS, no compilations of the others)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "r.json"
-        cmd = [sys.executable, "-m", "benchmarks.bench_train", "--child", name, "--child-out", str(out),
-               "--child-kw", json.dumps(kw)]
-        proc = subprocess.run(cmd, cwd=Path(__file__).parent.parent, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{name} failed:\n{proc.stderr[-3000:]}")
-        return json.loads(out.read_text())
+    return run_child("benchmarks.bench_train", name, kw)
 
 
 # ------------------------------------------------------------------------------------------ part b: vs JaxMARL
@@ -301,10 +295,7 @@ def run_ours(cfg: ValueConfig, seeds: int) -> dict:
 
 
 def _write(results: dict) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    os.replace(tmp, RESULTS)
+    write_json(RESULTS, results)
 
 
 def _jaxmarl_version() -> str | None:

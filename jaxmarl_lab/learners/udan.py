@@ -184,7 +184,7 @@ class UDANTrainer(ValueTrainer):
         """Encodings of every step and of every step's own next observation, ``[B, T, n, H]`` twice.
 
         Only the LSTM cell is scanned over time: the torso runs once over all observations and
-        the next observations' cell step once over the stored carries (measured 2x faster)."""
+        the next observations' cell step once over the stored carries (gradient 1.5x faster, measured)."""
         tr = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq.trans)  # time-major
         h, h_next = (self._net(params, UDANNet.features, self._prep(o)) for o in (tr.obs, tr.next_obs))
 

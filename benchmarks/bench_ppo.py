@@ -47,9 +47,6 @@ import importlib.util  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -62,7 +59,7 @@ from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE, _jaxmarl_version  # noqa: E402
-from benchmarks.common import run_child, write_json  # noqa: E402
+from benchmarks.common import run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -269,25 +266,9 @@ def run_jaxmarl(repo: Path, total: int, seeds: int, extra: tuple[str, ...] = (),
     """JaxMARL's ippo_ff_mpe.py with TOTAL_TIMESTEPS=total, NUM_SEEDS=seeds (and ``extra`` hydra overrides) as a
     subprocess: compile time, the fastest of ``repeats`` runs of the compiled training (wall, and its CPU time),
     returns."""
-    with tempfile.TemporaryDirectory() as tmp:
-        runner, out = Path(tmp) / "run_jaxmarl_ippo.py", Path(tmp) / "out.json"
-        runner.write_text(_JAXMARL_RUNNER)
-        overrides = [f"TOTAL_TIMESTEPS={total}", f"NUM_SEEDS={seeds}", f"ENV_NAME={MPE}", "WANDB_MODE=disabled",
-                     *extra]
-        env = {**os.environ, "BENCH_LAST": str(LAST)}
-        t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, str(runner), str(repo), str(out), str(GREEDY_EPISODES), str(repeats),
-                               *overrides],
-                              cwd=tmp, env=env, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            raise RuntimeError(f"JaxMARL's ippo_ff_mpe.py failed:\n{proc.stderr[-3000:]}")
-        res = json.loads(out.read_text())
-    steps = res["num_updates"] * res["steps_per_update"] * res["num_seeds"]
-    return {**res, "command": f"ippo_ff_mpe.py {' '.join(overrides)}", "process_wall_s": wall, "env_steps": steps,
-            "env_steps_per_s": steps / res["run_s"], "env_steps_per_cpu_s": steps / res["cpu_s"],
-            "cpu_over_wall": res["cpu_s"] / res["run_s"], "train_return": float(np.mean(res["final_train_return"])),
-            "greedy_return": float(np.mean(res["final_greedy_return"]))}
+    overrides = [f"TOTAL_TIMESTEPS={total}", f"NUM_SEEDS={seeds}", f"ENV_NAME={MPE}", "WANDB_MODE=disabled", *extra]
+    return run_jaxmarl_script(_JAXMARL_RUNNER, "ippo_ff_mpe.py", repo, [str(GREEDY_EPISODES), str(repeats)],
+                              overrides, LAST)
 
 
 def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1) -> dict:
@@ -391,9 +372,14 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int, profile: int
                                      "greedy (argmax) episodes at the end"}
     if repo is not None:
         con.print(f"  JaxMARL ippo_ff_mpe.py, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s) ...")
-        out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds, repeats=repeats)
-        con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
-                  f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
+        try:
+            out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds, repeats=repeats)
+        except RuntimeError as err:  # a hung or failed peer must not cost our side's figures
+            out["jaxmarl_error"] = str(err)
+            con.print(f"[red]    {str(err).splitlines()[0]}[/]")
+        else:
+            con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
+                      f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
     con.print(f"  ours IPPO on JaxMARLEnv({MPE}), same budget ...")
     out["ours"] = ours = run_ours(cfg, seeds, repeats)
     con.print(f"    {ours['env_steps_per_s']:,.0f} env-steps/s, run {ours['run_s']:.1f}s "

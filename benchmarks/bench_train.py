@@ -39,9 +39,6 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -53,7 +50,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.common import run_child, write_json  # noqa: E402
+from benchmarks.common import run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -234,25 +231,9 @@ def mapped_config(jm: dict, total: int) -> tuple[ValueConfig, list[str]]:
 
 def run_jaxmarl(repo: Path, total: int, seeds: int) -> dict:
     """JaxMARL's qmix_rnn.py with ql_rnn_mpe and TOTAL_TIMESTEPS=total, as a subprocess; its timings and returns."""
-    with tempfile.TemporaryDirectory() as tmp:
-        runner, out = Path(tmp) / "run_jaxmarl_qmix.py", Path(tmp) / "out.json"
-        runner.write_text(_JAXMARL_RUNNER)
-        overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={MPE}", "WANDB_MODE=disabled",
-                     f"NUM_SEEDS={seeds}", "SEED=0"]
-        env = {**os.environ, "BENCH_LAST": str(LAST)}
-        t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, str(runner), str(repo), str(out), *overrides], cwd=tmp, env=env,
-                              capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            raise RuntimeError(f"JaxMARL's qmix_rnn.py failed:\n{proc.stderr[-3000:]}")
-        res = json.loads(out.read_text())
-    steps = res["num_updates"] * res["steps_per_update"] * res["num_seeds"]
-    return {**res, "command": f"qmix_rnn.py {' '.join(overrides)}", "process_wall_s": wall, "env_steps": steps,
-            "env_steps_per_s": steps / res["run_s"], "env_steps_per_cpu_s": steps / res["cpu_s"],
-            "cpu_over_wall": res["cpu_s"] / res["run_s"],
-            "train_return": float(np.mean(res["final_train_return"])),
-            "greedy_return": None if res["final_greedy_return"] is None else float(np.mean(res["final_greedy_return"]))}
+    overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={MPE}", "WANDB_MODE=disabled",
+                 f"NUM_SEEDS={seeds}", "SEED=0"]
+    return run_jaxmarl_script(_JAXMARL_RUNNER, "qmix_rnn.py", repo, [], overrides, LAST)
 
 
 def run_ours(cfg: ValueConfig, seeds: int) -> dict:
@@ -338,10 +319,15 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
     if repo is not None:
         con.print(f"  JaxMARL qmix_rnn.py, ql_rnn_mpe, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s) ...")
         load0 = os.getloadavg()
-        out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds)
-        theirs["load_average_before"], theirs["load_average_after"] = load0, os.getloadavg()
-        con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
-                  f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
+        try:
+            out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds)
+        except RuntimeError as err:  # a hung or failed peer must not cost our side's figures
+            out["jaxmarl_error"] = str(err)
+            con.print(f"[red]    {str(err).splitlines()[0]}[/]")
+        else:
+            theirs["load_average_before"], theirs["load_average_after"] = load0, os.getloadavg()
+            con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
+                      f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
     con.print(f"  ours QMIX-GRU on JaxMARLEnv({MPE}), same budget ...")
     load0 = os.getloadavg()
     out["ours"] = ours = run_ours(cfg, seeds)

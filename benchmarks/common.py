@@ -1,4 +1,5 @@
-"""Pieces every benchmark script shares: atomic JSON results and timing in a child process."""
+"""Pieces every benchmark script shares: atomic JSON results, timing in a child process, and JaxMARL's
+baseline scripts run as subprocesses under a watchdog."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -19,13 +21,52 @@ def write_json(path: Path, results: dict) -> None:
     os.replace(tmp, path)
 
 
+# a child that has not finished after this long is killed (JaxMARL's IPPO once hung at 0% CPU); env BENCH_TIMEOUT_S
+TIMEOUT_S = float(os.environ.get("BENCH_TIMEOUT_S", 1800))
+
+
+def run_process(cmd: list[str], what: str, cwd: Path, env: dict[str, str] | None = None,
+                timeout_s: float | None = None) -> float:
+    """Run ``cmd``; its wall seconds. ``RuntimeError`` naming ``what`` if it fails or outlives ``timeout_s``
+    (default :data:`TIMEOUT_S`; the child is killed)."""
+    timeout_s = TIMEOUT_S if timeout_s is None else timeout_s
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired as err:
+        tail = (err.stderr or b"")[-3000:]
+        tail = tail.decode(errors="replace") if isinstance(tail, bytes) else tail
+        raise RuntimeError(f"{what} did not finish in {timeout_s:.0f} s and was killed (BENCH_TIMEOUT_S raises the "
+                           f"limit):\n{tail}") from None
+    if proc.returncode != 0:
+        raise RuntimeError(f"{what} failed:\n{proc.stderr[-3000:]}")
+    return time.perf_counter() - t0
+
+
 def run_child(module: str, name: str, kw: dict[str, Any]) -> dict:
     """``python -m module --child name --child-kw kw`` in a fresh process (its own peak RSS, no compilations
     of the others); the dict it writes to ``--child-out``."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "r.json"
         cmd = [sys.executable, "-m", module, "--child", name, "--child-out", str(out), "--child-kw", json.dumps(kw)]
-        proc = subprocess.run(cmd, cwd=Path(__file__).parent.parent, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{name} failed:\n{proc.stderr[-3000:]}")
+        run_process(cmd, name, Path(__file__).parent.parent)
         return json.loads(out.read_text())
+
+
+def run_jaxmarl_script(runner: str, script: str, repo: Path, args: list[str], overrides: list[str],
+                       last: float) -> dict:
+    """A JaxMARL baseline run by the benchmark's ``runner`` source (``runner.py repo out.json *args
+    *overrides``), in a temporary folder: the dict it writes, with the rates every benchmark reports."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path, out = Path(tmp) / "run_jaxmarl.py", Path(tmp) / "out.json"
+        path.write_text(runner)
+        wall = run_process([sys.executable, str(path), str(repo), str(out), *args, *overrides],
+                           f"JaxMARL's {script}", Path(tmp), {**os.environ, "BENCH_LAST": str(last)})
+        res = json.loads(out.read_text())
+    steps = res["num_updates"] * res["steps_per_update"] * res["num_seeds"]
+    greedy = res.get("final_greedy_return")
+    return {**res, "command": f"{script} {' '.join(overrides)}", "process_wall_s": wall, "env_steps": steps,
+            "env_steps_per_s": steps / res["run_s"], "env_steps_per_cpu_s": steps / res["cpu_s"],
+            "cpu_over_wall": res["cpu_s"] / res["run_s"], "train_return": float(sum(res["final_train_return"]) /
+                                                                                 len(res["final_train_return"])),
+            "greedy_return": None if greedy is None else float(sum(greedy) / len(greedy))}

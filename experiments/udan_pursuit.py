@@ -162,6 +162,7 @@ class Profile:
     world: dict[str, Any] = field(default_factory=dict)  # pursuit overrides (map_size, max_steps) on every world
     fast_compile: bool = False  # XLA backend optimisation level 0: half the compile time, slower code
     tests: tuple[str, ...] = tuple(TESTS)  # test settings (keys of TESTS); "8-20" is Table II's
+    silent_test: bool = True  # also test communicating learners with every code 0 on 8-20 (~10 s per run)
 
     def to_dict(self) -> dict:
         """JSON-ready fields."""
@@ -177,7 +178,7 @@ PROFILES: dict[str, Profile] = {
     ),
     "fast": Profile(
         name="fast", seeds=2, counts=(10,), udan_wolves=(8, 20), eval_episodes=16, budget_s=180, gif_steps=100,
-        tests=("8-20",),
+        tests=("8-20",), silent_test=False,
         learner={"dqn": _VALUE_FAST, "vdn": _VALUE_FAST, "qmix": _VALUE_FAST,
                  "coma": dict(total_steps=24_000, critic_hidden=64),
                  "udan": dict(_UDAN_FULL, total_steps=9_600, target_update=5, learning_starts=960, eps_steps=4_800)},
@@ -631,7 +632,11 @@ def write_table(path: Path, runs: list[Run], results: list[dict], profile: Profi
         "n/a: the model's parameter shapes depend on the number of wolf slots (agent-id one-hot, mixer or critic "
         "sized by n_max = 20), so it cannot act for 25 or 30 wolves.", "",
         _markdown(gen_head(profile.tests), generalisation_rows(runs, results, profile.tests)), "",
-    ])
+    ] + ([] if not silent_rows(results) else [
+        "## Communication at test time (same models and 8-20 test episodes, every code 0)", "",
+        "Gain of the codes: per seed, the return with communication minus the return with every code 0.", "",
+        _markdown(SILENT_HEAD, silent_rows(results)), "",
+    ]))
     path.write_text(text)
     return text
 
@@ -885,6 +890,51 @@ def evaluate_run(r: Run, jobs: dict[tuple[str, int, str], dict], profile: Profil
                         "models": len(ret), "compile_s": job["compile_s"] / job.get("users", 1), "eval_s": t_eval})
         r.results.extend({"algo": r.algo, "train": r.train, "seed": sd, "test": test, "return": float(ret[sd]),
                           "n_max": job["env"].n_max, "episodes": episodes} for sd in range(len(ret)))
+
+
+SILENT = "8-20 silent"  # test name of the rows of :func:`add_silent` (every code 0)
+
+
+def silenced(config: Any) -> Any | None:
+    """``config`` with communication off (every code 0, same parameters), or None if it does not communicate."""
+    if getattr(config, "communicate", None) is True:
+        return dataclasses.replace(config, communicate=False)
+    return None
+
+
+def add_silent(r: Run, profile: Profile, episodes: int, store: Path, console: Console) -> None:
+    """Add to a finished communicating run's results its seeds on the 8-20 test episodes with every code 0.
+
+    The same models and episodes as the "8-20" test, so the difference is what the codes are worth
+    at test time (test name :data:`SILENT`). Nothing to do for other learners, profiles without
+    ``silent_test`` or runs that have these rows already (saved ones).
+    """
+    cfg = silenced(r.config)
+    if not profile.silent_test or r.status != "done" or cfg is None or any(x["test"] == SILENT for x in r.results):
+        return
+    env = _world(profile, TESTS["8-20"], r.n_max)
+    with console.status(f"evaluating {r.label} on 8-20 wolves with every code 0 ..."):
+        params = r.params if r.params is not None else load_params(r, store / r.name)
+        ret, _ = evaluate(make_train(cfg, env), params, env, episodes, 10_000 + list(TESTS).index("8-20"),
+                          profile.fast_compile)
+    r.results.extend({"algo": r.algo, "train": r.train, "seed": sd, "test": SILENT, "return": float(ret[sd]),
+                      "n_max": env.n_max, "episodes": episodes} for sd in range(len(ret)))
+
+
+def silent_rows(results: list[dict]) -> list[list[str]]:
+    """Per communicating run: the 8-20 test with its codes and with every code 0, and the difference."""
+    s = summary(results)
+    rows = []
+    for (algo, train, test), silent in s.items():
+        if test != SILENT:
+            continue
+        talking = s[(algo, train, "8-20")]
+        diff = np.asarray(talking) - np.asarray(silent)
+        rows.append([NAMES[algo], train, _fmt(talking), _fmt(silent), _fmt(diff)])
+    return rows
+
+
+SILENT_HEAD = ["algorithm", "trained on", "test 8-20", "test 8-20, codes 0", "gain of the codes"]
 
 
 # ----------------------------------------------------------------------------------------------- resuming
@@ -1215,6 +1265,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
         measured[r.algo] = r.timing.get("train_s", 0.0)
         if r.status == "done":
             evaluate_run(r, jobs, profile, episodes, con, f"{tag} ")
+            add_silent(r, profile, episodes, store, con)
             r.timing["eval_s"] = sum(e["eval_s"] for e in r.evals)
             r.timing["wall_s"] = r.timing["compile_wall_s"] + r.timing["train_s"] + r.timing["eval_s"]
             t_eval += r.timing["eval_s"]
@@ -1234,7 +1285,11 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     compiler.close()
 
     # ---- every finished run's results, in Table II's order (algorithm, test, training setting, seed)
-    order = [(ALGOS.index(row["algo"]), list(TESTS).index(row["test"]), k, row["seed"], row)
+    for r in runs:  # saved before the test with every code 0 existed
+        if r.reused:
+            add_silent(r, profile, episodes, store, con)
+    test_order = [*TESTS, SILENT]
+    order = [(ALGOS.index(row["algo"]), test_order.index(row["test"]), k, row["seed"], row)
              for k, r in enumerate(runs) if r.status == "done" for row in r.results]
     results = [o[-1] for o in sorted(order, key=lambda o: o[:4])]
     evals = [e for r in runs if r.status == "done" for e in r.evals]
@@ -1260,6 +1315,13 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     for row in gen_rows:
         gen.add_row(*row)
     con.print(gen)
+    if silent_rows(results):
+        silent = Table(title="communication at test time: 8-20 wolves with every code 0")
+        for c in SILENT_HEAD:
+            silent.add_column(c, justify="right")
+        for row in silent_rows(results):
+            silent.add_row(*row)
+        con.print(silent)
 
     # ---- files
     write_results_csv(out / "results.csv", results)

@@ -68,13 +68,20 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
+_CONSTANTS = {"true": True, "false": False, "none": None}
+
+
 def parse_overrides(items: list[str] | None) -> dict[str, Any]:
-    """``["lr=5e-4", "torso=cnn"]`` -> ``{"lr": 0.0005, "torso": "cnn"}`` (Python literals, else strings)."""
+    """``["lr=5e-4", "torso=cnn"]`` -> ``{"lr": 0.0005, "torso": "cnn"}`` (Python literals, else strings;
+    ``true``/``false``/``none`` in any case are the Python constants)."""
     out: dict[str, Any] = {}
     for item in items or []:
         if "=" not in item:
             raise ValueError(f"override {item!r} is not of the form key=value")
         k, v = item.split("=", 1)
+        if v.strip().lower() in _CONSTANTS:
+            out[k.strip()] = _CONSTANTS[v.strip().lower()]
+            continue
         try:
             out[k.strip()] = ast.literal_eval(v)
         except (ValueError, SyntaxError):

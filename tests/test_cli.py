@@ -151,3 +151,14 @@ def test_greedy_action_of_coma_is_the_policy_argmax_not_a_sample():
     want = jnp.argmax(tr.policy(state.params, state.ts.obs, state.ts.action_mask), -1)
     for seed in range(3):  # a sample would differ between keys somewhere
         assert (greedy_action(tr, state.params, state.ts, jax.random.key(seed)) == want).all()
+
+
+def test_set_values_are_python_literals_and_true_false_none_in_any_case():
+    from jaxmarl_lab.config import parse_overrides
+
+    got = parse_overrides(["lr=5e-4", "torso=cnn", "double_q=false", "anneal_lr=TRUE", "leader_every=None",
+                           "counts=(1, 2)"])
+    assert got == {"lr": 5e-4, "torso": "cnn", "double_q": False, "anneal_lr": True, "leader_every": None,
+                   "counts": (1, 2)}
+    with pytest.raises(ValueError, match="key=value"):
+        parse_overrides(["lr"])

@@ -73,7 +73,7 @@ def test_csv_has_a_row_per_model_and_test(smoke):
     tests = exp.PROFILES["smoke"].tests
     if "udan" in ALGOS:  # UDAN is always trained so that it can be tested on more than 20 wolves
         assert all(("udan", "8-20", s, t) in keys for s in range(SEEDS) for t in tests)
-    assert {r["test"] for r in rows} <= set(tests) and "8-20" in tests
+    assert {r["test"] for r in rows} <= {*tests, exp.SILENT} and "8-20" in tests
     assert all(int(r["episodes"]) == exp.PROFILES["smoke"].eval_episodes for r in rows)
 
 
@@ -84,6 +84,28 @@ def test_returns_are_finite(smoke):
     curves = list(csv.DictReader((out / "curves.csv").open()))
     assert curves and np.isfinite([float(r["return"]) for r in curves]).all()
     assert all(np.isfinite(r["return"]) for r in summary["results"])
+
+
+def test_communicating_runs_are_also_tested_with_every_code_0(smoke):
+    out, summary = smoke
+    rows = [r for r in csv.DictReader((out / "results.csv").open()) if r["test"] == exp.SILENT]
+    talking = {r["algo"] for r in summary["results"] if exp.silenced(exp._config(r["algo"], exp.PROFILES["smoke"], {}))}
+    assert {r["algo"] for r in rows} == talking and len(rows) == SEEDS * len(talking)
+    if "udan" in ALGOS:
+        assert talking == {"udan"}
+        assert "codes 0" in (out / "table.md").read_text()
+    silent = {int(r["seed"]): float(r["return"]) for r in rows}
+    with_codes = {r["seed"]: r["return"] for r in summary["results"] if r["algo"] == "udan" and r["test"] == "8-20"}
+    assert silent.keys() == with_codes.keys()  # the same seeds, so the table's difference pairs them
+
+
+def test_only_communicating_learners_are_silenced():
+    if "udan" not in algorithms():
+        pytest.skip("udan is not registered")
+    cfg = exp._config("udan", exp.PROFILES["smoke"], {})
+    quiet = exp.silenced(cfg)
+    assert quiet is not None and not quiet.communicate and exp.silenced(quiet) is None
+    assert exp.silenced(exp._config("qmix", exp.PROFILES["smoke"], {})) is None  # no codes to silence
 
 
 def test_table_has_the_paper_numbers(smoke):

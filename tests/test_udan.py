@@ -15,7 +15,7 @@ from envs_jax import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import make_train
 from jaxmarl_lab.learners.udan import UDANConfig, leader_loss, minmax
 from jaxmarl_lab.learners.value import ValueConfig
-from jaxmarl_lab.networks.udan import StatelessMixer, make_groups, nearest, talk
+from jaxmarl_lab.networks.udan import StatelessMixer, UDANNet, make_groups, nearest, talk
 from jaxmarl_lab.sweep import seed_keys
 
 SMALL = dict(num_envs=4, rollout_len=2, total_steps=64, buffer_size=64, batch_size=4, learning_starts=8,
@@ -156,10 +156,26 @@ def test_leader_loss_matches_a_hand_computed_example():
     np.testing.assert_allclose(minmax(jnp.full(4, 2.0), active), [0.5, 0.5, 0.5, 0.0])  # all equal: undecided
 
 
+def test_silenced_udan_has_the_same_parameters_and_every_code_0():
+    tr = trainer(6, group_size=3, max_groups=3)
+    mute = trainer(6, group_size=3, max_groups=3, communicate=False)
+    ts = step_inputs(jax.random.key(0), 6, 5)
+    params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
+    assert jax.tree.structure(params) == jax.tree.structure(mute.init_params(jax.random.key(1), jax.random.key(2), ts))
+    q_talk, carry = forward(tr, params, ts)
+    q_mute, carry_mute = forward(mute, params, ts)
+    _, e = tr._net(params, UDANNet.encode, tr.initial_carry((6,))["lstm"], tr._prep(ts.obs), jnp.asarray(True))
+    np.testing.assert_allclose(q_mute, tr._net(params, UDANNet.q, e, jnp.zeros((6, SMALL["code"]))), rtol=1e-6)
+    assert not np.allclose(q_talk, q_mute)  # the codes do change the Qs
+    np.testing.assert_array_equal(carry["members"], carry_mute["members"])  # same groups, silent
+    assert float(jnp.abs(mute.leader_gains(params, e, ts.pos, ts.active)).max()) == 0.0
+
+
 def test_config_errors_name_the_field():
     for bad, field in ((dict(group_size=0), "group_size"), (dict(code=7), "code"), (dict(recurrent="gru"),
                        "recurrent"), (dict(leader_threshold=1.0), "leader_threshold"),
-                       (dict(attn_radius=-1.0), "attn_radius"), (dict(leader_every=0), "leader_every")):
+                       (dict(attn_radius=-1.0), "attn_radius"), (dict(leader_every=0), "leader_every"),
+                       (dict(communicate="false"), "communicate")):
         with pytest.raises(ValueError, match=field):
             UDANConfig(**bad)
     with pytest.raises(ValueError, match="positions"):
@@ -176,12 +192,16 @@ def test_udan_learns_to_communicate_where_independent_dqn_cannot():
     key, episodes = jax.random.key(3), 512
     starts, _ = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, episodes))
     independent = float(jax.vmap(env.independent_return)(starts.inner).mean())  # ~0.68 for 2-4 agents
-    got = {}
+    got, state_udan = {}, None
     for cfg in (UDANConfig(**SIGNAL, code=8, max_groups=2), ValueConfig(algo="dqn", **SIGNAL)):
         tr = make_train(cfg, env)
         state, _ = jax.jit(jax.vmap(tr.train))(seed_keys(2))
+        state_udan = state.params if cfg.algo == "udan" else state_udan
         got[cfg.algo] = np.asarray(jax.jit(jax.vmap(lambda p, t=tr: t.greedy_returns(p, key, episodes)))(
             state.params)).mean(1)
     assert (got["udan"] >= 0.97).all(), got  # every listener names the speaker's bit
+    mute = make_train(UDANConfig(**SIGNAL, code=8, max_groups=2, communicate=False), env)  # same models, codes 0
+    silent = np.asarray(jax.jit(jax.vmap(lambda p: mute.greedy_returns(p, key, episodes)))(state_udan)).mean(1)
+    assert (silent <= independent + 0.05).all(), (silent, independent)  # what the listeners knew came by the codes
     # trained (the speaker names its bit) but capped at chance for the listeners
     assert (abs(got["dqn"] - independent) <= 0.05).all(), (got, independent)

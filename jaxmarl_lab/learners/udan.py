@@ -40,8 +40,10 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
 Choices where the paper is silent (configurable): ``group_size`` 4 (the paper's pursuit
 value), T = ``group_interval`` 10 steps, ``max_groups`` 5, the gain averaged over a group's
 members, and leaders chosen deterministically (threshold) - exploration comes from the
-epsilon-greedy actions. The agent count is whatever the world draws per episode; every
-shape depends only on ``n_max``.
+epsilon-greedy actions. ``communicate=False`` silences every code (all 0) with the same
+parameters: trained so, it is the ablation without communication; a model trained with
+communication and evaluated so measures what its codes are worth. The agent count is
+whatever the world draws per episode; every shape depends only on ``n_max``.
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ class UDANConfig(ValueConfig):
     leader_coef: float = 1.0
     td_alone_coef: float = 1.0
     leader_every: int | None = None  # leader loss on every k-th stored step of a sequence; None: group_interval
+    communicate: bool = True  # False: every code is 0 (the ablation "without communication"; same parameters)
     algos: ClassVar[tuple[str, ...]] = ("udan",)
 
     def __post_init__(self) -> None:
@@ -98,6 +101,8 @@ class UDANConfig(ValueConfig):
             raise ValueError(f"leader_threshold must be in (0, 1), got {self.leader_threshold}")
         if self.attn_radius is not None and not self.attn_radius > 0:
             raise ValueError(f"attn_radius must be > 0 or None, got {self.attn_radius}")
+        if not isinstance(self.communicate, bool):
+            raise ValueError(f"communicate must be True or False, got {self.communicate!r}")
         for f in ("leader_coef", "td_alone_coef"):
             if getattr(self, f) < 0:
                 raise ValueError(f"{f} must be >= 0, got {getattr(self, f)}")
@@ -135,6 +140,8 @@ class UDANTrainer(ValueTrainer):
 
     def _talk(self, params, e, members, valid, alone: bool = False):
         """Codes of the groups talking in turn ``[..., n, C]`` (or each alone, ``[..., G, k, C]``)."""
+        if not self.config.communicate:
+            return jnp.zeros((*(members.shape if alone else e.shape[:-1]), self.config.code), e.dtype)
         group = lambda x, ok: self._net(params, UDANNet.group, x, ok)  # noqa: E731
         return (talk_alone if alone else talk)(group, self.config.code, e, members, valid)
 

@@ -1,0 +1,31 @@
+"""The benchmarks' child-process runner: a child that hangs is killed at the watchdog's limit and a
+failing one is reported by name, so a stuck peer (JaxMARL's script) cannot hang ``make bench-train``."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `benchmarks` lives at the repo root
+
+from benchmarks.common import run_process  # noqa: E402
+
+
+def test_a_hung_child_is_killed_at_the_limit(tmp_path):
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match="sleeper did not finish in 1 s and was killed"):
+        run_process([sys.executable, "-c", "import time; time.sleep(60)"], "sleeper", tmp_path, timeout_s=1)
+    assert time.perf_counter() - t0 < 30
+
+
+def test_a_failing_child_is_named_with_its_stderr(tmp_path):
+    with pytest.raises(RuntimeError, match=r"(?s)crasher failed:.*boom"):
+        run_process([sys.executable, "-c", "raise SystemExit('boom')"], "crasher", tmp_path, timeout_s=60)
+
+
+def test_a_finished_child_reports_its_wall_time(tmp_path):
+    wall = run_process([sys.executable, "-c", "import time; time.sleep(0.2)"], "napper", tmp_path, timeout_s=60)
+    assert 0.2 <= wall < 30

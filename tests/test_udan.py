@@ -171,11 +171,23 @@ def test_silenced_udan_has_the_same_parameters_and_every_code_0():
     assert float(jnp.abs(mute.leader_gains(params, e, ts.pos, ts.active)).max()) == 0.0
 
 
+def test_quiet_init_starts_with_a_silent_channel_that_learns():
+    tr = trainer(6, group_size=3, max_groups=3, quiet_init=True)
+    ts = step_inputs(jax.random.key(0), 6, 5)
+    params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
+    e = jax.random.normal(jax.random.key(3), (6, 16))
+    code = jax.random.normal(jax.random.key(4), (6, SMALL["code"]))
+    q = lambda p, c: tr._net(p, UDANNet.q, e, c)  # noqa: E731
+    np.testing.assert_array_equal(q(params, code), q(params, jnp.zeros_like(code)))  # codes change nothing yet
+    grad = jax.grad(lambda p: q(p, code).sum())(params)["agent"]["params"]["q1_code"]["kernel"]
+    assert float(jnp.abs(grad).max()) > 0  # but the TD loss can give them weight
+
+
 def test_config_errors_name_the_field():
     for bad, field in ((dict(group_size=0), "group_size"), (dict(code=7), "code"), (dict(recurrent="gru"),
                        "recurrent"), (dict(leader_threshold=1.0), "leader_threshold"),
                        (dict(attn_radius=-1.0), "attn_radius"), (dict(leader_every=0), "leader_every"),
-                       (dict(communicate="false"), "communicate")):
+                       (dict(communicate="false"), "communicate"), (dict(quiet_init=1), "quiet_init")):
         with pytest.raises(ValueError, match=field):
             UDANConfig(**bad)
     with pytest.raises(ValueError, match="positions"):

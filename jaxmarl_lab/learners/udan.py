@@ -83,6 +83,7 @@ class UDANConfig(ValueConfig):
     leader_coef: float = 1.0
     td_alone_coef: float = 1.0
     leader_every: int | None = None  # leader loss on every k-th stored step of a sequence; None: group_interval
+    quiet_init: bool = False  # the code's kernel in the Q-network's first layer starts at 0 (silent channel)
     communicate: bool = True  # False: every code is 0 (the ablation "without communication"; same parameters)
     algos: ClassVar[tuple[str, ...]] = ("udan",)
 
@@ -101,8 +102,9 @@ class UDANConfig(ValueConfig):
             raise ValueError(f"leader_threshold must be in (0, 1), got {self.leader_threshold}")
         if self.attn_radius is not None and not self.attn_radius > 0:
             raise ValueError(f"attn_radius must be > 0 or None, got {self.attn_radius}")
-        if not isinstance(self.communicate, bool):
-            raise ValueError(f"communicate must be True or False, got {self.communicate!r}")
+        for f in ("communicate", "quiet_init"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"{f} must be True or False, got {getattr(self, f)!r}")
         for f in ("leader_coef", "td_alone_coef"):
             if getattr(self, f) < 0:
                 raise ValueError(f"{f} must be >= 0, got {getattr(self, f)}")
@@ -119,7 +121,8 @@ class UDANTrainer(ValueTrainer):
         cfg = config
         self.k = min(cfg.group_size, self.n)
         self.g = min(cfg.max_groups, self.n)
-        self.net = UDANNet(env.num_actions, tuple(env.obs_shape), cfg.torso, cfg.hidden, cfg.code, self.k, self.g)
+        self.net = UDANNet(env.num_actions, tuple(env.obs_shape), cfg.torso, cfg.hidden, cfg.code, self.k, self.g,
+                           cfg.quiet_init)
         self.mixer = StatelessMixer(cfg.mixer_embed, cfg.hyper_embed)
 
     # ----- carry: LSTM state, the current groups and their age ---------------------

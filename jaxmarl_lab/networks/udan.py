@@ -161,7 +161,9 @@ class UDANNet(nn.Module):
     * ``group(x, valid) -> codes``: one group's bidirectional LSTM (:class:`GroupTalk`),
       used by :func:`talk` and :func:`talk_alone`;
     * ``q(e, code) -> [..., n, A]``: the local Q-network on (encoding, code); code 0 is
-      "without communication".
+      "without communication". With ``quiet_init`` the code enters its first layer through a
+      kernel of its own that starts at zero, so an untrained channel changes no Q-value and the
+      codes gain weight only as the TD loss finds them useful.
     ``__call__`` runs all of them once (for ``init``).
     """
 
@@ -172,12 +174,15 @@ class UDANNet(nn.Module):
     code: int = 32
     group_size: int = 4
     max_groups: int = 20
+    quiet_init: bool = False
 
     def setup(self):
         self.encoder = Encoder(self.obs_shape, self.torso, self.hidden)
         self.leader_head = LeaderHead()
         self.group_talk = GroupTalk(self.code)
         self.q1 = nn.Dense(self.hidden)
+        if self.quiet_init:
+            self.q1_code = nn.Dense(self.hidden, use_bias=False, kernel_init=nn.initializers.zeros)
         self.q2 = nn.Dense(self.num_actions)
 
     def initial_carry(self, lead: tuple[int, ...]):
@@ -200,7 +205,8 @@ class UDANNet(nn.Module):
         return self.group_talk(x, valid)
 
     def q(self, e, code):
-        return self.q2(nn.relu(self.q1(jnp.concatenate([e, code], -1))))
+        h = self.q1(e) + self.q1_code(code) if self.quiet_init else self.q1(jnp.concatenate([e, code], -1))
+        return self.q2(nn.relu(h))
 
     def __call__(self, carry, obs, first, pos, active):
         carry, e = self.encode(carry, obs, first)

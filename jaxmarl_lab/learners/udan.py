@@ -24,9 +24,12 @@ Training (one gradient step = one sampled batch of stored sequences, R2D2-style:
 rollout with the LSTM state it started from, and the groups it acted in; the paper's buffer
 holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
 
-* TD loss of the mixed value with communication (double Q, target network), plus the same TD
-  loss without communication, so that the Q-network also knows what an agent is worth alone
-  (the leader targets need it) - ``td_alone_coef`` weighs it;
+* TD loss of the mixed value with communication (double Q, target network). ``td_alone_coef``
+  (default 0) adds the same TD loss with every code 0, training what an agent is worth alone
+  for the leader targets; the paper has no such term, and in pursuit it costs return: at 1.0
+  the trained Q-network ignores its codes (zeroing them at test changes the 8-20 return by
+  -0.7) and scores 54.8 on 8-20, at 0 its codes are worth +4.7 and it scores 67.5 (full
+  profile, 2 seeds, measured);
 * the leader classifier by binary cross-entropy (eq. 9) against the min-max normalised gain
   of communicating (eqs. 4, 7): for every active agent ``i``, the group it would lead talks
   on its own, and the gain is the mean over the group's members of
@@ -81,7 +84,7 @@ class UDANConfig(ValueConfig):
     leader_threshold: float = 0.5
     attn_radius: float | None = None  # attention over agents within this distance (positions in [0, 1]); None: all
     leader_coef: float = 1.0
-    td_alone_coef: float = 1.0
+    td_alone_coef: float = 0.0
     leader_every: int | None = None  # leader loss on every k-th stored step of a sequence; None: group_interval
     quiet_init: bool = False  # the code's kernel in the Q-network's first layer starts at 0 (silent channel)
     communicate: bool = True  # False: every code is 0 (the ablation "without communication"; same parameters)

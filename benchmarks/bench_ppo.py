@@ -59,7 +59,7 @@ from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE, _jaxmarl_version  # noqa: E402
-from benchmarks.common import run_child, run_jaxmarl_script, write_json  # noqa: E402
+from benchmarks.common import keep_skipped, run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -443,6 +443,8 @@ def main(argv: list[str] | None = None) -> dict:
         "memory_note": "peak_rss_mb: ru_maxrss of a child process running only that torso (jax's memory_stats() "
                        "is None on CPU); xla_*_mb: compiled.memory_analysis() of the timed chunk",
     }
+    # a run of one part keeps the other part's last results (with the machine state they were measured in)
+    keep_skipped(results, RESULTS, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
     torsos = [] if args.skip_a else [t for t in args.torsos.split(",") if t]
     rows = []
     for torso in torsos:
@@ -454,8 +456,8 @@ def main(argv: list[str] | None = None) -> dict:
         rows.append(r)
         con.print(f"    {r['agent_steps_per_s']:,.0f} agent-steps/s, {r['updates_per_s']:.3f} updates/s, "
                   f"compile {r['compile_s']:.1f}s, peak RSS {r['peak_rss_mb']:,.0f} MB")
-    results["pursuit"] = rows
     if rows:
+        results["pursuit"] = rows
         _write(results)
         c = rows[0]["config"]
         t = Table(title=f"IPPO on pursuit, 20 wolves, {c['num_envs']} envs x {rows[0]['seeds']} seeds (one per "

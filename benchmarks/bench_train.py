@@ -50,7 +50,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.common import run_child, run_jaxmarl_script, write_json  # noqa: E402
+from benchmarks.common import keep_skipped, run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
@@ -378,13 +378,7 @@ def main(argv: list[str] | None = None) -> dict:
                        "memory_stats() is None on CPU); xla_*_mb: compiled.memory_analysis() of the chunk",
     }
     # a run of one part keeps the other part's last results (with the machine state they were measured in)
-    previous = json.loads(RESULTS.read_text()) if (args.skip_a or args.skip_b) and RESULTS.exists() else {}
-    for key, skipped in (("pursuit", args.skip_a), ("vs_jaxmarl", args.skip_b)):
-        if skipped and key in previous:
-            results[key] = previous[key]
-            kept = previous.get("kept_from_previous_run", {}).get(key) or {
-                "machine": previous.get("machine"), "load_average_end": previous.get("load_average_end")}
-            results.setdefault("kept_from_previous_run", {})[key] = kept
+    keep_skipped(results, RESULTS, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
     learners = [] if args.skip_a else [n for n in args.learners.split(",") if n]
     rows = []
     for name in learners:

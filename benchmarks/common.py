@@ -21,6 +21,18 @@ def write_json(path: Path, results: dict) -> None:
     os.replace(tmp, path)
 
 
+def keep_skipped(results: dict, path: Path, skipped: dict[str, bool]) -> None:
+    """Carry into ``results`` every part skipped this time (``skipped[key]``) from the last results at ``path``,
+    with the machine state it was measured in (``kept_from_previous_run``)."""
+    previous = json.loads(path.read_text()) if any(skipped.values()) and path.exists() else {}
+    for key, skip in skipped.items():
+        if skip and key in previous:
+            results[key] = previous[key]
+            kept = previous.get("kept_from_previous_run", {}).get(key) or {
+                "machine": previous.get("machine"), "load_average_end": previous.get("load_average_end")}
+            results.setdefault("kept_from_previous_run", {})[key] = kept
+
+
 # a child that has not finished after this long is killed (JaxMARL's IPPO once hung at 0% CPU); env BENCH_TIMEOUT_S
 TIMEOUT_S = float(os.environ.get("BENCH_TIMEOUT_S", 1800))
 

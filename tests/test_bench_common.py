@@ -29,3 +29,22 @@ def test_a_failing_child_is_named_with_its_stderr(tmp_path):
 def test_a_finished_child_reports_its_wall_time(tmp_path):
     wall = run_process([sys.executable, "-c", "import time; time.sleep(0.2)"], "napper", tmp_path, timeout_s=60)
     assert 0.2 <= wall < 30
+
+
+def test_a_skipped_part_keeps_its_last_results_and_their_machine(tmp_path):
+    import json
+
+    from benchmarks.common import keep_skipped
+
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"machine": {"load_average_start": [5.0]}, "load_average_end": [6.0],
+                                "pursuit": [{"fps": 1}], "vs_jaxmarl": {"ratio": 1.0}}))
+    results = {"machine": {"load_average_start": [0.2]}}
+    keep_skipped(results, path, {"pursuit": True, "vs_jaxmarl": False})
+    assert results["pursuit"] == [{"fps": 1}] and "vs_jaxmarl" not in results
+    assert results["kept_from_previous_run"]["pursuit"] == {"machine": {"load_average_start": [5.0]},
+                                                           "load_average_end": [6.0]}
+    path.write_text(json.dumps(results))  # kept again: still the machine it was measured on
+    again = {"machine": {}}
+    keep_skipped(again, path, {"pursuit": True})
+    assert again["kept_from_previous_run"]["pursuit"]["load_average_end"] == [6.0]

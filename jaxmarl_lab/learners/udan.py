@@ -27,9 +27,9 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
 * TD loss of the mixed value with communication (double Q, target network). ``td_alone_coef``
   (default 0) adds the same TD loss with every code 0, training what an agent is worth alone
   for the leader targets; the paper has no such term, and in pursuit it costs return: at 1.0
-  the trained Q-network ignores its codes (zeroing them at test changes the 8-20 return by
-  -0.7) and scores 54.8 on 8-20, at 0 its codes are worth +4.7 and it scores 67.5 (full
-  profile, 2 seeds, measured);
+  the trained Q-network ignores its codes (the codes are worth -0.7 on 64 test episodes) and
+  scores 54.8 on 8-20, at 0 its codes are worth +4.7 and it scores 67.5 (full profile, 2
+  seeds, 32 test episodes; 66.6 with codes worth +2.2 on 128 others; measured);
 * the leader classifier by binary cross-entropy (eq. 9) against the min-max normalised gain
   of communicating (eqs. 4, 7): for every active agent ``i``, the group it would lead talks
   on its own, and the gain is the mean over the group's members of

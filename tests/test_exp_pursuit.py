@@ -99,6 +99,22 @@ def test_communicating_runs_are_also_tested_with_every_code_0(smoke):
     assert silent.keys() == with_codes.keys()  # the same seeds, so the table's difference pairs them
 
 
+def test_reevaluation_of_the_saved_runs_reproduces_their_test_and_takes_other_episodes(smoke):
+    from experiments import reevaluate
+
+    out, summary = smoke
+    profile = exp.PROFILES["smoke"]
+    same = reevaluate.main(["--out", str(out), "--profile", "smoke", "--episodes", str(profile.eval_episodes),
+                            "--seed", str(10_000 + list(exp.TESTS).index("8-20"))],
+                           console=Console(file=io.StringIO(), width=120))
+    key = lambda r: (r["algo"], r["train"], int(r["seed"]), r["test"])  # noqa: E731
+    saved = {key(r): r["return"] for r in summary["results"] if r["test"] in ("8-20", exp.SILENT)}
+    assert {key(r): r["return"] for r in same} == pytest.approx(saved, abs=1e-5)  # the experiment's own test
+    other = reevaluate.reevaluate(out, "smoke", episodes=3, seed=7, console=Console(file=io.StringIO()))
+    assert {key(r) for r in other} == set(saved) and all(r["episodes"] == 3 for r in other)
+    assert (out / f"reevaluation_{profile.eval_episodes}x10000.csv").is_file()
+
+
 def test_only_communicating_learners_are_silenced():
     if "udan" not in algorithms():
         pytest.skip("udan is not registered")

@@ -48,8 +48,7 @@ def reevaluate(out: Path, profile: str = "full", episodes: int = 128, seed: int 
                 continue
             with con.status(f"{r.label}: {episodes} test episodes{' with every code 0' if test != '8-20' else ''}"):
                 ret, _ = exp.evaluate(exp.make_train(cfg, env), params, env, episodes, seed, prof.fast_compile)
-            rows.extend({"algo": algo, "train": train, "seed": sd, "test": test, "return": float(ret[sd]),
-                         "n_max": env.n_max, "episodes": episodes} for sd in range(len(ret)))
+            rows.extend(exp.seed_rows(algo, train, test, ret, env.n_max, episodes))
     return rows
 
 

@@ -621,7 +621,8 @@ def _markdown(head: list[str], rows: list[list[str]]) -> str:
 
 def write_table(path: Path, runs: list[Run], results: list[dict], profile: Profile, seeds: int,
                 episodes: int) -> str:
-    """``table.md``: Table II with the paper's numbers, then the generalisation table."""
+    """``table.md``: Table II with the paper's numbers, the generalisation table and what the codes are worth."""
+    silent = silent_rows(results)
     text = "\n".join([
         "# Table II: average per-wolf episode reward, Cooperative Pursuit (test: 8-20 wolves)", "",
         f"Columns: the training wolf count (baselines) or range (GCTDE-UDAN). Ours: mean ± std over {seeds} "
@@ -632,10 +633,10 @@ def write_table(path: Path, runs: list[Run], results: list[dict], profile: Profi
         "n/a: the model's parameter shapes depend on the number of wolf slots (agent-id one-hot, mixer or critic "
         "sized by n_max = 20), so it cannot act for 25 or 30 wolves.", "",
         _markdown(gen_head(profile.tests), generalisation_rows(runs, results, profile.tests)), "",
-    ] + ([] if not silent_rows(results) else [
+    ] + ([] if not silent else [
         "## Communication at test time (same models and 8-20 test episodes, every code 0)", "",
         "Gain of the codes: per seed, the return with communication minus the return with every code 0.", "",
-        _markdown(SILENT_HEAD, silent_rows(results)), "",
+        _markdown(SILENT_HEAD, silent), "",
     ]))
     path.write_text(text)
     return text
@@ -869,6 +870,17 @@ def _eval_jobs(runs: list[Run], profile: Profile, episodes: int, seeds: int,
     return jobs
 
 
+def episode_seed(test: str) -> int:
+    """The seed that draws a test setting's episodes (the same for every model)."""
+    return 10_000 + list(TESTS).index(test)
+
+
+def seed_rows(algo: str, train: str, test: str, returns: Any, n_max: int, episodes: int) -> list[dict]:
+    """``results.csv`` rows of one model's seeds on one test: ``returns [seeds]``."""
+    return [{"algo": algo, "train": train, "seed": sd, "test": test, "return": float(ret), "n_max": n_max,
+             "episodes": episodes} for sd, ret in enumerate(np.asarray(returns))]
+
+
 def evaluate_run(r: Run, jobs: dict[tuple[str, int, str], dict], profile: Profile, episodes: int,
                  console: Console, prefix: str = "") -> None:
     """Every seed of a trained run on each test setting with the compiled programs of :func:`_eval_jobs`.
@@ -885,11 +897,10 @@ def evaluate_run(r: Run, jobs: dict[tuple[str, int, str], dict], profile: Profil
                               "why": f"evaluation failed to compile: {job.get('error')}"})
             continue
         with console.status(f"{prefix}evaluating {r.label} on {test} wolves ..."):
-            ret, t_eval = run_eval(job["compiled"], r.params, 10_000 + list(TESTS).index(test))
+            ret, t_eval = run_eval(job["compiled"], r.params, episode_seed(test))
         r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": job["env"].n_max,
                         "models": len(ret), "compile_s": job["compile_s"] / job.get("users", 1), "eval_s": t_eval})
-        r.results.extend({"algo": r.algo, "train": r.train, "seed": sd, "test": test, "return": float(ret[sd]),
-                          "n_max": job["env"].n_max, "episodes": episodes} for sd in range(len(ret)))
+        r.results.extend(seed_rows(r.algo, r.train, test, ret, job["env"].n_max, episodes))
 
 
 SILENT = "8-20 silent"  # test name of the rows of :func:`add_silent` (every code 0)
@@ -915,10 +926,8 @@ def add_silent(r: Run, profile: Profile, episodes: int, store: Path, console: Co
     env = _world(profile, TESTS["8-20"], r.n_max)
     with console.status(f"evaluating {r.label} on 8-20 wolves with every code 0 ..."):
         params = r.params if r.params is not None else load_params(r, store / r.name)
-        ret, _ = evaluate(make_train(cfg, env), params, env, episodes, 10_000 + list(TESTS).index("8-20"),
-                          profile.fast_compile)
-    r.results.extend({"algo": r.algo, "train": r.train, "seed": sd, "test": SILENT, "return": float(ret[sd]),
-                      "n_max": env.n_max, "episodes": episodes} for sd in range(len(ret)))
+        ret, _ = evaluate(make_train(cfg, env), params, env, episodes, episode_seed("8-20"), profile.fast_compile)
+    r.results.extend(seed_rows(r.algo, r.train, SILENT, ret, env.n_max, episodes))
 
 
 def silent_rows(results: list[dict]) -> list[list[str]]:
@@ -1315,11 +1324,12 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     for row in gen_rows:
         gen.add_row(*row)
     con.print(gen)
-    if silent_rows(results):
+    silent_table = silent_rows(results)
+    if silent_table:
         silent = Table(title="communication at test time: 8-20 wolves with every code 0")
         for c in SILENT_HEAD:
             silent.add_column(c, justify="right")
-        for row in silent_rows(results):
+        for row in silent_table:
             silent.add_row(*row)
         con.print(silent)
 

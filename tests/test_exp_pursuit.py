@@ -105,7 +105,7 @@ def test_reevaluation_of_the_saved_runs_reproduces_their_test_and_takes_other_ep
     out, summary = smoke
     profile = exp.PROFILES["smoke"]
     same = reevaluate.main(["--out", str(out), "--profile", "smoke", "--episodes", str(profile.eval_episodes),
-                            "--seed", str(10_000 + list(exp.TESTS).index("8-20"))],
+                            "--seed", str(exp.episode_seed("8-20"))],
                            console=Console(file=io.StringIO(), width=120))
     key = lambda r: (r["algo"], r["train"], int(r["seed"]), r["test"])  # noqa: E731
     saved = {key(r): r["return"] for r in summary["results"] if r["test"] in ("8-20", exp.SILENT)}

@@ -62,7 +62,7 @@ from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE, _jaxmarl_version 
 from benchmarks.common import keep_skipped, run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
-from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
+from jaxmarl_lab.runner import _seed_sharding, seed_mesh, seed_vmap, shard_seeds  # noqa: E402
 from jaxmarl_lab.sweep import seed_keys  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "ppo.json"
@@ -84,13 +84,13 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
     sharding = _seed_sharding(mesh)
     kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
-    state = jax.block_until_ready(jax.jit(jax.vmap(trainer.init), **kw)(keys))
+    state = jax.block_until_ready(jax.jit(seed_vmap(trainer.init, mesh), **kw)(keys))
 
     def run_chunk(s):
         return jax.lax.scan(lambda s, _: trainer.update(s), s, None, chunk)
 
     t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(run_chunk), donate_argnums=0, **kw).lower(state).compile()
+    compiled = jax.jit(seed_vmap(run_chunk, mesh), donate_argnums=0, **kw).lower(state).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     t0 = time.perf_counter()
@@ -285,7 +285,7 @@ def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1) -> dict:
     kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
     t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(trainer.train), **kw).lower(keys).compile()
+    compiled = jax.jit(seed_vmap(trainer.train, mesh), **kw).lower(keys).compile()
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):

@@ -53,7 +53,7 @@ import envs_jax  # noqa: E402
 from benchmarks.common import keep_skipped, run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
-from jaxmarl_lab.runner import _seed_sharding, seed_mesh, shard_seeds  # noqa: E402
+from jaxmarl_lab.runner import _seed_sharding, seed_mesh, seed_vmap, shard_seeds  # noqa: E402
 from jaxmarl_lab.sweep import seed_keys  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "train.json"
@@ -86,13 +86,13 @@ def time_learner(name: str, num_envs: int = 256, rollout_len: int = 4, chunk: in
     sharding = _seed_sharding(mesh)
     kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
-    state = jax.block_until_ready(jax.jit(jax.vmap(trainer.init), **kw)(keys))
+    state = jax.block_until_ready(jax.jit(seed_vmap(trainer.init, mesh), **kw)(keys))
 
     def run_chunk(s):
         return jax.lax.scan(lambda s, _: trainer.update(s), s, None, chunk)
 
     t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(run_chunk), donate_argnums=0, **kw).lower(state).compile()
+    compiled = jax.jit(seed_vmap(run_chunk, mesh), donate_argnums=0, **kw).lower(state).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     t0 = time.perf_counter()
@@ -249,7 +249,7 @@ def run_ours(cfg: ValueConfig, seeds: int) -> dict:
     kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
     t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(trainer.train), **kw).lower(keys).compile()
+    compiled = jax.jit(seed_vmap(trainer.train, mesh), **kw).lower(keys).compile()
     compile_s = time.perf_counter() - t0
     c0, t0 = time.process_time(), time.perf_counter()
     state, metrics = jax.block_until_ready(compiled(keys))

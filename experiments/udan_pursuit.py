@@ -30,10 +30,12 @@ world overrides, learner config, seeds, test episodes and settings) equals what 
 run is reused ("reused" on its console line) and the rest is trained; the tables, curves, CSV and
 GIF are built from all of them, saved runs outside ``--algos``/``--counts`` included (``--algos
 qmix`` then ``--algos udan`` gives the full table; ``--set`` is compared as if their algorithm had
-been asked for). A saved run with other settings is an error naming it and the differing keys;
-``--fresh`` discards the saved runs. The last console line gives this invocation's wall time and
-the sum of the runs' recorded times (each run's share of its compile phase, its training and its
-evaluation) plus the GIF: the experiment's time when it was run in pieces.
+been asked for). A saved run that differs only in its test settings (``--episodes``, the
+profile's tests) keeps its training and is evaluated again ("evaluating again" on the console;
+``run.json`` records what changed under ``retested``); any other difference is an error naming the
+run and the differing keys; ``--fresh`` discards the saved runs. The last console line gives this
+invocation's wall time and the sum of the runs' recorded times (each run's share of its compile
+phase, its training and its evaluation) plus the GIF: the experiment's time when it was run in pieces.
 
 Choices (all in ``config.json``):
 
@@ -100,7 +102,7 @@ from rich.table import Table
 import envs_jax
 from jaxmarl_lab.config import learner_config, parse_overrides
 from jaxmarl_lab.learners import algorithms, config_class, make_train
-from jaxmarl_lab.runner import check_metrics, seed_mesh, shard_seeds
+from jaxmarl_lab.runner import check_metrics, seed_mesh, seed_vmap, shard_seeds
 from jaxmarl_lab.sweep import seed_keys
 
 # ----------------------------------------------------------------------------------------------- the paper
@@ -171,7 +173,7 @@ class Profile:
 
 PROFILES: dict[str, Profile] = {
     "full": Profile(
-        name="full", seeds=2, counts=(10, 15, 20), udan_wolves=(8, 20), eval_episodes=32, budget_s=3600,
+        name="full", seeds=2, counts=(10, 15, 20), udan_wolves=(8, 20), eval_episodes=128, budget_s=3600,
         gif_steps=300,
         learner={"dqn": _VALUE_FULL, "vdn": _VALUE_FULL, "qmix": _VALUE_FULL,
                  "coma": dict(total_steps=420_000, critic_hidden=32), "udan": _UDAN_FULL},
@@ -215,6 +217,7 @@ class Run:
     evals: list[dict] = field(default_factory=list)  # per test: evaluation timings
     skipped: list[dict] = field(default_factory=list)  # tests the run could not be evaluated on, and why
     reused: bool = False  # finished in an earlier invocation: loaded from ``<out>/runs/<name>/``
+    retest: list[str] = field(default_factory=list)  # a reused run's test settings that changed: evaluated again
     selected: bool = True  # asked for by this invocation's --algos/--counts (else a saved run it includes)
 
     @property
@@ -421,7 +424,7 @@ def train_program(trainer: Any, seeds: int, base_seed: int = 0) -> tuple[Any, ja
         state, metrics = trainer.train(key)
         return state.params, metrics
 
-    fn = jax.jit(jax.vmap(one), in_shardings=sharding, out_shardings=sharding)
+    fn = jax.jit(seed_vmap(one, mesh), in_shardings=sharding, out_shardings=sharding)
     return fn, shard_seeds(seed_keys(seeds, base_seed), mesh)
 
 
@@ -455,8 +458,8 @@ def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
 
 def eval_program(trainer: Any, env: Any, episodes: int, models: int) -> tuple[Any, tuple]:
     """``(jitted fn, abstract args)``: greedy mean per-agent return ``[M]`` of M stacked models on ``env``."""
-    _, sharding = _seed_sharding(models)
-    fn = jax.jit(jax.vmap(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean()),
+    mesh, sharding = _seed_sharding(models)
+    fn = jax.jit(seed_vmap(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean(), mesh),
                  in_shardings=(sharding, sharding), out_shardings=sharding)
     params = jax.tree.map(lambda x: jax.ShapeDtypeStruct((models, *x.shape), x.dtype), abstract_params(trainer))
     keys = jax.eval_shape(lambda: jax.vmap(jax.random.key)(jnp.zeros(models, jnp.int32)))
@@ -855,8 +858,7 @@ def _eval_jobs(runs: list[Run], profile: Profile, episodes: int, seeds: int,
         for test, env, trainer in _eval_targets(members[0], profile):
             if not _same_shapes(_shapes(abstract_params(trainer)), shapes):
                 for r in members:
-                    r.skipped.append({"algo": algo, "train": r.train, "test": test,
-                                      "why": f"parameter shapes depend on n_max ({n_max} -> {env.n_max})"})
+                    r.skipped.append(_shape_skip(r, test, env))
                 continue
             try:
                 future = compiler.submit(*_flat(eval_program(trainer, env, episodes, seeds)))
@@ -868,6 +870,11 @@ def _eval_jobs(runs: list[Run], profile: Profile, episodes: int, seeds: int,
             jobs[(algo, n_max, test)] = {"algo": algo, "test": test, "env": env, "trainer": trainer,
                                          "members": members, "future": future}
     return jobs
+
+
+def _shape_skip(r: Run, test: str, env: Any) -> dict:
+    return {"algo": r.algo, "train": r.train, "test": test,
+            "why": f"parameter shapes depend on n_max ({r.n_max} -> {env.n_max})"}
 
 
 def episode_seed(test: str) -> int:
@@ -901,6 +908,34 @@ def evaluate_run(r: Run, jobs: dict[tuple[str, int, str], dict], profile: Profil
         r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": job["env"].n_max,
                         "models": len(ret), "compile_s": job["compile_s"] / job.get("users", 1), "eval_s": t_eval})
         r.results.extend(seed_rows(r.algo, r.train, test, ret, job["env"].n_max, episodes))
+
+
+def retest_run(r: Run, profile: Profile, episodes: int, store: Path, console: Console) -> None:
+    """Evaluate a saved run again on this invocation's tests and test episodes; its training is kept.
+
+    The same programs and episodes as a run trained now would be tested with (so the results are
+    those of a fresh run). Its timings keep the training and its compile, and take the new
+    evaluation's compile and run times.
+    """
+    t = r.timing
+    train_compile = t.get("compile_wall_s", 0.0) * t.get("compile_s", 0.0) / max(
+        t.get("compile_s", 0.0) + t.get("eval_compile_s", 0.0), 1e-9)
+    params = r.params if r.params is not None else load_params(r, store / r.name)
+    r.params, r.results, r.evals, r.skipped = params, [], [], []
+    shapes = _shapes(abstract_params(r.trainer))
+    for test, env, trainer in _eval_targets(r, profile):
+        if not _same_shapes(_shapes(abstract_params(trainer)), shapes):
+            r.skipped.append(_shape_skip(r, test, env))
+            continue
+        with console.status(f"evaluating {r.label} again on {test} wolves ({episodes} episodes) ..."):
+            ret, tm = evaluate(trainer, params, env, episodes, episode_seed(test), profile.fast_compile)
+        r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": env.n_max, "models": len(ret), **tm})
+        r.results.extend(seed_rows(r.algo, r.train, test, ret, env.n_max, episodes))
+    add_silent(r, profile, episodes, store, console)
+    t["eval_compile_s"] = sum(e["compile_s"] for e in r.evals)
+    t["compile_wall_s"] = train_compile + t["eval_compile_s"]
+    t["eval_s"] = sum(e["eval_s"] for e in r.evals)
+    t["wall_s"] = t["compile_wall_s"] + t.get("train_s", 0.0) + t["eval_s"]
 
 
 SILENT = "8-20 silent"  # test name of the rows of :func:`add_silent` (every code 0)
@@ -972,6 +1007,13 @@ def _flatten(d: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+RETEST_KEYS = ("eval_episodes", "tests")  # run_config keys a saved run can change by evaluating it again
+
+
+def _retestable(diff: list[str]) -> bool:
+    return all(d.split(" ", 1)[0].split(".", 1)[0] in RETEST_KEYS for d in diff)
 
 
 def config_diff(saved: dict, now: dict) -> list[str]:
@@ -1075,8 +1117,10 @@ def resume(runs: list[Run], profile: Profile, seeds: int, episodes: int, set_ite
     A saved run of this invocation whose :func:`run_config` is equal is loaded and marked reused
     (it is not trained again). A saved run outside ``--algos``/``--counts`` is compared with the
     config this command would give it (``--set`` as if its algorithm were asked for) and, when
-    equal, joins the tables. Any saved run that differs raises ``ValueError`` naming the run and the
-    differing keys; ``fresh`` discards every saved run instead.
+    equal, joins the tables. A saved run that differs only in its test settings (:data:`RETEST_KEYS`:
+    ``--episodes``, the profile's tests) is reused too, with ``retest`` naming the differences: the
+    caller evaluates it again (:func:`retest_run`). Any other difference raises ``ValueError``
+    naming the run and the differing keys; ``fresh`` discards every saved run instead.
     """
     store = out / RUNS_DIR
     if fresh:
@@ -1110,9 +1154,10 @@ def resume(runs: list[Run], profile: Profile, seeds: int, episodes: int, set_ite
             r.selected = False
             extra.append(r)
         diff = config_diff(meta.get("config", {}), run_config(r, profile, seeds, episodes))
-        if diff:
+        if diff and not _retestable(diff):
             errors.append(f"{store / name}: {'; '.join(diff)}")
         else:
+            r.retest = diff
             pairs.append((r, meta, store / name))
     if errors:
         raise ValueError("finished runs in " + str(store) + " were made with other settings than this command's:\n  "
@@ -1294,8 +1339,15 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     compiler.close()
 
     # ---- every finished run's results, in Table II's order (algorithm, test, training setting, seed)
-    for r in runs:  # saved before the test with every code 0 existed
-        if r.reused:
+    for r in runs:  # reused: evaluated again if the test settings changed, else only the test with every code 0
+        if r.reused and r.retest:
+            con.print(f"{r.label}: evaluating again ({'; '.join(r.retest)})")
+            trained = json.loads((store / r.name / "run.json").read_text()).get("versions", {})
+            retest_run(r, profile, episodes, store, con)
+            t_eval += r.timing["eval_s"]
+            save_run(r, store, profile, seeds, episodes,
+                     {"versions": trained, "retested": {"changed": r.retest, "versions": versions()}})
+        elif r.reused:  # saved before the test with every code 0 existed
             add_silent(r, profile, episodes, store, con)
     test_order = [*TESTS, SILENT]
     order = [(ALGOS.index(row["algo"]), test_order.index(row["test"]), k, row["seed"], row)
@@ -1304,7 +1356,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     evals = [e for r in runs if r.status == "done" for e in r.evals]
     skipped = [x for r in runs for x in r.skipped]
     s = summary(results)
-    n_new = sum(len(r.results) for r in runs if r.status == "done" and not r.reused)
+    n_new = sum(len(r.results) for r in runs if r.status == "done" and (r.retest or not r.reused))
     con.print(f"evaluated {n_new} (model, test) pairs in {_hms(t_eval)}"
               + (f"; {len(results) - n_new} reused" if len(results) > n_new else ""))
 
@@ -1371,6 +1423,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
         "within_budget": wall <= profile.budget_s, "runs_wall_s": runs_wall, "experiment_wall_s": experiment_wall,
         "experiment_within_budget": experiment_wall <= profile.budget_s,
         "reused_runs": [r.name for r in runs if r.reused],
+        "retested_runs": [r.name for r in runs if r.retest],
         "trained_runs": [r.name for r in done if not r.reused], "seeds": seeds, "base_seed": 0,
         "eval_episodes": episodes,
         "tests": {k: list(v) if isinstance(v, tuple) else v for k, v in TESTS.items() if k in profile.tests},

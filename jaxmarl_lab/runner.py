@@ -28,7 +28,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab import logging as metrics_log
 
-__all__ = ["Trainer", "run", "train_in_one_call", "seed_mesh", "shard_seeds", "check_metrics"]
+__all__ = ["Trainer", "run", "train_in_one_call", "seed_mesh", "seed_vmap", "shard_seeds", "check_metrics"]
 
 Callback = Callable[[int, dict[str, np.ndarray], Any], None]
 
@@ -66,6 +66,21 @@ def seed_mesh(num_seeds: int, devices: Sequence[jax.Device] | None = None) -> Me
             )
         return None
     return Mesh(np.asarray(devices), ("seed",))
+
+
+def seed_vmap(fn: Callable, mesh: Mesh | None) -> Callable:
+    """``jax.vmap(fn)`` over the leading seed axis of every argument and output; on a ``"seed"`` mesh
+    each device runs its own seeds (``shard_map``), with no traffic between the devices.
+
+    Why not a ``jit`` with sharded inputs: its partitioner gathers the seed axis for some ops
+    (``top_k``) and all-reduces the condition of every vmapped ``while_loop``, so the devices
+    wait for each other several times per env-step (measured on pursuit's learners).
+    """
+    f = jax.vmap(fn)
+    if mesh is None:
+        return f
+    spec = PartitionSpec("seed")
+    return jax.shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
 
 
 def _seed_sharding(mesh: Mesh | None) -> NamedSharding | None:
@@ -169,8 +184,12 @@ def _jit(fn: Callable, sharding: NamedSharding | None, **kw: Any) -> Callable:
     return jax.jit(fn, in_shardings=sharding, out_shardings=sharding, **kw)
 
 
+def _mesh_of(sharding: NamedSharding | None) -> Mesh | None:
+    return None if sharding is None else sharding.mesh
+
+
 def _chunk_fn(trainer: Trainer, length: int, sharding: NamedSharding | None) -> Callable:
-    scan = jax.vmap(_scan(trainer, length))
+    scan = seed_vmap(_scan(trainer, length), _mesh_of(sharding))
 
     def chunk(state: Any) -> tuple[Any, dict, jax.Array]:
         state, metrics = scan(state)
@@ -188,12 +207,12 @@ def _jit3(fn: Callable, sharding: NamedSharding | None, **kw: Any) -> Callable:
 
 
 def _init_fn(trainer: Trainer, sharding: NamedSharding | None) -> Callable:
-    return _jit(jax.vmap(trainer.init), sharding)
+    return _jit(seed_vmap(trainer.init, _mesh_of(sharding)), sharding)
 
 
 def _one_call_fn(trainer: Trainer, sharding: NamedSharding | None) -> Callable:
-    init = jax.vmap(trainer.init)
-    scan = jax.vmap(_scan(trainer, trainer.num_updates))
+    init = seed_vmap(trainer.init, _mesh_of(sharding))
+    scan = seed_vmap(_scan(trainer, trainer.num_updates), _mesh_of(sharding))
 
     def one_call(keys: jax.Array) -> tuple[Any, dict, jax.Array]:
         # init and the update scan are vmapped APART, as in run(): under ONE vmap of

@@ -2,8 +2,9 @@
 written, the CSV has one row per model and test, the returns are finite, the markdown table carries
 the paper's numbers; bad arguments raise ``ValueError`` before anything trains. Resuming: every
 finished run is saved under ``<out>/runs/``, a second invocation reuses them all (nothing trains,
-same files), runs trained in pieces give the same table as all at once, and saved runs made with
-other settings are an error unless ``--fresh``."""
+same files), runs trained in pieces give the same table as all at once, saved runs made with other
+test settings are evaluated again without training, and saved runs made with other training
+settings are an error unless ``--fresh``."""
 
 from __future__ import annotations
 
@@ -261,8 +262,6 @@ def test_other_settings_are_an_error_unless_fresh(smoke, tmp_path, monkeypatch):
     _copy_runs(out, d, ["qmix_10"])
     with pytest.raises(ValueError, match=r"qmix_10: learner\.lr \(saved 0\.0005, now 0\.001\)(.|\n)*--fresh"):
         _run(d, "--algos", "qmix", "--set", "qmix:lr=1e-3")
-    with pytest.raises(ValueError, match=r"qmix_10: eval_episodes \(saved 2, now 3\)"):
-        _run(d, "--algos", "qmix", "--episodes", "3")
     with pytest.raises(ValueError, match=r"qmix_10: learner\.lr"):  # a saved run outside --algos: --set reaches it
         _run(d, "--algos", "coma", "--set", "lr=1e-3")
     assert (d / "runs" / "qmix_10" / "run.json").is_file()  # nothing discarded
@@ -270,6 +269,38 @@ def test_other_settings_are_an_error_unless_fresh(smoke, tmp_path, monkeypatch):
     with pytest.raises(_Trained):  # --fresh: no error, the saved runs are gone and QMIX trains again
         _run(d, "--algos", "qmix", "--set", "qmix:lr=1e-3", "--fresh", "--no-gif")
     assert not (d / "runs").exists()
+
+
+def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smoke, tmp_path, monkeypatch):
+    from experiments import reevaluate
+
+    out, first = smoke
+    d = tmp_path / "retest"
+    _copy_runs(out, d, NAMES)
+    for name in ("train_program", "run_training"):
+        monkeypatch.setattr(exp, name, _no_training)
+    summary, text = _run(d, "--algos", ",".join(ALGOS), "--episodes", "3", "--no-gif")
+    assert sorted(summary["reused"]) == sorted(NAMES) and text.count("evaluating again (eval_episodes") == len(ALGOS)
+    rows = summary["results"]
+    assert rows and all(r["episodes"] == 3 for r in rows)
+    assert {(r["algo"], r["test"]) for r in rows} == {(r["algo"], r["test"]) for r in first["results"]}
+    # the 8-20 test (and with every code 0) of a run trained now: what the re-evaluation tool reproduces
+    fresh = reevaluate.reevaluate(d, "smoke", episodes=3, seed=exp.episode_seed("8-20"),
+                                  console=Console(file=io.StringIO()))
+    key = lambda r: (r["algo"], r["train"], int(r["seed"]), r["test"])  # noqa: E731
+    assert {key(r): r["return"] for r in rows if r["test"] in ("8-20", exp.SILENT)} == pytest.approx(
+        {key(r): r["return"] for r in fresh}, abs=1e-5)
+    for name in NAMES:  # saved with the new test settings, the training and its timings kept
+        meta = json.loads((d / "runs" / name / "run.json").read_text())
+        old = json.loads((out / "runs" / name / "run.json").read_text())
+        assert meta["config"]["eval_episodes"] == 3
+        assert meta["retested"]["changed"] == ["eval_episodes (saved 2, now 3)"]
+        assert meta["timing"]["train_s"] == old["timing"]["train_s"] and meta["versions"] == old["versions"]
+        assert meta["timing"]["wall_s"] > meta["timing"]["train_s"]
+    for name in ("eval_program", "run_eval", "evaluate"):  # the same command again evaluates nothing
+        monkeypatch.setattr(exp, name, _no_training)
+    again, text = _run(d, "--algos", ",".join(ALGOS), "--episodes", "3", "--no-gif")
+    assert "evaluating again" not in text and again["table"] == summary["table"]
 
 
 def test_unfinished_saves_are_not_reused(smoke, tmp_path):

@@ -20,7 +20,7 @@ from flax import struct
 
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab import logging as mlog
-from jaxmarl_lab.runner import Trainer, check_metrics, run, seed_mesh, shard_seeds, train_in_one_call
+from jaxmarl_lab.runner import Trainer, check_metrics, run, seed_mesh, seed_vmap, shard_seeds, train_in_one_call
 
 DIM, BATCH = 3, 8
 
@@ -136,6 +136,25 @@ def test_sharding(num_seeds):
         assert mesh is None
         s, m = run(LinReg(num_updates=4), _keys(num_seeds), chunk=4, out_dir=None, progress=False)
         assert m["loss"].shape == (num_seeds, 4)
+
+
+def test_seed_vmap_keeps_each_seed_on_its_device():
+    """A vmapped while_loop with a per-seed trip count and a top_k: no collective in the program, same values."""
+
+    def f(key, x):
+        n = jax.random.randint(key, (), 1, 5)
+        y = jax.lax.while_loop(lambda c: c[0] < n, lambda c: (c[0] + 1, c[1] * 1.5 + 1.0), (0, x))[1]
+        return jax.lax.top_k(y, 3)[0]
+
+    keys = jax.random.split(jax.random.key(0), 4)
+    x = jnp.arange(4 * 8, dtype=jnp.float32).reshape(4, 8) % 7
+    mesh = seed_mesh(4)
+    fn = jax.jit(seed_vmap(f, mesh))
+    args = (shard_seeds(keys, mesh), shard_seeds(x, mesh))
+    hlo = fn.lower(*args).compile().as_text()
+    assert not any(op in hlo for op in ("all-gather(", "all-reduce(", "collective-permute(", "all-to-all("))
+    np.testing.assert_array_equal(np.asarray(fn(*args)), np.asarray(jax.vmap(f)(keys, x)))
+    assert seed_vmap(f, None)(keys, x).shape == (4, 3)
 
 
 def test_resume_after_kill_is_bitwise(tmp_path):

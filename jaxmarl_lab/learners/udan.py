@@ -29,7 +29,8 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
   for the leader targets; the paper has no such term, and in pursuit it costs return: at 1.0
   the trained Q-network ignores its codes (the codes are worth -0.7 on 64 test episodes) and
   scores 54.8 on 8-20, at 0 its codes are worth +4.7 and it scores 67.5 (full profile, 2
-  seeds, 32 test episodes; 66.6 with codes worth +2.2 on 128 others; measured);
+  seeds, 32 test episodes). Those two seeds were lucky: four seeds of the same config (128 test
+  episodes, commit 40408a3) score 52.4 ± 6.5 (41-57), codes worth -0.1 to +5.1 (measured);
 * the leader classifier by binary cross-entropy (eq. 9) against the min-max normalised gain
   of communicating (eqs. 4, 7): for every active agent ``i``, the group it would lead talks
   on its own, and the gain is the mean over the group's members of

@@ -62,7 +62,7 @@ from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE, _jaxmarl_version 
 from benchmarks.common import keep_skipped, run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
-from jaxmarl_lab.runner import _seed_sharding, seed_mesh, seed_vmap, shard_seeds  # noqa: E402
+from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
 from jaxmarl_lab.sweep import seed_keys  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "ppo.json"
@@ -81,16 +81,14 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
                                                  total_steps=num_envs * rollout_len * chunk * (repeats + 1)))
     trainer = make_train(cfg, env)
     mesh = seed_mesh(seeds)
-    sharding = _seed_sharding(mesh)
-    kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
-    state = jax.block_until_ready(jax.jit(seed_vmap(trainer.init, mesh), **kw)(keys))
+    state = jax.block_until_ready(seed_jit(trainer.init, mesh)(keys))
 
     def run_chunk(s):
         return jax.lax.scan(lambda s, _: trainer.update(s), s, None, chunk)
 
     t0 = time.perf_counter()
-    compiled = jax.jit(seed_vmap(run_chunk, mesh), donate_argnums=0, **kw).lower(state).compile()
+    compiled = seed_jit(run_chunk, mesh, donate_argnums=0).lower(state).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     t0 = time.perf_counter()
@@ -108,7 +106,7 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
     updates = repeats * chunk
     env_steps = updates * trainer.steps_per_update * seeds
     return {"learner": f"ippo-{torso}", "config": cfg.to_dict(), "seeds": seeds, "devices": jax.device_count(),
-            "sharded": sharding is not None, "timed_updates_per_seed": updates,
+            "sharded": mesh is not None, "timed_updates_per_seed": updates,
             "grad_steps_per_update": cfg.epochs * cfg.minibatches, "compile_s": compile_s, "first_chunk_s": first_s,
             "seconds": wall, "cpu_over_wall": cpu / wall, "active_wolves": active,
             "env_steps_per_s": env_steps / wall, "agent_steps_per_s": env_steps * active / wall,
@@ -281,11 +279,9 @@ def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1) -> dict:
     with warnings.catch_warnings():  # an odd seed count on two devices runs unsharded, as JaxMARL's does
         warnings.simplefilter("ignore")
         mesh = seed_mesh(seeds)
-    sharding = _seed_sharding(mesh)
-    kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
     t0 = time.perf_counter()
-    compiled = jax.jit(seed_vmap(trainer.train, mesh), **kw).lower(keys).compile()
+    compiled = seed_jit(trainer.train, mesh).lower(keys).compile()
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
@@ -302,7 +298,7 @@ def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1) -> dict:
         state.params, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     greedy = env.n_max * np.asarray(greedy).mean(-1)
     steps = trainer.num_updates * trainer.steps_per_update * seeds
-    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": sharding is not None, "compile_s": compile_s,
+    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": mesh is not None, "compile_s": compile_s,
             "run_s": run_s, "runs": times, "cpu_s": cpu_s, "cpu_over_wall": cpu_s / run_s,
             "num_updates": trainer.num_updates, "steps_per_update": trainer.steps_per_update, "last_updates": last,
             "env_steps": steps,

@@ -53,7 +53,7 @@ import envs_jax  # noqa: E402
 from benchmarks.common import keep_skipped, run_child, run_jaxmarl_script, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
-from jaxmarl_lab.runner import _seed_sharding, seed_mesh, seed_vmap, shard_seeds  # noqa: E402
+from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
 from jaxmarl_lab.sweep import seed_keys  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "train.json"
@@ -83,16 +83,14 @@ def time_learner(name: str, num_envs: int = 256, rollout_len: int = 4, chunk: in
                                                learning_starts=0, **extra))
     trainer = make_train(cfg, env)
     mesh = seed_mesh(seeds)
-    sharding = _seed_sharding(mesh)
-    kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
-    state = jax.block_until_ready(jax.jit(seed_vmap(trainer.init, mesh), **kw)(keys))
+    state = jax.block_until_ready(seed_jit(trainer.init, mesh)(keys))
 
     def run_chunk(s):
         return jax.lax.scan(lambda s, _: trainer.update(s), s, None, chunk)
 
     t0 = time.perf_counter()
-    compiled = jax.jit(seed_vmap(run_chunk, mesh), donate_argnums=0, **kw).lower(state).compile()
+    compiled = seed_jit(run_chunk, mesh, donate_argnums=0).lower(state).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     t0 = time.perf_counter()
@@ -245,11 +243,9 @@ def run_ours(cfg: ValueConfig, seeds: int) -> dict:
     with warnings.catch_warnings():  # one seed on two devices runs unsharded, as JaxMARL's does
         warnings.simplefilter("ignore")
         mesh = seed_mesh(seeds)
-    sharding = _seed_sharding(mesh)
-    kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding is not None else {}
     keys = shard_seeds(seed_keys(seeds), mesh)
     t0 = time.perf_counter()
-    compiled = jax.jit(seed_vmap(trainer.train, mesh), **kw).lower(keys).compile()
+    compiled = seed_jit(trainer.train, mesh).lower(keys).compile()
     compile_s = time.perf_counter() - t0
     c0, t0 = time.process_time(), time.perf_counter()
     state, metrics = jax.block_until_ready(compiled(keys))
@@ -263,7 +259,7 @@ def run_ours(cfg: ValueConfig, seeds: int) -> dict:
         state.params, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     greedy = env.n_max * np.asarray(greedy).mean(-1)
     steps = trainer.num_updates * trainer.steps_per_update * seeds
-    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": sharding is not None, "compile_s": compile_s,
+    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": mesh is not None, "compile_s": compile_s,
             "run_s": run_s, "cpu_s": cpu_s, "cpu_over_wall": cpu_s / run_s, "num_updates": trainer.num_updates,
             "steps_per_update": trainer.steps_per_update, "last_updates": last, "env_steps": steps,
             "env_steps_per_s": steps / run_s, "env_steps_per_cpu_s": steps / cpu_s,

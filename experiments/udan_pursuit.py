@@ -95,14 +95,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh
 from rich.console import Console
 from rich.table import Table
 
 import envs_jax
 from jaxmarl_lab.config import learner_config, parse_overrides
 from jaxmarl_lab.learners import algorithms, config_class, make_train
-from jaxmarl_lab.runner import check_metrics, seed_mesh, seed_vmap, shard_seeds
+from jaxmarl_lab.runner import check_metrics, seed_jit, seed_mesh, shard_seeds
 from jaxmarl_lab.sweep import seed_keys
 
 # ----------------------------------------------------------------------------------------------- the paper
@@ -375,11 +375,6 @@ def _mesh(n: int) -> Mesh:
     return seed_mesh(n, devices if n % len(devices) == 0 else devices[:1])
 
 
-def _seed_sharding(n: int) -> tuple[Mesh, NamedSharding]:
-    mesh = _mesh(n)
-    return mesh, NamedSharding(mesh, PartitionSpec("seed"))
-
-
 class Compiler:
     """Lowers jitted programs on the calling thread and compiles them on ``workers`` threads at once.
 
@@ -418,14 +413,13 @@ def train_program(trainer: Any, seeds: int, base_seed: int = 0) -> tuple[Any, ja
 
     Only the parameters and the metrics leave the call (not the replay buffers).
     """
-    mesh, sharding = _seed_sharding(seeds)
+    mesh = _mesh(seeds)
 
     def one(key: jax.Array) -> tuple[Any, dict]:
         state, metrics = trainer.train(key)
         return state.params, metrics
 
-    fn = jax.jit(seed_vmap(one, mesh), in_shardings=sharding, out_shardings=sharding)
-    return fn, shard_seeds(seed_keys(seeds, base_seed), mesh)
+    return seed_jit(one, mesh), shard_seeds(seed_keys(seeds, base_seed), mesh)
 
 
 def run_training(compiled: Any, keys: jax.Array, trainer: Any) -> tuple[Any, dict[str, np.ndarray], dict]:
@@ -458,9 +452,7 @@ def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
 
 def eval_program(trainer: Any, env: Any, episodes: int, models: int) -> tuple[Any, tuple]:
     """``(jitted fn, abstract args)``: greedy mean per-agent return ``[M]`` of M stacked models on ``env``."""
-    mesh, sharding = _seed_sharding(models)
-    fn = jax.jit(seed_vmap(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean(), mesh),
-                 in_shardings=(sharding, sharding), out_shardings=sharding)
+    fn = seed_jit(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean(), _mesh(models))
     params = jax.tree.map(lambda x: jax.ShapeDtypeStruct((models, *x.shape), x.dtype), abstract_params(trainer))
     keys = jax.eval_shape(lambda: jax.vmap(jax.random.key)(jnp.zeros(models, jnp.int32)))
     return fn, (params, keys)

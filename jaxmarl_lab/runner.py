@@ -28,7 +28,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab import logging as metrics_log
 
-__all__ = ["Trainer", "run", "train_in_one_call", "seed_mesh", "seed_vmap", "shard_seeds", "check_metrics"]
+__all__ = ["Trainer", "run", "train_in_one_call", "seed_mesh", "seed_vmap", "seed_jit", "shard_seeds", "check_metrics"]
 
 Callback = Callable[[int, dict[str, np.ndarray], Any], None]
 
@@ -85,6 +85,14 @@ def seed_vmap(fn: Callable, mesh: Mesh | None) -> Callable:
 
 def _seed_sharding(mesh: Mesh | None) -> NamedSharding | None:
     return None if mesh is None else NamedSharding(mesh, PartitionSpec("seed"))
+
+
+def seed_jit(fn: Callable, mesh: Mesh | None, **kw: Any) -> Callable:
+    """``jax.jit`` of :func:`seed_vmap` with every input and output split over ``mesh``'s seeds (``kw``: jit's)."""
+    sharding = _seed_sharding(mesh)
+    if sharding is not None:
+        kw = dict(in_shardings=sharding, out_shardings=sharding, **kw)
+    return jax.jit(seed_vmap(fn, mesh), **kw)
 
 
 def shard_seeds(tree: Any, mesh: Mesh | None) -> Any:
@@ -178,12 +186,6 @@ def _scan(trainer: Trainer, length: int) -> Callable[[Any], tuple[Any, dict]]:
     return one_seed
 
 
-def _jit(fn: Callable, sharding: NamedSharding | None, **kw: Any) -> Callable:
-    if sharding is None:
-        return jax.jit(fn, **kw)
-    return jax.jit(fn, in_shardings=sharding, out_shardings=sharding, **kw)
-
-
 def _mesh_of(sharding: NamedSharding | None) -> Mesh | None:
     return None if sharding is None else sharding.mesh
 
@@ -207,7 +209,7 @@ def _jit3(fn: Callable, sharding: NamedSharding | None, **kw: Any) -> Callable:
 
 
 def _init_fn(trainer: Trainer, sharding: NamedSharding | None) -> Callable:
-    return _jit(seed_vmap(trainer.init, _mesh_of(sharding)), sharding)
+    return seed_jit(trainer.init, _mesh_of(sharding))
 
 
 def _one_call_fn(trainer: Trainer, sharding: NamedSharding | None) -> Callable:

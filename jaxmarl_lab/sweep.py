@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmarl_lab.runner import _seed_sharding, seed_mesh, seed_vmap, shard_seeds
+from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds
 
 
 def seed_keys(seeds: int, base_seed: int = 0) -> jax.Array:
@@ -52,9 +52,7 @@ def sweep(trainer: Any, seeds: int = 1, grid: dict[str, Sequence[float]] | None 
     keys = jnp.tile(seed_keys(seeds, base_seed), len(points))
     hp = {k: jnp.asarray([p[i] for p in points for _ in range(seeds)], jnp.float32) for i, k in enumerate(names)}
     mesh = seed_mesh(n, devices)
-    sharding = _seed_sharding(mesh)
-    kw = dict(in_shardings=sharding, out_shardings=sharding) if sharding else {}
-    fn = jax.jit(seed_vmap(trainer.train, mesh), **kw)
+    fn = seed_jit(trainer.train, mesh)
     state, metrics = fn(shard_seeds(keys, mesh), shard_seeds(hp, mesh))
     metrics = {k: np.asarray(v).reshape(len(points), seeds, -1) for k, v in metrics.items()}
     return SweepResult(names=names, points=points, metrics=metrics, state=state)

@@ -154,7 +154,7 @@ class Profile:
     """One experiment size: budgets, seeds, counts, evaluation and the world/learner overrides."""
 
     name: str
-    seeds: int
+    seeds: int  # per run; ``algo_seeds`` overrides it per algorithm
     counts: tuple[int, ...]  # the baselines' training wolf counts
     udan_wolves: tuple[int, int]  # GCTDE-UDAN's training range
     eval_episodes: int  # test episodes per model and test setting
@@ -165,6 +165,11 @@ class Profile:
     fast_compile: bool = False  # XLA backend optimisation level 0: half the compile time, slower code
     tests: tuple[str, ...] = tuple(TESTS)  # test settings (keys of TESTS); "8-20" is Table II's
     silent_test: bool = True  # also test communicating learners with every code 0 on 8-20 (~10 s per run)
+    algo_seeds: dict[str, int] = field(default_factory=dict)  # seeds per run of these algorithms
+
+    def seeds_of(self, algo: str) -> int:
+        """Seeds per run of ``algo``."""
+        return self.algo_seeds.get(algo, self.seeds)
 
     def to_dict(self) -> dict:
         """JSON-ready fields."""
@@ -209,6 +214,8 @@ class Run:
     n_max: int
     config: Any = None
     trainer: Any = None
+    seeds: int = 2  # seeds 0 .. seeds - 1
+    base_seed: int = 0  # the first seed to train now: > 0 when a saved run of fewer seeds is extended
     params: Any = None  # host numpy pytree, leading axis seeds
     metrics: dict[str, np.ndarray] | None = None
     timing: dict[str, float] = field(default_factory=dict)
@@ -297,6 +304,44 @@ def parse_sets(items: Sequence[str] | None, algos: Sequence[str]) -> dict[str, d
     return out
 
 
+def parse_seeds(items: Sequence[str] | None, profile: Profile) -> dict[str, int]:
+    """Seeds per run of every algorithm: the profile's, ``--seeds N`` (every algorithm) and
+    ``--seeds algo:N`` (that one; wins over a plain ``N`` whatever their order)."""
+    default, per = profile.seeds, dict(profile.algo_seeds)
+    plain, named = None, {}
+    for item in items or []:
+        target, sep, value = str(item).rpartition(":")
+        if sep and target not in ALGOS:
+            raise ValueError(f"--seeds {item!r}: unknown algo {target!r}; choose from {', '.join(ALGOS)}")
+        try:
+            n = int(value)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"--seeds {item!r}: seeds must be an integer >= 1 (as N or ALGO:N)")
+        if sep:
+            named[target] = n
+        else:
+            plain = n
+    if plain is not None:
+        default, per = plain, {}
+    return {a: named.get(a, per.get(a, default)) for a in ALGOS}
+
+
+def common_seeds(runs: Sequence[Any]) -> int:
+    """The most common seeds per run of the runs' algorithms (the smaller on a tie; 0 without runs)."""
+    counts = list({r.algo: r.seeds for r in runs}.values()) or [0]
+    return max(sorted(set(counts)), key=counts.count)
+
+
+def seeds_text(runs: Sequence[Any]) -> str:
+    """The runs' seeds per run: ``"2"``, or ``"2 (GCTDE-UDAN: 4)"`` for algorithms with another count."""
+    per = {r.algo: r.seeds for r in runs}
+    common = common_seeds(runs)
+    other = [f"{NAMES[a]}: {n}" for a, n in per.items() if n != common]
+    return f"{common}" + (f" ({', '.join(other)})" if other else "")
+
+
 def _fields(algo: str) -> set[str]:
     return {f.name for f in dataclasses.fields(config_class(algo))}
 
@@ -334,21 +379,23 @@ def _same_shapes(a: Any, b: Any) -> bool:
 
 
 def plan_runs(algos: Sequence[str], profile: Profile, counts: Sequence[int],
-              sets: dict[str, dict[str, Any]]) -> list[Run]:
-    """Every run of the experiment with its config and trainer (nothing is compiled yet)."""
+              sets: dict[str, dict[str, Any]], seeds: dict[str, int] | None = None) -> list[Run]:
+    """Every run of the experiment with its config, trainer and seeds (default: the profile's); nothing is
+    compiled yet."""
     runs = []
     for algo in algos:
         cfg = _config(algo, profile, sets.get(algo, {}))
+        n = profile.seeds_of(algo) if seeds is None else seeds[algo]
         if algo == "udan":
             lo, hi = profile.udan_wolves
             tr20 = make_train(cfg, _world(profile, (lo, hi), N_MAX))
             tr30 = make_train(cfg, _world(profile, (lo, hi), N_MAX_GEN))
             free = _same_shapes(_shapes(abstract_params(tr20)), _shapes(abstract_params(tr30)))
             runs.append(Run(algo, f"{lo}-{hi}", (lo, hi), N_MAX if free else N_MAX_GEN, cfg,
-                            tr20 if free else tr30))
+                            tr20 if free else tr30, n))
         else:
             for c in counts:
-                runs.append(Run(algo, str(c), c, N_MAX, cfg, make_train(cfg, _world(profile, c, N_MAX))))
+                runs.append(Run(algo, str(c), c, N_MAX, cfg, make_train(cfg, _world(profile, c, N_MAX)), n))
     return runs
 
 
@@ -614,14 +661,14 @@ def _markdown(head: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
-def write_table(path: Path, runs: list[Run], results: list[dict], profile: Profile, seeds: int,
-                episodes: int) -> str:
+def write_table(path: Path, runs: list[Run], results: list[dict], profile: Profile, episodes: int) -> str:
     """``table.md``: Table II with the paper's numbers, the generalisation table and what the codes are worth."""
     silent = silent_rows(results)
     text = "\n".join([
         "# Table II: average per-wolf episode reward, Cooperative Pursuit (test: 8-20 wolves)", "",
-        f"Columns: the training wolf count (baselines) or range (GCTDE-UDAN). Ours: mean ± std over {seeds} "
-        f"seed(s) of the greedy policy's mean per-wolf episode return on {episodes} test episodes with 8-20 wolves "
+        f"Columns: the training wolf count (baselines) or range (GCTDE-UDAN). Ours: mean ± std over "
+        f"{seeds_text([r for r in runs if r.status == 'done'])} seed(s) of the greedy policy's mean per-wolf "
+        f"episode return on {episodes} test episodes with 8-20 wolves "
         f"(profile `{profile.name}`); paper: Table II of the GCTDE-UDAN paper. — : not run.", "",
         _markdown(TABLE_HEAD, table_rows(results)), "",
         "## Generalisation (same models; more than 20 wolves on worlds with 30 wolf slots)", "",
@@ -695,8 +742,7 @@ def write_curves(out: Path, runs: list[Run], profile: Profile) -> None:
         ax.fill_between(x, mean - std, mean + std, color=colours[r.algo], alpha=0.15, linewidth=0)
     ax.set_xlabel(f"episodes ({_max_steps(profile)} env-steps each)")
     ax.set_ylabel("average per-wolf episode reward (training, exploring)")
-    seeds = done[0].metrics["return"].shape[0] if done else 0
-    ax.set_title(f"Cooperative Pursuit, profile {profile.name}: mean ± std over {seeds} seeds "
+    ax.set_title(f"Cooperative Pursuit, profile {profile.name}: mean ± std over {seeds_text(done)} seeds "
                  "(moving average over 2% of a run)")
     ax.grid(alpha=0.3)
     if done:
@@ -739,7 +785,7 @@ def _to_dict(cfg: Any) -> dict:
 # ----------------------------------------------------------------------------------------------- estimate
 
 
-def estimate(runs: list[Run], profile: Profile, seeds: int, episodes: int, console: Console) -> dict:
+def estimate(runs: list[Run], profile: Profile, episodes: int, console: Console) -> dict:
     """Time a short run of each algorithm and its evaluations, and extrapolate linearly to the profile.
 
     Per algorithm: its training program and its evaluation programs are compiled (on 2 threads,
@@ -760,11 +806,11 @@ def estimate(runs: list[Run], profile: Profile, seeds: int, episodes: int, conso
             k = min(int(r.trainer.num_updates), ESTIMATE_UPDATES)
             cfg = dataclasses.replace(r.config, total_steps=k * int(r.trainer.steps_per_update))
             short = make_train(cfg, _world(profile, r.n_wolves, r.n_max))
-            fn, keys = train_program(short, seeds)
+            fn, keys = train_program(short, r.seeds)
             job = {"k": k, "trainer": short, "keys": keys, "train": compiler.submit(fn, keys), "evals": []}
             for test, env, trainer in _eval_targets(r, profile):
                 if _same_shapes(_shapes(abstract_params(trainer)), _shapes(abstract_params(r.trainer))):
-                    m = len(group) * seeds
+                    m = len(group) * r.seeds
                     job["evals"].append((test, compiler.submit(*_flat(eval_program(trainer, env, episodes, m)))))
             jobs[algo] = job
         for job in jobs.values():
@@ -795,7 +841,8 @@ def estimate(runs: list[Run], profile: Profile, seeds: int, episodes: int, conso
                      "eval_s": t_eval})
     gif = 5.0 + profile.gif_steps * 0.05  # one compile and the frames
     total = compile_total / parallel + run_total + gif
-    t = Table(title=f"estimate of the {profile.name} profile ({seeds} seeds; {ESTIMATE_UPDATES} updates timed)")
+    t = Table(title=f"estimate of the {profile.name} profile ({seeds_text(runs)} seeds; "
+                    f"{ESTIMATE_UPDATES} updates timed)")
     for c in ("algorithm", "runs", "updates/run", "compile s", "s/update", "training", "eval compile s", "eval"):
         t.add_column(c, justify="right")
     for row in rows:
@@ -832,9 +879,9 @@ def _eval_targets(run: Run, profile: Profile) -> list[tuple[str, Any, Any]]:
     return out
 
 
-def _eval_jobs(runs: list[Run], profile: Profile, episodes: int, seeds: int,
+def _eval_jobs(runs: list[Run], profile: Profile, episodes: int,
                compiler: Compiler) -> dict[tuple[str, int, str], dict]:
-    """Submit one evaluation program of ``seeds`` models per (algorithm, train n_max, test) of the runs to train.
+    """Submit one evaluation program of a run's seeds per (algorithm, train n_max, test) of the runs to train.
 
     Every run of that algorithm and ``n_max`` is evaluated with it on its own, right after its
     training (so that a finished run can be saved). Tests whose world needs other parameter shapes
@@ -853,7 +900,7 @@ def _eval_jobs(runs: list[Run], profile: Profile, episodes: int, seeds: int,
                     r.skipped.append(_shape_skip(r, test, env))
                 continue
             try:
-                future = compiler.submit(*_flat(eval_program(trainer, env, episodes, seeds)))
+                future = compiler.submit(*_flat(eval_program(trainer, env, episodes, members[0].seeds)))
             except Exception as err:
                 for r in members:
                     r.skipped.append({"algo": algo, "train": r.train, "test": test,
@@ -984,10 +1031,10 @@ def _plain(x: Any) -> Any:
     return json.loads(json.dumps(x, default=_json_default))
 
 
-def run_config(r: Run, profile: Profile, seeds: int, episodes: int) -> dict:
+def run_config(r: Run, profile: Profile, episodes: int) -> dict:
     """What a finished run was trained and evaluated with; a saved run is reused only if this is equal."""
     return _plain({"profile": profile.name, "world": profile.world, "algo": r.algo, "train": r.train,
-                   "n_wolves": r.n_wolves, "n_max": r.n_max, "learner": _to_dict(r.config), "seeds": seeds,
+                   "n_wolves": r.n_wolves, "n_max": r.n_max, "learner": _to_dict(r.config), "seeds": r.seeds,
                    "base_seed": 0, "eval_episodes": episodes, "tests": list(profile.tests)})
 
 
@@ -1004,20 +1051,36 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 RETEST_KEYS = ("eval_episodes", "tests")  # run_config keys a saved run can change by evaluating it again
 
 
-def _retestable(diff: list[str]) -> bool:
-    return all(d.split(" ", 1)[0].split(".", 1)[0] in RETEST_KEYS for d in diff)
+_UNSET = object()
+
+
+def diff_keys(saved: dict, now: dict) -> list[str]:
+    """Every dotted key (``learner.lr``) whose value differs, sorted."""
+    a, b = _flatten(saved), _flatten(now)
+    return [k for k in sorted(set(a) | set(b)) if a.get(k, _UNSET) != b.get(k, _UNSET)]
 
 
 def config_diff(saved: dict, now: dict) -> list[str]:
     """``"key (saved X, now Y)"`` for every dotted key (``learner.lr``) whose value differs."""
     a, b = _flatten(saved), _flatten(now)
-    unset = object()
 
     def show(v: Any) -> str:
-        return "unset" if v is unset else json.dumps(v)
+        return "unset" if v is _UNSET else json.dumps(v)
 
-    return [f"{k} (saved {show(a.get(k, unset))}, now {show(b.get(k, unset))})"
-            for k in sorted(set(a) | set(b)) if a.get(k, unset) != b.get(k, unset)]
+    return [f"{k} (saved {show(a.get(k, _UNSET))}, now {show(b.get(k, _UNSET))})" for k in diff_keys(saved, now)]
+
+
+def how_to_reuse(saved: dict, now: dict) -> str:
+    """What a saved run of config ``saved`` needs to be this command's run of config ``now``: ``"reuse"``
+    (equal), ``"retest"`` (only :data:`RETEST_KEYS` differ), ``"extend"`` (fewer seeds, maybe other test
+    settings: the missing seeds are trained, every seed is evaluated) or ``"retrain"`` (anything else)."""
+    top = {k.split(".", 1)[0] for k in diff_keys(saved, now)}
+    if not top:
+        return "reuse"
+    if top <= set(RETEST_KEYS):
+        return "retest"
+    fewer = isinstance(saved.get("seeds"), int) and saved["seeds"] < now["seeds"]
+    return "extend" if fewer and top <= {"seeds", *RETEST_KEYS} else "retrain"
 
 
 def load_saved(store: Path, console: Console) -> dict[str, dict]:
@@ -1045,7 +1108,7 @@ def load_saved(store: Path, console: Console) -> dict[str, dict]:
     return saved
 
 
-def save_run(r: Run, store: Path, profile: Profile, seeds: int, episodes: int, stamp: dict | None = None) -> Path:
+def save_run(r: Run, store: Path, profile: Profile, episodes: int, stamp: dict | None = None) -> Path:
     """Write a trained and evaluated run to ``store/<name>/`` atomically (a temporary directory, then a rename).
 
     ``run.json`` (its config as :func:`run_config`, schedule, timings, results, evaluations, skipped tests),
@@ -1066,7 +1129,7 @@ def save_run(r: Run, store: Path, profile: Profile, seeds: int, episodes: int, s
     write_results_csv(tmp / "results.csv", r.results)
     (tmp / "curves.csv").write_text(CURVES_HEAD + curve_rows(r, profile))
     meta = {"name": r.name, "algo": r.algo, "train": r.train, "n_wolves": r.n_wolves, "n_max": r.n_max,
-            "status": r.status, "config": run_config(r, profile, seeds, episodes), "schedule": schedule(r, profile),
+            "status": r.status, "config": run_config(r, profile, episodes), "schedule": schedule(r, profile),
             "timing": r.timing, "results": r.results, "evaluations": r.evals, "skipped": r.skipped,
             "params": {"leaves": len(leaves), "tree": str(jax.tree.structure(r.params))},
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **(stamp or {})}
@@ -1086,6 +1149,26 @@ def load_run(r: Run, meta: dict, directory: Path) -> None:
         r.metrics = {k: z[k] for k in z.files}
 
 
+def extend_run(r: Run, params: Any, metrics: dict[str, np.ndarray], timing: dict, store: Path) -> None:
+    """Put the seeds just trained (``base_seed`` on) after the saved run's: parameters, metrics and times."""
+    saved = load_params(r, store / r.name)
+    r.params = jax.tree.map(lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)]), saved, params)
+    r.metrics = {k: np.concatenate([r.metrics[k], v]) for k, v in metrics.items()}
+    t = r.timing
+    t["extended"] = {"from_seeds": r.base_seed, "to_seeds": r.seeds, "saved_train_s": t.get("train_s", 0.0),
+                     "new_train_s": timing["train_s"]}
+    t["train_s"] = t.get("train_s", 0.0) + timing["train_s"]
+    t["env_steps"] = t.get("env_steps", 0) + timing["env_steps"]
+    t["env_steps_per_s"] = timing["env_steps_per_s"]  # of the seeds trained now
+
+
+def _seed_range(r: Run) -> str:
+    new = r.seeds - r.base_seed
+    if not r.base_seed:
+        return f"{new} seeds"
+    return f"{new} more seed(s), {r.base_seed}-{r.seeds - 1} ({r.base_seed} saved)"
+
+
 def load_params(r: Run, directory: Path) -> Any:
     """Every seed's saved parameters (leading axis seeds), in the structure of ``r.trainer``'s parameters."""
     abstract = abstract_params(r.trainer)
@@ -1102,8 +1185,8 @@ def load_params(r: Run, directory: Path) -> Any:
     return jax.tree.unflatten(treedef, leaves)
 
 
-def resume(runs: list[Run], profile: Profile, seeds: int, episodes: int, set_items: Sequence[str] | None,
-           out: Path, fresh: bool, console: Console) -> list[Run]:
+def resume(runs: list[Run], profile: Profile, episodes: int, set_items: Sequence[str] | None,
+           out: Path, fresh: bool, console: Console, seeds: dict[str, int] | None = None) -> list[Run]:
     """Every run of the outputs: this invocation's ``runs`` and the finished runs saved under ``<out>/runs``.
 
     A saved run of this invocation whose :func:`run_config` is equal is loaded and marked reused
@@ -1111,7 +1194,9 @@ def resume(runs: list[Run], profile: Profile, seeds: int, episodes: int, set_ite
     config this command would give it (``--set`` as if its algorithm were asked for) and, when
     equal, joins the tables. A saved run that differs only in its test settings (:data:`RETEST_KEYS`:
     ``--episodes``, the profile's tests) is reused too, with ``retest`` naming the differences: the
-    caller evaluates it again (:func:`retest_run`). Any other difference raises ``ValueError``
+    caller evaluates it again (:func:`retest_run`). A saved run of fewer seeds (``--seeds``; its
+    test settings may differ too) is extended: its training is loaded, the caller trains the
+    missing seeds only (``base_seed``) and evaluates every seed. Any other difference raises ``ValueError``
     naming the run and the differing keys; ``fresh`` discards every saved run instead.
     """
     store = out / RUNS_DIR
@@ -1134,9 +1219,9 @@ def resume(runs: list[Run], profile: Profile, seeds: int, episodes: int, set_ite
                 console.print(f"[yellow]{store / name}: algorithm {algo!r} is not available; left out[/]")
                 continue
             if algo == "udan":
-                (r,) = plan_runs([algo], profile, (), sets_all)
+                (r,) = plan_runs([algo], profile, (), sets_all, seeds)
             elif train.isdigit() and 1 <= int(train) <= N_MAX:
-                (r,) = plan_runs([algo], profile, [int(train)], sets_all)
+                (r,) = plan_runs([algo], profile, [int(train)], sets_all, seeds)
             else:
                 r = None
             if r is None or r.name != name:
@@ -1145,17 +1230,21 @@ def resume(runs: list[Run], profile: Profile, seeds: int, episodes: int, set_ite
                 continue
             r.selected = False
             extra.append(r)
-        diff = config_diff(meta.get("config", {}), run_config(r, profile, seeds, episodes))
-        if diff and not _retestable(diff):
-            errors.append(f"{store / name}: {'; '.join(diff)}")
+        saved_cfg, now = meta.get("config", {}), run_config(r, profile, episodes)
+        how = how_to_reuse(saved_cfg, now)
+        if how == "retrain" or (how == "extend" and not r.selected):  # add seeds only to the runs asked for
+            errors.append(f"{store / name}: {'; '.join(config_diff(saved_cfg, now))}")
         else:
-            r.retest = diff
-            pairs.append((r, meta, store / name))
+            r.retest = config_diff(saved_cfg, now) if how == "retest" else []
+            pairs.append((r, meta, store / name, how))
     if errors:
         raise ValueError("finished runs in " + str(store) + " were made with other settings than this command's:\n  "
                          + "\n  ".join(errors) + "\npass --fresh to discard the saved runs (or choose another --out)")
-    for r, meta, directory in pairs:
+    for r, meta, directory, how in pairs:
         load_run(r, meta, directory)
+        if how == "extend":  # train the missing seeds now, then evaluate every seed as a fresh run would be
+            r.status, r.reused, r.base_seed = "planned", False, int(meta["config"]["seeds"])
+            r.results, r.evals, r.skipped = [], [], []
     # Table II's order; this invocation's runs keep theirs, saved ones outside it follow their algorithm's
     return sorted([*runs, *extra], key=lambda r: (ALGOS.index(r.algo), not r.selected,
                                                   0 if r.selected else int(r.train.split("-")[0])))
@@ -1170,7 +1259,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", choices=sorted(PROFILES), default="full")
     p.add_argument("--algos", help=f"comma-separated subset of {','.join(ALGOS)} (default: every registered one)")
     p.add_argument("--counts", help="baselines' training wolf counts (default: the profile's, full: 10,15,20)")
-    p.add_argument("--seeds", type=int, help="seeds per run (default: the profile's)")
+    p.add_argument("--seeds", action="append", metavar="[ALGO:]N",
+                   help="seeds per run, of every algorithm or of ALGO (repeatable; default: the profile's). A saved "
+                        "run of fewer seeds trains only the missing ones")
     p.add_argument("--episodes", type=int, help="test episodes per model and test setting")
     p.add_argument("--set", action="append", metavar="[ALGO:]KEY=VALUE", help="learner option (repeatable)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
@@ -1204,27 +1295,25 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     con = console or Console()
     args = build_parser().parse_args(argv)
     profile = PROFILES[args.profile]
-    seeds = profile.seeds if args.seeds is None else args.seeds
+    seeds = parse_seeds(args.seeds, profile)
     episodes = profile.eval_episodes if args.episodes is None else args.episodes
-    if seeds < 1 or isinstance(seeds, bool):
-        raise ValueError(f"--seeds must be >= 1, got {seeds}")
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     algos = parse_algos(args.algos, console=con)
     counts = parse_counts(args.counts, profile.counts)
     sets = parse_sets(args.set, algos)
-    runs = plan_runs(algos, profile, counts, sets)
+    runs = plan_runs(algos, profile, counts, sets, seeds)
     out = Path(args.out)
     store = out / RUNS_DIR
     if not args.estimate:
-        runs = resume(runs, profile, seeds, episodes, args.set, out, args.fresh, con)
+        runs = resume(runs, profile, episodes, args.set, out, args.fresh, con, seeds)
     if args.cache is not None and not args.no_cache:
         enable_cache(args.cache)
 
     devices = jax.devices()
     n_reused = sum(r.reused for r in runs)
     con.rule(f"[bold]Table II, GCTDE-UDAN on Cooperative Pursuit[/]: profile {profile.name}")
-    con.print(f"{len(runs)} runs x {seeds} seeds on {len(devices)} {devices[0].platform} device(s); "
+    con.print(f"{len(runs)} runs x {seeds_text(runs)} seeds on {len(devices)} {devices[0].platform} device(s); "
               f"budget {_hms(profile.budget_s)}; test: {episodes} episodes per model on "
               f"{', '.join(profile.tests)} wolves -> {out}")
     if n_reused:
@@ -1240,9 +1329,10 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
     con.print(plan)
 
     if args.estimate:
-        est = estimate(runs, profile, seeds, episodes, con)
+        est = estimate(runs, profile, episodes, con)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "estimate.json").write_text(json.dumps({"profile": profile.to_dict(), "seeds": seeds, **est},
+        (out / "estimate.json").write_text(json.dumps({"profile": profile.to_dict(),
+                                                       "seeds": {r.algo: r.seeds for r in runs}, **est},
                                                       indent=2, default=_json_default))
         return {"estimate": est}
 
@@ -1259,11 +1349,11 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
             for i in sorted(todo, key=lambda i: _COST_ORDER.index(runs[i].algo)):  # longest first
                 r = runs[i]
                 try:
-                    fn, keys = train_program(r.trainer, seeds)
+                    fn, keys = train_program(r.trainer, r.seeds - r.base_seed, r.base_seed)
                     programs[i] = (compiler.submit(fn, keys), keys)
                 except Exception as err:  # one broken learner must not stop the others
                     r.status = f"failed to trace: {type(err).__name__}: {err}"
-            jobs = _eval_jobs(runs, profile, episodes, seeds, compiler)
+            jobs = _eval_jobs(runs, profile, episodes, compiler)
             for i, (future, _) in programs.items():
                 try:
                     compiled[i], runs[i].timing["compile_s"] = future.result()
@@ -1295,16 +1385,20 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
         if r.reused:
             ret = r.metrics["return"][:, -max(1, r.metrics["return"].shape[1] // 20):].mean()
             con.print(f"{tag} [bold]{r.label}[/]: reused (trained in {_hms(r.timing.get('train_s', 0.0))} at "
-                      f"{r.timing.get('env_steps_per_s', 0.0):,.0f} env-steps/s, {seeds} seeds), final training "
+                      f"{r.timing.get('env_steps_per_s', 0.0):,.0f} env-steps/s, {r.seeds} seeds), final training "
                       f"return {ret:.2f}")
             continue
         if i not in compiled:
             con.print(f"[bold red]{tag} {r.label} {r.status}[/]")
             continue
-        with con.status(f"{tag} training {r.label}: {seeds} seeds in one call ..."):
+        with con.status(f"{tag} training {r.label}: {_seed_range(r)} in one call ..."):
             try:
-                r.params, r.metrics, timing = run_training(compiled.pop(i), programs[i][1], r.trainer)
-                r.timing.update(timing)
+                params, metrics, timing = run_training(compiled.pop(i), programs[i][1], r.trainer)
+                if r.base_seed:
+                    extend_run(r, params, metrics, timing, store)
+                else:
+                    r.params, r.metrics = params, metrics
+                    r.timing.update(timing)
                 r.status = "done"
             except FloatingPointError as err:
                 r.status = f"failed: {err}"
@@ -1315,7 +1409,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
             r.timing["eval_s"] = sum(e["eval_s"] for e in r.evals)
             r.timing["wall_s"] = r.timing["compile_wall_s"] + r.timing["train_s"] + r.timing["eval_s"]
             t_eval += r.timing["eval_s"]
-            save_run(r, store, profile, seeds, episodes, stamp)
+            save_run(r, store, profile, episodes, stamp)
         left = [x for x in runs[i + 1:] if x.status == "planned"]
         eta = sum(measured.get(x.algo, 0.0) for x in left)
         unknown = sum(x.algo not in measured for x in left)
@@ -1323,7 +1417,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
         if r.status == "done":
             ret = r.metrics["return"][:, -max(1, r.metrics["return"].shape[1] // 20):].mean()
             con.print(f"{tag} [bold]{r.label}[/]: {_hms(r.timing['train_s'])}, "
-                      f"{r.timing['env_steps_per_s']:,.0f} env-steps/s ({seeds} seeds), final training return "
+                      f"{r.timing['env_steps_per_s']:,.0f} env-steps/s ({_seed_range(r)}), final training return "
                       f"{ret:.2f}; elapsed {_hms(elapsed)}, ETA {_hms(eta)}"
                       + (f" + {unknown} run(s) not yet timed" if unknown else ""))
         else:
@@ -1337,7 +1431,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
             trained = json.loads((store / r.name / "run.json").read_text()).get("versions", {})
             retest_run(r, profile, episodes, store, con)
             t_eval += r.timing["eval_s"]
-            save_run(r, store, profile, seeds, episodes,
+            save_run(r, store, profile, episodes,
                      {"versions": trained, "retested": {"changed": r.retest, "versions": versions()}})
         elif r.reused:  # saved before the test with every code 0 existed
             add_silent(r, profile, episodes, store, con)
@@ -1354,7 +1448,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
 
     # ---- tables
     main_table = Table(title=f"Table II: average per-wolf episode reward on 8-20 test wolves (ours: mean ± std over "
-                             f"{seeds} seeds; paper)")
+                             f"{seeds_text(runs)} seeds; paper)")
     main_table.add_column("algorithm")
     for c in TRAIN_COLUMNS:
         main_table.add_column(f"trained on {c}", justify="right")
@@ -1379,7 +1473,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
 
     # ---- files
     write_results_csv(out / "results.csv", results)
-    write_table(out / "table.md", runs, results, profile, seeds, episodes)
+    write_table(out / "table.md", runs, results, profile, episodes)
     write_curves(out, runs, profile)
     gif = None
     if not args.no_gif:
@@ -1416,7 +1510,8 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> dict:
         "experiment_within_budget": experiment_wall <= profile.budget_s,
         "reused_runs": [r.name for r in runs if r.reused],
         "retested_runs": [r.name for r in runs if r.retest],
-        "trained_runs": [r.name for r in done if not r.reused], "seeds": seeds, "base_seed": 0,
+        "trained_runs": [r.name for r in done if not r.reused], "seeds": common_seeds(done),
+        "seeds_per_algo": {r.algo: r.seeds for r in done}, "base_seed": 0,
         "eval_episodes": episodes,
         "tests": {k: list(v) if isinstance(v, tuple) else v for k, v in TESTS.items() if k in profile.tests},
         "world": {**profile.world, "n_max_train": N_MAX, "n_max_generalisation": N_MAX_GEN},

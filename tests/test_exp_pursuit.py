@@ -15,6 +15,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from PIL import Image
@@ -301,6 +302,53 @@ def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smok
         monkeypatch.setattr(exp, name, _no_training)
     again, text = _run(d, "--algos", ",".join(ALGOS), "--episodes", "3", "--no-gif")
     assert "evaluating again" not in text and again["table"] == summary["table"]
+
+
+def test_more_seeds_train_only_the_missing_ones(smoke, tmp_path, monkeypatch):
+    out, _ = smoke
+    name, algo = NAMES[0], ALGOS[0]
+    d = tmp_path / "more"
+    _copy_runs(out, d, [name])
+    calls = []
+    real = exp.train_program
+    monkeypatch.setattr(exp, "train_program", lambda *a: calls.append(a[1:]) or real(*a))
+    summary, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{SEEDS + 1}", "--no-gif")
+    assert calls == [(1, SEEDS)] and f"1 more seed(s), {SEEDS}-{SEEDS}" in text  # seed SEEDS only
+    meta = json.loads((d / "runs" / name / "run.json").read_text())
+    old = json.loads((out / "runs" / name / "run.json").read_text())
+    assert meta["config"]["seeds"] == SEEDS + 1 and meta["timing"]["extended"]["from_seeds"] == SEEDS
+    assert meta["timing"]["train_s"] > old["timing"]["train_s"]
+    with np.load(d / "runs" / name / "params.npz") as new, np.load(out / "runs" / name / "params.npz") as saved:
+        assert all(new[k].shape[0] == SEEDS + 1 and np.array_equal(new[k][:SEEDS], saved[k]) for k in saved.files)
+        r = exp.plan_runs([algo], exp.PROFILES["smoke"], (10,), {algo: {}})[0]
+        alone, _, _ = exp.train_seeds(r.trainer, 1, fast_compile=True, base_seed=SEEDS)  # seed SEEDS on its own
+        for k, x in zip(sorted(new.files), jax.tree.leaves(alone), strict=True):
+            np.testing.assert_allclose(new[k][SEEDS:], np.asarray(x), rtol=1e-5, atol=1e-6)
+    with np.load(d / "runs" / name / "metrics.npz") as m:
+        assert m["return"].shape[0] == SEEDS + 1
+    # every seed evaluated again on the same episodes: the saved seeds score what they scored
+    key = lambda x: (x["test"], int(x["seed"]))  # noqa: E731
+    now = {key(x): x["return"] for x in meta["results"]}
+    assert sorted({s for _, s in now}) == list(range(SEEDS + 1))
+    assert {k: v for k, v in now.items() if k[1] < SEEDS} == pytest.approx({key(x): x["return"]
+                                                                             for x in old["results"]}, abs=1e-4)
+    monkeypatch.setattr(exp, "train_program", _no_training)  # the same command again trains nothing
+    again, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{SEEDS + 1}", "--no-gif")
+    assert again["reused"] == [name] and again["table"] == summary["table"]
+    with pytest.raises(ValueError, match="seeds"):  # fewer seeds than saved: an error, as any other difference
+        _run(d, "--algos", algo, "--seeds", str(SEEDS), "--no-gif")
+
+
+def test_seeds_per_algorithm():
+    prof = exp.PROFILES["smoke"]
+    assert exp.parse_seeds(None, prof)["udan"] == prof.seeds
+    per = exp.parse_seeds(["udan:4", "3"], prof)  # ALGO:N wins over N whatever the order
+    assert per["udan"] == 4 and per["qmix"] == 3
+    runs = exp.plan_runs(["qmix", "udan"], prof, (10,), {"qmix": {}, "udan": {}}, per)
+    assert [r.seeds for r in runs] == [3, 4] and exp.seeds_text(runs) in ("3 (GCTDE-UDAN: 4)", "4 (QMIX: 3)")
+    for bad in (["0"], ["udan:x"], ["sarsa:2"]):
+        with pytest.raises(ValueError, match="--seeds"):
+            exp.parse_seeds(bad, prof)
 
 
 def test_unfinished_saves_are_not_reused(smoke, tmp_path):

@@ -14,7 +14,7 @@ import envs_jax
 from envs_jax import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import make_train
 from jaxmarl_lab.learners.udan import UDANConfig, leader_loss, minmax
-from jaxmarl_lab.learners.value import ValueConfig
+from jaxmarl_lab.learners.value import ValueConfig, shifted_ok
 from jaxmarl_lab.networks.udan import StatelessMixer, UDANNet, make_groups, nearest, talk
 from jaxmarl_lab.sweep import seed_keys
 
@@ -183,11 +183,52 @@ def test_quiet_init_starts_with_a_silent_channel_that_learns():
     assert float(jnp.abs(grad).max()) > 0  # but the TD loss can give them weight
 
 
+def test_without_talk_grad_the_codes_train_the_group_lstm_but_not_the_encoder():
+    ts = step_inputs(jax.random.key(0), 6, 5)
+    for talk_grad in (True, False):
+        tr = trainer(6, group_size=3, max_groups=3, talk_grad=talk_grad)
+        params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
+        _, e = tr._net(params, UDANNet.encode, tr.initial_carry((6,))["lstm"], tr._prep(ts.obs), jnp.asarray(True))
+        members, valid = tr.step_groups(params, e, ts, tr.initial_carry((6,)), jnp.asarray(True))[:2]
+
+        def codes(p, tr=tr, members=members, valid=valid):
+            _, e = tr._net(p, UDANNet.encode, tr.initial_carry((6,))["lstm"], tr._prep(ts.obs), jnp.asarray(True))
+            return tr._talk(p, e, members, valid).sum()
+
+        g = jax.grad(codes)(params)["agent"]["params"]
+        size = lambda t: max(float(jnp.abs(x).max()) for x in jax.tree.leaves(t))  # noqa: E731
+        assert size(g["group_talk"]) > 0
+        assert (size(g["encoder"]) > 0) == talk_grad
+
+
+@pytest.mark.parametrize("max_steps", [12, 9])
+def test_shifted_targets_give_the_exact_loss_where_no_time_limit_cuts_a_sequence(max_steps):
+    env = envs_jax.make("pursuit", map_size=16, max_steps=max_steps, n_wolves=(2, 4), n_sheep=(2, 4), n_max=4)
+    exact, shifted = (make_train(UDANConfig(**{**SMALL, "rollout_len": 6, "buffer_size": 120, "group_size": 2,
+                                               "max_groups": 2, "seq_targets": st}), env)
+                      for st in ("exact", "shifted"))
+    s = exact.init(jax.random.key(0))
+    buffer = s.buffer
+    for _ in range(4):  # 24 steps: episodes end at the last step of a sequence (12) or inside one (9)
+        s, trans, _, _ = jax.jit(exact._rollout)(s)
+        buffer = exact.buffer.add(buffer, trans)
+    batch = exact.buffer.sample(buffer, jax.random.key(1)).experience
+    loss = lambda tr: tr.loss(s.params, s.target, batch, 0.99)[0]  # noqa: E731
+    cut = 1.0 - shifted_ok(batch.trans.first, batch.trans.terminated)
+    if max_steps % 6 == 0:
+        assert float(cut.sum()) == 0
+        np.testing.assert_allclose(loss(shifted), loss(exact), rtol=1e-5)
+    else:  # the steps whose bootstrap is not stored get no loss; the others the exact one
+        assert float(cut.sum()) > 0
+        assert float(jnp.abs(loss(shifted) - loss(exact))) > 1e-6
+
+
 def test_config_errors_name_the_field():
     for bad, field in ((dict(group_size=0), "group_size"), (dict(code=7), "code"), (dict(recurrent="gru"),
                        "recurrent"), (dict(leader_threshold=1.0), "leader_threshold"),
                        (dict(attn_radius=-1.0), "attn_radius"), (dict(leader_every=0), "leader_every"),
-                       (dict(communicate="false"), "communicate"), (dict(quiet_init=1), "quiet_init")):
+                       (dict(communicate="false"), "communicate"), (dict(quiet_init=1), "quiet_init"),
+                       (dict(talk_grad=0), "talk_grad")):
         with pytest.raises(ValueError, match=field):
             UDANConfig(**bad)
     with pytest.raises(ValueError, match="positions"):

@@ -31,6 +31,11 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
   scores 54.8 on 8-20, at 0 its codes are worth +4.7 and it scores 67.5 (full profile, 2
   seeds, 32 test episodes). Those two seeds were lucky: four seeds of the same config (128 test
   episodes, commit 40408a3) score 52.4 ± 6.5 (41-57), codes worth -0.1 to +5.1 (measured);
+* ``seq_targets="shifted"`` (as in the value core) takes each step's next encoding from the next
+  stored step (one torso and cell pass per stored step instead of two, for the online and the
+  target network) and drops the steps of a time-limit end before a sequence's last step. Where
+  episodes end only at sequence ends (pursuit: 300-step episodes, 30-step rollouts) it is the
+  exact loss;
 * the leader classifier by binary cross-entropy (eq. 9) against the min-max normalised gain
   of communicating (eqs. 4, 7): for every active agent ``i``, the group it would lead talks
   on its own, and the gain is the mean over the group's members of
@@ -60,7 +65,7 @@ import jax.numpy as jnp
 import optax
 
 from envs_jax.core import Env
-from jaxmarl_lab.learners.value import ValueConfig, ValueTrainer, epsilon_greedy
+from jaxmarl_lab.learners.value import ValueConfig, ValueTrainer, epsilon_greedy, shifted_ok
 from jaxmarl_lab.networks.udan import (
     StatelessMixer,
     UDANNet,
@@ -89,6 +94,7 @@ class UDANConfig(ValueConfig):
     leader_every: int | None = None  # leader loss on every k-th stored step of a sequence; None: group_interval
     quiet_init: bool = False  # the code's kernel in the Q-network's first layer starts at 0 (silent channel)
     communicate: bool = True  # False: every code is 0 (the ablation "without communication"; same parameters)
+    talk_grad: bool = True  # False: the codes' gradient trains the group LSTM only, not the encoder (talks on sg(e))
     algos: ClassVar[tuple[str, ...]] = ("udan",)
 
     def __post_init__(self) -> None:
@@ -106,7 +112,7 @@ class UDANConfig(ValueConfig):
             raise ValueError(f"leader_threshold must be in (0, 1), got {self.leader_threshold}")
         if self.attn_radius is not None and not self.attn_radius > 0:
             raise ValueError(f"attn_radius must be > 0 or None, got {self.attn_radius}")
-        for f in ("communicate", "quiet_init"):
+        for f in ("communicate", "quiet_init", "talk_grad"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"{f} must be True or False, got {getattr(self, f)!r}")
         for f in ("leader_coef", "td_alone_coef"):
@@ -150,6 +156,8 @@ class UDANTrainer(ValueTrainer):
         if not self.config.communicate:
             return jnp.zeros((*(members.shape if alone else e.shape[:-1]), self.config.code), e.dtype)
         group = lambda x, ok: self._net(params, UDANNet.group, x, ok)  # noqa: E731
+        if not self.config.talk_grad:
+            e = jax.lax.stop_gradient(e)
         return (talk_alone if alone else talk)(group, self.config.code, e, members, valid)
 
     def visible(self, pos, active):
@@ -195,19 +203,27 @@ class UDANTrainer(ValueTrainer):
 
     # ----- learning -------------------------------------------------------------------
     def _encode_seq(self, params, seq):
-        """Encodings of every step and of every step's own next observation, ``[B, T, n, H]`` twice.
+        """Encodings of every step and of every step's own next observation, ``[B, T, n, H]`` twice
+        (``seq_targets="shifted"``: of the next stored step, and the last step's own next observation).
 
         Only the LSTM cell is scanned over time: the torso runs once over all observations and
         the next observations' cell step once over the stored carries (gradient 1.5x faster, measured)."""
         tr = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), seq.trans)  # time-major
-        h, h_next = (self._net(params, UDANNet.features, self._prep(o)) for o in (tr.obs, tr.next_obs))
+        shifted = self.config.seq_targets == "shifted"
+        nxt = tr.next_obs[-1:] if shifted else tr.next_obs
+        h, h_next = (self._net(params, UDANNet.features, self._prep(o)) for o in (tr.obs, nxt))
 
         def f(carry, x):
             carry, e = self._net(params, UDANNet.encode_step, carry, *x)
             return carry, (carry, e)
 
         _, (carries, e) = jax.lax.scan(f, seq.h0["lstm"], (h, tr.first))
-        _, e_next = self._net(params, UDANNet.encode_step, carries, h_next, jnp.zeros_like(tr.first))  # batched
+        if shifted:
+            last = jax.tree.map(lambda c: c[-1:], carries)
+            e_next = jnp.concatenate([e[1:], self._net(params, UDANNet.encode_step, last, h_next,
+                                                       jnp.zeros_like(tr.first[-1:]))[1]], 0)
+        else:
+            _, e_next = self._net(params, UDANNet.encode_step, carries, h_next, jnp.zeros_like(tr.first))  # batched
         return jnp.swapaxes(e, 0, 1), jnp.swapaxes(e_next, 0, 1)
 
     def _qs(self, params, e, members, valid):
@@ -240,6 +256,8 @@ class UDANTrainer(ValueTrainer):
         tg_c, tg_s = self._qs(target, te_next, ex["members"], next_valid)
         cont = gamma * (1.0 - tr.terminated.astype(jnp.float32))
         valid = act.max(-1)
+        if cfg.seq_targets == "shifted":
+            valid = valid * shifted_ok(tr.first, tr.terminated)
         reward = (tr.reward * act).sum(-1)
 
         def td(q, online_next, target_next):

@@ -393,9 +393,8 @@ class ValueTrainer:
             q, q_next_online = self._unroll(params, batch, with_next=cfg.double_q, shifted=shifted)
             q_next_t = self._unroll(target, batch, shifted=shifted)[1]
             batch = batch.trans
-            if shifted:  # a truncated episode end before the last step: its bootstrap is not in the sequence
-                cut = batch.first[:, 1:] & ~batch.terminated[:, :-1]
-                ok = jnp.concatenate([~cut, jnp.ones_like(cut[:, :1])], 1).astype(jnp.float32)
+            if shifted:
+                ok = shifted_ok(batch.first, batch.terminated)
         else:
             q = self.q_values(params, batch.obs, batch.active)
             q_next_t = self.q_values(target, batch.next_obs, batch.next_active)
@@ -481,6 +480,13 @@ class ValueTrainer:
         env = env if env is not None else self.base
         hidden = self.initial_carry((episodes, env.n_max)) if self.recurrent else None  # slots of the test world
         return evaluate.greedy_returns(env, act, key, episodes, hidden)
+
+
+def shifted_ok(first: jax.Array, terminated: jax.Array) -> jax.Array:
+    """``[B, T]`` 1 where a step of stored sequences can bootstrap from the next stored step, 0 at a
+    time-limit end before the last step (its own next observation is not in the sequence)."""
+    cut = first[:, 1:] & ~terminated[:, :-1]
+    return jnp.concatenate([~cut, jnp.ones_like(cut[:, :1])], 1).astype(jnp.float32)
 
 
 def epsilon_greedy(key: jax.Array, q: jax.Array, mask: jax.Array, eps) -> jax.Array:

@@ -46,9 +46,11 @@ Choices (all in ``config.json``):
   1.27-1.55x, COMA 1.38x CPU time), over the 25% this experiment allows. GCTDE-UDAN is trained
   on ``n_max=20`` if its parameters do not depend on ``n_max`` and on ``n_max=30`` otherwise,
   so it is always tested on 25 and 30 wolves;
-* 2 seeds per run in the full profile: an even number splits over the 2 host devices (3 would
-  run on one device at about half the speed), and 4 would take the estimate (``--estimate``, 35
-  minutes with 2) past the hour. The runs call ``trainer.train`` under ``jax.vmap`` like
+* 2 seeds per run in the full profile (``--seeds [ALGO:]N`` changes it, for every algorithm or
+  one): an even number splits over the 2 host devices (3 would run on one device at about half
+  the speed), and 4 of everything would take ~80 minutes. A saved run of fewer seeds trains
+  only the missing ones (``--seeds udan:4`` after a full run adds GCTDE-UDAN's seeds 2-3).
+  The runs call ``trainer.train`` under ``jax.vmap`` like
   :func:`jaxmarl_lab.runner.train_in_one_call`, but compiled ahead of time (separate compile and
   training times, compiles in parallel) and returning only parameters and metrics, not the
   ~400 MB replay buffer of every seed;

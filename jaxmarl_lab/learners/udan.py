@@ -30,12 +30,16 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
   the trained Q-network ignores its codes (the codes are worth -0.7 on 64 test episodes) and
   scores 54.8 on 8-20, at 0 its codes are worth +4.7 and it scores 67.5 (full profile, 2
   seeds, 32 test episodes). Those two seeds were lucky: four seeds of the same config (128 test
-  episodes, commit 40408a3) score 52.4 ± 6.5 (41-57), codes worth -0.1 to +5.1 (measured);
+  episodes, commit 40408a3) score 52.4 ± 6.5 (41-57), codes worth -0.1 to +5.1 (measured).
+  With ``grad_steps=8`` instead of the full profile's 4 it scores 72.2 ± 2.5, codes worth +5.8
+  (2 seeds, measured 2026-12-13): with 4 it is under-trained;
 * ``seq_targets="shifted"`` (as in the value core) takes each step's next encoding from the next
   stored step (one torso and cell pass per stored step instead of two, for the online and the
   target network) and drops the steps of a time-limit end before a sequence's last step. Where
   episodes end only at sequence ends (pursuit: 300-step episodes, 30-step rollouts) it is the
-  exact loss;
+  exact loss. It cuts a gradient step's FLOPs by a third (2.46 -> 1.65 GFLOP in pursuit's full
+  profile) but not its time on 2 CPU cores (83-93 ms either way, measured): the step is bound
+  by its many small sequential ops (the encoder's and the groups' LSTMs), not by FLOPs;
 * the leader classifier by binary cross-entropy (eq. 9) against the min-max normalised gain
   of communicating (eqs. 4, 7): for every active agent ``i``, the group it would lead talks
   on its own, and the gain is the mean over the group's members of

@@ -62,8 +62,9 @@ Choices (all in ``config.json``):
   80 env-steps); COMA keeps its preset (16 envs x 30 steps, 0.625 updates per episode) with a
   32-unit critic (its per-agent first layer is most of COMA's cost: 64 units would take the
   estimate past the hour); GCTDE-UDAN gets the value learners' schedule and MLP torso (8 envs x 30
-  steps, 1.25 updates per episode), each update four gradient steps on 8 stored 30-step
-  sequences (with 16 envs, half the gradient steps per episode, it never learned to hunt).
+  steps, 1.25 updates per episode), each update eight gradient steps on 8 stored 30-step
+  sequences (the fast profile: four; with 16 envs, half the gradient steps per episode, it never
+  learned to hunt; with four in the full profile it is under-trained and trails DQN).
   Every run's updates per episode are printed and written; ``--set [algo:]key=value``
   changes any of them;
 * the learning curves plot each update's training return metric (mean per-agent return of the
@@ -145,6 +146,10 @@ _VALUE_FULL = dict(total_steps=420_000, num_envs=8, rollout_len=30, target_updat
 # 10 wolves: 51.1 (39.3, 62.9 for the 2 seeds) on the 8-20 test (measured, 2846 s under a load average of ~6)
 _UDAN_FULL = dict(total_steps=420_000, torso="mlp", num_envs=8, rollout_len=30, batch_size=8, target_update=67,
                   learning_starts=5_000, eps_steps=150_000, buffer_size=20_000, grad_steps=4)
+# The full profile gives GCTDE-UDAN 8 gradient steps per update (the fast profile keeps 4 to stay under 3 minutes).
+# Measured on the 8-20 test, full budget, 2 seeds unless said: 4 steps, 4 seeds 52.4 +- 6.5 (under-trained, 15:39
+# per 2 seeds under load); 6 steps 67.3 +- 5.2 (18:29, whole profile 42:29), barely above DQN-15's 66.6.
+_UDAN_FULL8 = dict(_UDAN_FULL, grad_steps=8)
 _VALUE_FAST = dict(total_steps=48_000, num_envs=8, rollout_len=30, target_update=20, learning_starts=2_400,
                    eps_steps=18_000)
 _VALUE_SMOKE = dict(total_steps=800, num_envs=4, rollout_len=25, target_update=2, learning_starts=100,
@@ -183,7 +188,7 @@ PROFILES: dict[str, Profile] = {
         name="full", seeds=2, counts=(10, 15, 20), udan_wolves=(8, 20), eval_episodes=128, budget_s=3600,
         gif_steps=300,
         learner={"dqn": _VALUE_FULL, "vdn": _VALUE_FULL, "qmix": _VALUE_FULL,
-                 "coma": dict(total_steps=420_000, critic_hidden=32), "udan": _UDAN_FULL},
+                 "coma": dict(total_steps=420_000, critic_hidden=32), "udan": _UDAN_FULL8},
     ),
     "fast": Profile(
         name="fast", seeds=2, counts=(10,), udan_wolves=(8, 20), eval_episodes=16, budget_s=180, gif_steps=100,

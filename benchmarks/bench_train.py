@@ -22,7 +22,9 @@ b. JaxMARL's own ``baselines/QLearning/qmix_rnn.py`` (from a checkout given with
    (sum over the agents of their episode returns, which is what JaxMARL's
    ``MPELogWrapper`` reports) of the training episodes of the last 5% of updates, and of
    512 greedy episodes at the end. Things JaxMARL's config uses that our config space
-   lacks are listed in the results.
+   lacks are listed in the results. ``--seeds`` (default 2): JaxMARL vmaps them on one
+   device, ours shards them over the host devices; with more than one seed the runner gives
+   JaxMARL's orthogonal init a LAPACK-free QR (a batched LAPACK QR deadlocks XLA:CPU here).
 
 Results go to ``benchmarks/results/train.json`` (written atomically, with the load average
 before and after each part-b run). ``--skip-a`` / ``--skip-b`` run one part and keep the other
@@ -147,6 +149,21 @@ with initialize_config_dir(config_dir=os.path.join(repo, "baselines", "QLearning
 config = OmegaConf.to_container(cfg)
 config = {**config, **config["alg"]}  # as qmix_rnn.single_run merges it
 env, env_name = qmix_rnn.env_from_config(copy.deepcopy(config))
+if config["NUM_SEEDS"] > 1:
+    # vmapped over seeds, flax's orthogonal init is a batched LAPACK QR, which deadlocks XLA:CPU here (see
+    # jaxmarl_lab/networks/init.py); the script's init gets the same Q (diag(R) > 0) from Gram-Schmidt instead
+    import jax._src.numpy.linalg as jnp_linalg  # what jax.random.orthogonal calls
+    from jaxmarl_lab.networks.init import orthonormal_columns
+
+    _qr = jnp_linalg.qr
+
+    def _qr_lapack_free(a, mode="reduced"):
+        if a.ndim != 2 or mode != "reduced" or a.shape[0] < a.shape[1]:
+            return _qr(a, mode=mode)
+        q = orthonormal_columns(a)
+        return q, q.T @ a
+
+    jnp_linalg.qr = _qr_lapack_free
 rngs = jax.random.split(jax.random.PRNGKey(config["SEED"]), config["NUM_SEEDS"])
 t0 = time.perf_counter()
 train = jax.jit(jax.vmap(qmix_rnn.make_train(config, env))).lower(rngs).compile()
@@ -348,7 +365,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=None, help="part a: timed chunks (default 2, quick 1)")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="part b: env-steps of each run (default 1,000,000, quick 208,000)")
-    p.add_argument("--seeds", type=int, default=1, help="part b: seeds of each run (JaxMARL vmaps them on one "
+    p.add_argument("--seeds", type=int, default=2, help="part b: seeds of each run (JaxMARL vmaps them on one "
                                                          "device, ours shards them over the host devices)")
     p.add_argument("--skip-a", action="store_true", help="part b only")
     p.add_argument("--skip-b", action="store_true", help="part a only")

@@ -141,15 +141,13 @@ _VALUE_FULL = dict(total_steps=420_000, num_envs=8, rollout_len=30, target_updat
 # every ~16k env-steps, MLP torso as every baseline's pursuit preset) with 8 envs x 30 steps per update
 # and 8 stored sequences (240 transitions) per gradient step; its own defaults (CNN torso, 8 x 8 steps,
 # 32 sequences) would take ~4.5 hours here (measured 2.5 s per update of 64 env-steps for 2 seeds).
-# 4 gradient steps per update of 8 envs x 30 steps, as the value learners: with 16 envs (half the gradient steps per
-# env-step) the greedy return stays 0.00 on 8-20, 25 and 30 wolves (1 or 4 steps, full runs); with 8 envs, trained on
-# 10 wolves: 51.1 (39.3, 62.9 for the 2 seeds) on the 8-20 test (measured, 2846 s under a load average of ~6)
+# 8 gradient steps per update of 8 envs x 30 steps. With 16 envs (half the gradient steps per env-step) the greedy
+# return stays 0.00 on 8-20, 25 and 30 wolves (1 or 4 steps, full runs). Measured on the 8-20 test, full budget, 2
+# seeds unless said: 4 steps, 4 seeds 52.4 +- 6.5 (under-trained, 15:39 per 2 seeds under load); 6 steps 67.3 +- 5.2
+# (18:29, whole profile 42:29), barely above DQN-15's 66.6; 8 steps 72.2 +- 2.5 (24:37, profile 48:02). The fast
+# profile keeps 4 to stay under 3 minutes.
 _UDAN_FULL = dict(total_steps=420_000, torso="mlp", num_envs=8, rollout_len=30, batch_size=8, target_update=67,
-                  learning_starts=5_000, eps_steps=150_000, buffer_size=20_000, grad_steps=4)
-# The full profile gives GCTDE-UDAN 8 gradient steps per update (the fast profile keeps 4 to stay under 3 minutes).
-# Measured on the 8-20 test, full budget, 2 seeds unless said: 4 steps, 4 seeds 52.4 +- 6.5 (under-trained, 15:39
-# per 2 seeds under load); 6 steps 67.3 +- 5.2 (18:29, whole profile 42:29), barely above DQN-15's 66.6.
-_UDAN_FULL8 = dict(_UDAN_FULL, grad_steps=8)
+                  learning_starts=5_000, eps_steps=150_000, buffer_size=20_000, grad_steps=8)
 _VALUE_FAST = dict(total_steps=48_000, num_envs=8, rollout_len=30, target_update=20, learning_starts=2_400,
                    eps_steps=18_000)
 _VALUE_SMOKE = dict(total_steps=800, num_envs=4, rollout_len=25, target_update=2, learning_starts=100,
@@ -188,14 +186,15 @@ PROFILES: dict[str, Profile] = {
         name="full", seeds=2, counts=(10, 15, 20), udan_wolves=(8, 20), eval_episodes=128, budget_s=3600,
         gif_steps=300,
         learner={"dqn": _VALUE_FULL, "vdn": _VALUE_FULL, "qmix": _VALUE_FULL,
-                 "coma": dict(total_steps=420_000, critic_hidden=32), "udan": _UDAN_FULL8},
+                 "coma": dict(total_steps=420_000, critic_hidden=32), "udan": _UDAN_FULL},
     ),
     "fast": Profile(
         name="fast", seeds=2, counts=(10,), udan_wolves=(8, 20), eval_episodes=16, budget_s=180, gif_steps=100,
         tests=("8-20",), silent_test=False,
         learner={"dqn": _VALUE_FAST, "vdn": _VALUE_FAST, "qmix": _VALUE_FAST,
                  "coma": dict(total_steps=24_000, critic_hidden=64),
-                 "udan": dict(_UDAN_FULL, total_steps=9_600, target_update=5, learning_starts=960, eps_steps=4_800)},
+                 "udan": dict(_UDAN_FULL, grad_steps=4, total_steps=9_600, target_update=5, learning_starts=960,
+                              eps_steps=4_800)},
     ),
     "smoke": Profile(
         name="smoke", seeds=2, counts=(10,), udan_wolves=(8, 20), eval_episodes=2, budget_s=60, gif_steps=10,

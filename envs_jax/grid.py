@@ -331,6 +331,15 @@ class Grid:
         val = val[owner] if val.ndim else val
         return getattr(m.at[idx], op)(val, mode="drop")
 
+    def _after(self, m: Array, x: Array) -> Array:
+        """``m`` unchanged, but only once ``x`` is computed (a write past its end that is dropped).
+
+        XLA updates a buffer in place only when every read of its old value is known
+        to come first; reads with no data path to the write make it copy the whole map
+        (two copies per step, the larger part of a step's time at the paper's scale).
+        """
+        return m.at[self.cells].set(jnp.max(x).astype(m.dtype), mode="drop")
+
     def paint(self, m: Array, pos: Array, alive: Array) -> Array:
         """Write every live body's slot id into the map."""
         return self._scatter(m, pos, alive, jnp.arange(self.n))
@@ -339,34 +348,52 @@ class Grid:
         """Clear the cells of the bodies in ``mask``."""
         return self._scatter(m, pos, mask, self.empty)
 
-    def _claim(self, m: Array, pos: Array, want: Array) -> Array:
-        """Which of the ``want`` slots get the cells at ``pos``: all free (or their own) and uncontested.
+    def _claim(self, m: Array, pos: Array, want: Array, vacate: Array | None = None) -> tuple[Array, Array]:
+        """Move the ``want`` slots onto the cells at ``pos`` where those are all free (or their own) and uncontested.
 
         Contested cells go to the lowest slot, exactly as if slots claimed one after
-        another in index order: claims are a scatter-min of slot ids into the map (where
-        ``EMPTY`` is the largest code); a slot that is the lowest claimant of all its
-        cells wins, one that meets a winner on a cell loses, and the rest claim again
-        without the losers. Single-cell bodies settle in one round; wider bodies (a
-        loser may hold other cells) take a few.
+        another in index order: claims are a scatter-min of slot ids into the free cells
+        of the map (where ``EMPTY`` is the largest code); a slot that is the lowest
+        claimant of all its cells wins, one that meets a winner on a cell loses, and the
+        rest claim again without the losers. Single-cell bodies settle in one round, and
+        so do nearly all moves of wider bodies (a loser may hold other cells: a chain of
+        such contests takes more rounds).
+
+        The claims are written into ``m`` itself, so XLA updates the map in place
+        instead of copying it: a winner's claims are its new cells, and afterwards the
+        losers' claims and the winners' cells at ``vacate`` (their old positions) that
+        their new bodies do not cover are cleared. Returns ``(map, won)``.
         """
-        ids = jnp.arange(self.n)
-        owner = self.tables["owner"]
-        own = owner.astype(m.dtype)
+        t = self.tables
+        owner, own = t["owner"], t["owner"].astype(m.dtype)
         cells = self.cells_of(pos)
         here = m[cells]
-        ok = want & self.all_cells((here == self.empty) | (here == own))
+        free = here == self.empty
+        ok = want & self.all_cells(free | (here == own))
 
-        def round_(carry):
-            open_, won = carry
-            claims = self._scatter(m, pos, open_ | won, ids, "min")[cells].astype(jnp.int32)
+        def round_(m, open_, won):
+            m = m.at[jnp.where((open_ | won)[owner] & free, cells, self.cells)].min(own, mode="drop")
+            claims = m[cells].astype(jnp.int32)
             won = won | (open_ & self.all_cells(claims == owner))
             beaten = ~self.all_cells(~won[jnp.minimum(claims, self.n - 1)] | (claims == owner) | (claims >= self.n))
-            return open_ & ~won & ~beaten, won
+            return m, open_ & ~won & ~beaten, won, claims
 
-        first = round_((ok, jnp.zeros_like(ok)))
-        if all(g.body.width == 1 for g in self.groups):
-            return first[1]
-        return jax.lax.while_loop(lambda c: c[0].any(), round_, first)[1]
+        def again(carry):  # take the last round's claims back (they are all on free cells), claim without the losers
+            m, open_, won, _ = carry
+            m = m.at[jnp.where(free, cells, self.cells)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
+            return round_(m, open_, won)
+
+        m, open_, won, claims = round_(m, ok, jnp.zeros_like(ok))
+        if any(g.body.width > 1 for g in self.groups):
+            m, _, won, claims = jax.lax.while_loop(lambda c: c[1].any(), again, (m, open_, won, claims))
+        lost = free & (claims < self.n) & ~won[jnp.minimum(claims, self.n - 1)]  # a loser's claim on a free cell
+        clear = [jnp.where(lost, cells, self.cells)]
+        if vacate is not None:  # winners' old cells outside their new bodies
+            off = vacate[owner] + t["cell_off"] - pos[owner]
+            left = ((off < 0) | (off >= t["width"][owner][:, None])).any(-1)
+            clear.append(jnp.where(won[owner] & left, self.cells_of(vacate), self.cells))
+        m = m.at[jnp.concatenate(clear)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
+        return m, won
 
     def spawn(self, key: Array, m: Array, active: Array) -> tuple[Array, Array]:
         """Place the ``active`` bodies on random free cells without overlap.
@@ -382,8 +409,8 @@ class Grid:
             key, m, pos, placed = carry
             key, sub = jax.random.split(key)
             cand = (jax.random.uniform(sub, (self.n, 2)) * span).astype(jnp.int32) + 1
-            won = self._claim(m, cand, ~placed)
-            return key, self.paint(m, cand, won), jnp.where(won[:, None], cand, pos), placed | won
+            m, won = self._claim(m, cand, ~placed)
+            return key, m, jnp.where(won[:, None], cand, pos), placed | won
 
         init = (key, m, jnp.zeros((self.n, 2), jnp.int32), ~active)
         _, m, pos, _ = jax.lax.while_loop(lambda c: ~c[3].all(), round_, init)
@@ -409,6 +436,7 @@ class Grid:
         allowed = jnp.asarray(np.array(self.can_attack, bool))[group, group[jnp.minimum(tid, n - 1)]]
         hit = is_att & is_agent & allowed
         target = jnp.where(hit, tid, -1)
+        m = self._after(m, target)  # the attacks have read the map: from here on it is written in place
         tgt = jnp.where(hit, tid, n)
         hits = jnp.zeros(n + 1, jnp.int32).at[tgt].add(1)[:n]
 
@@ -429,8 +457,7 @@ class Grid:
         # moves (simultaneous; the lowest slot wins a contested cell)
         dest = state.pos + t["move"][slot, a]
         mover = is_move & alive
-        won = self._claim(m, dest, mover)
-        m = self._scatter(self.erase(m, state.pos, won), dest, won, slot)
+        m, won = self._claim(m, dest, mover, vacate=state.pos)
         pos = jnp.where(won[:, None], dest, state.pos)
 
         out = Outcome(attacked=is_att, target=target, hits=hits, killed=killed, kills=kills,

@@ -44,15 +44,19 @@ SCALES = ((100, 20), (316, 200), (1000, 2000))  # (map, wolves = sheep): 40 bodi
 
 
 def _linear_policy(env, key):
-    """A linear Q-function over the flattened uint8 view (bf16 matmul), acting epsilon-greedily (eps 0.1)."""
-    w = (jax.random.normal(key, (int(np.prod(env.obs_shape)), env.num_actions)) * 0.01).astype(jnp.bfloat16)
+    """A linear Q-function over the flattened uint8 view, acting epsilon-greedily (eps 0.1).
+
+    int8 weights on the view's bytes read as int8 (255 reads as -1), an int8 dot with
+    int32 sums: the quantised layout a CPU inference policy uses (4x cheaper than bf16 here).
+    """
+    w = jax.random.randint(key, (int(np.prod(env.obs_shape)), env.num_actions), -127, 128).astype(jnp.int8)
 
     def act(key, ts):
-        x = ts.obs.reshape(ts.obs.shape[0], -1).astype(jnp.bfloat16)  # 0 and 255 are exact in bf16
-        q = jnp.where(ts.action_mask, jnp.dot(x, w, preferred_element_type=jnp.float32), -jnp.inf)
-        k1, k2 = jax.random.split(key)
-        explore = jax.random.uniform(k1, (q.shape[0],)) < 0.1
-        rand = jax.random.randint(k2, (q.shape[0],), 0, env.num_actions)
+        x = jax.lax.bitcast_convert_type(ts.obs.reshape(ts.obs.shape[0], -1), jnp.int8)
+        q = jnp.where(ts.action_mask, jnp.dot(x, w, preferred_element_type=jnp.int32), jnp.iinfo(jnp.int32).min)
+        bits = jax.random.bits(key, (2, q.shape[0]))  # one draw for both (randint and uniform cost more)
+        explore = bits[0] < np.uint32(0.1 * 2**32)
+        rand = (bits[1] % env.num_actions).astype(jnp.int32)  # modulo bias ~3e-9
         return jnp.where(explore, rand, jnp.argmax(q, -1))
 
     return act

@@ -49,8 +49,10 @@ channel; cells beyond the map are walls.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -60,6 +62,29 @@ from flax import struct
 Array = jax.Array
 
 _EPS = 1e-8
+
+
+def while_any(cond: Callable[[Any], Array], body: Callable[[Any], Any], carry: Any) -> Any:
+    """``lax.while_loop`` for a ``body`` that changes nothing that matters once ``cond`` is false.
+
+    Under ``vmap`` a while loop runs while any element's ``cond`` holds and keeps
+    each finished element's carry with a ``select``, which makes XLA copy the whole
+    carry every iteration (the map, for the claim rounds). Here every element runs
+    the body until none needs it, with no select, so the carry is updated in place.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def loop(carry):
+        return jax.lax.while_loop(cond, body, carry)
+
+    @loop.def_vmap
+    def _batched(axis_size, in_batched, carry):
+        carry = jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+                             carry, in_batched[0])
+        out = while_any(lambda c: jax.vmap(cond)(c).any(), jax.vmap(body), carry)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return loop(carry)
 
 
 def circle_offsets(radius: float, inner: float, parity: int) -> np.ndarray:
@@ -371,21 +396,22 @@ class Grid:
         free = here == self.empty
         ok = want & self.all_cells(free | (here == own))
 
-        def round_(m, open_, won):
+        def round_(m, open_, won, cells, free):
             m = m.at[jnp.where((open_ | won)[owner] & free, cells, self.cells)].min(own, mode="drop")
             claims = m[cells].astype(jnp.int32)
             won = won | (open_ & self.all_cells(claims == owner))
             beaten = ~self.all_cells(~won[jnp.minimum(claims, self.n - 1)] | (claims == owner) | (claims >= self.n))
-            return m, open_ & ~won & ~beaten, won, claims
+            return m, open_ & ~won & ~beaten, won, claims, cells, free
 
         def again(carry):  # take the last round's claims back (they are all on free cells), claim without the losers
-            m, open_, won, _ = carry
+            m, open_, won, _, cells, free = carry
             m = m.at[jnp.where(free, cells, self.cells)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
-            return round_(m, open_, won)
+            return round_(m, open_, won, cells, free)
 
-        m, open_, won, claims = round_(m, ok, jnp.zeros_like(ok))
-        if any(g.body.width > 1 for g in self.groups):
-            m, _, won, claims = jax.lax.while_loop(lambda c: c[1].any(), again, (m, open_, won, claims))
+        carry = round_(m, ok, jnp.zeros_like(ok), cells, free)
+        if any(g.body.width > 1 for g in self.groups):  # once settled, another round changes nothing read below
+            carry = while_any(lambda c: c[1].any(), again, carry)
+        m, _, won, claims, _, _ = carry
         lost = free & (claims < self.n) & ~won[jnp.minimum(claims, self.n - 1)]  # a loser's claim on a free cell
         clear = [jnp.where(lost, cells, self.cells)]
         if vacate is not None:  # winners' old cells outside their new bodies

@@ -49,42 +49,19 @@ channel; cells beyond the map are walls.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs_jax.batching import while_any
+
 Array = jax.Array
 
 _EPS = 1e-8
-
-
-def while_any(cond: Callable[[Any], Array], body: Callable[[Any], Any], carry: Any) -> Any:
-    """``lax.while_loop`` for a ``body`` that changes nothing that matters once ``cond`` is false.
-
-    Under ``vmap`` a while loop runs while any element's ``cond`` holds and keeps
-    each finished element's carry with a ``select``, which makes XLA copy the whole
-    carry every iteration (the map, for the claim rounds). Here every element runs
-    the body until none needs it, with no select, so the carry is updated in place.
-    """
-
-    @jax.custom_batching.custom_vmap
-    def loop(carry):
-        return jax.lax.while_loop(cond, body, carry)
-
-    @loop.def_vmap
-    def _batched(axis_size, in_batched, carry):
-        carry = jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
-                             carry, in_batched[0])
-        out = while_any(lambda c: jax.vmap(cond)(c).any(), jax.vmap(body), carry)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return loop(carry)
 
 
 def circle_offsets(radius: float, inner: float, parity: int) -> np.ndarray:

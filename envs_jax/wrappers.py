@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs_jax.batching import select, when_any
 from envs_jax.core import Array, Env, Step, TimeStep, View
 
 
@@ -62,18 +63,13 @@ class Wrapper(Env):
         return f"{type(self).__name__}({self.env!r})"
 
 
-def _select(pred: Array, a: Any, b: Any) -> Any:
-    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
-
-
 class AutoReset(Wrapper):
     """Reset inside ``step`` when an episode ends (``where``-based, vmap-safe).
 
-    The reset runs inside a ``lax.while_loop`` whose condition is "this episode is
-    over": under ``vmap`` the loop becomes "run while any episode of the batch is
-    over, keep the result where it is", i.e. a per-env ``where``, but the reset is
-    only computed on steps where some episode of the batch ends instead of on every
-    step (a plain ``where`` or ``lax.cond`` under ``vmap`` computes it every step).
+    The reset goes through :func:`envs_jax.batching.when_any`: under ``vmap`` it is a
+    per-env ``where``, but the reset is only computed on steps where some episode of
+    the batch ends instead of on every step (a plain ``where`` or ``lax.cond`` under
+    ``vmap`` computes it every step).
     The returned time step carries the reward and done flags of the finished episode
     and the first observation of the next. With ``final=True``, ``info["final"]`` is
     the :class:`View` (obs, active, action mask, global state) of the state the step
@@ -90,20 +86,10 @@ class AutoReset(Wrapper):
         k_step, k_reset = jax.random.split(key)
         after, out = self.env.transition(k_step, state, actions)
         done = out.terminated | out.truncated
-
-        def reset(carry):  # the key travels in the carry so XLA cannot hoist the reset out of the loop
-            _, key, old, _ = carry
-            key, sub = jax.random.split(key)
-            last = self.env.observe(old) if self.final else None
-            return jnp.asarray(False), key, self.env.carry_over(old, self.env.init_state(sub)), last
-
-        blank = None
-        if self.final:
-            blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(self.env.observe, after))
-        _, _, nxt, last = jax.lax.while_loop(lambda c: c[0], reset, (done, k_reset, after, blank))
+        nxt = when_any(done, lambda k, old: self.env.carry_over(old, self.env.init_state(k)), after, k_reset, after)
         view = self.env.observe(nxt)
         if self.final:
-            out = out.replace(info={**out.info, "final": _select(done, last, view)})
+            out = out.replace(info={**out.info, "final": when_any(done, self.env.observe, view, after)})
         return nxt, self._timestep(view, out)
 
     def info_spec(self) -> dict:
@@ -160,7 +146,7 @@ class EpisodeStats(Wrapper):
         )
         report = self._report(ended, done)
         cont = ended.replace(inner=inner, present=ended.present | ts.active)
-        st = _select(done, self._fresh(inner, ts), cont)
+        st = select(done, self._fresh(inner, ts), cont)
         return st, ts.replace(info={**ts.info, "episode": report})
 
     def init_state(self, key: Array) -> Any:  # pragma: no cover - stats wrap the step level only
@@ -190,7 +176,11 @@ def uniform_legal(key: Array, mask: Array) -> Array:
     """One uniformly random legal action per row of ``mask [n, A]`` (one uniform per row)."""
     count = mask.sum(-1)
     k = (jax.random.uniform(key, count.shape) * count).astype(jnp.int32)
-    return jnp.argmax(jnp.cumsum(mask, -1) > k[:, None], -1).astype(jnp.int32)
+    seen, idx = jnp.zeros_like(k), jnp.zeros_like(k)
+    for a in range(mask.shape[-1]):  # idx counts the actions before the k-th legal one (one fused loop on CPU,
+        seen = seen + mask[:, a]  # where cumsum and argmax over the short action axis cost 3x as much)
+        idx = idx + (seen <= k)
+    return idx
 
 
 class RandomOpponent(Opponent):

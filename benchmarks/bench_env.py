@@ -8,7 +8,7 @@ All in one run on this machine:
   parallel envs sharded over the host devices (2 here, one per CPU core);
 * MAgent2's raw engine on the same settings with random actions (observations of
   both groups fetched every step);
-* PettingZoo SISL ``pursuit_v5`` (numpy), random actions.
+* PettingZoo SISL ``pursuit_v6`` (``pursuit_v5`` before PettingZoo 1.28; numpy), random actions.
 
 Agent-steps count every body that acts (wolves and sheep), as MAgent2's figure does.
 Also measured: cost per agent-step at 40, 400 and 4000 agents at constant density,
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
     mag = peers.magent2_pursuit(seconds=secs)
     con.print(f"  MAgent2 raw engine: {mag['agent_steps_per_s']:,.0f} agent-steps/s")
     pz = peers.pettingzoo_sisl_pursuit(seconds=secs)
-    con.print(f"  PettingZoo SISL pursuit_v5: {pz['agent_steps_per_s']:,.0f} agent-steps/s")
+    con.print(f"  PettingZoo SISL {pz['version']}: {pz['agent_steps_per_s']:,.0f} agent-steps/s")
 
     scaling = []
     if not args.quick:
@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"{best['agent_steps_per_s'] / flee['agent_steps_per_s']:.2f}")
     t.add_row("MAgent2 raw C++ engine", f"{mag['agent_steps_per_s']:,.0f}", f"{mag['env_steps_per_s']:,.0f}",
               f"{best['agent_steps_per_s'] / mag['agent_steps_per_s']:.1f}x (target 10x)")
-    t.add_row("PettingZoo SISL pursuit_v5", f"{pz['agent_steps_per_s']:,.0f}", f"{pz['env_steps_per_s']:,.0f}",
+    t.add_row(f"PettingZoo SISL {pz['version']}", f"{pz['agent_steps_per_s']:,.0f}", f"{pz['env_steps_per_s']:,.0f}",
               f"{best['agent_steps_per_s'] / pz['agent_steps_per_s']:,.0f}x (target 1000x)")
     con.print(t)
     if scaling:

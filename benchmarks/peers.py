@@ -119,11 +119,11 @@ def pettingzoo_sisl_pursuit(
     seconds: float = 10.0,
     seed: int = 0,
 ) -> dict:
-    """Time PettingZoo SISL ``pursuit_v5.parallel_env`` (pure numpy/Python engine).
+    """Time PettingZoo SISL ``pursuit_v6.parallel_env`` (or v5; pure numpy/Python engine).
 
     Configuration choice: 20 pursuers vs 20 evaders on the default 16x16 map (other
     arguments at their defaults: obs_range 7, n_catch 2, the central rectangular
-    building of 63 cells, leaving 193 free cells). pursuit_v5 has no hard limit on
+    building of 63 cells, leaving 193 free cells). SISL pursuit has no hard limit on
     ``n_evaders``/``n_pursuers``; spawning only requires that agents of one group are not
     on the same or adjacent cells (rejection sampling), which 20 per group on 193 free
     cells satisfies easily, so the exact 20 vs 20 count is used. The map is much denser
@@ -134,14 +134,8 @@ def pettingzoo_sisl_pursuit(
     materialised. The env resets when every agent is terminated or truncated (at the
     latest after ``max_cycles`` cycles); resets are inside the timed loop.
     """
-    try:
-        from pettingzoo.sisl import pursuit_v5
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "pettingzoo_sisl_pursuit needs 'pettingzoo[sisl]' (pip install 'pettingzoo[sisl]')"
-        ) from exc
-
-    env = pursuit_v5.parallel_env(
+    pursuit = _sisl_pursuit()
+    env = pursuit.parallel_env(
         n_evaders=n_evaders, n_pursuers=n_pursuers, max_cycles=max_cycles
     )
     env.reset(seed=seed)
@@ -162,7 +156,26 @@ def pettingzoo_sisl_pursuit(
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
     env.close()
-    return _result(env_steps, agent_steps, wall, cpu)
+    return {**_result(env_steps, agent_steps, wall, cpu), "version": pursuit.__name__.rsplit(".", 1)[1]}
+
+
+def _sisl_pursuit() -> Any:
+    """PettingZoo's newest SISL pursuit module: ``pursuit_v6`` (1.28+; v5's rules with an optional
+    ``center_box_size`` left at its default) or ``pursuit_v5``."""
+    import importlib
+    import warnings
+
+    for version in ("pursuit_v6", "pursuit_v5"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                return importlib.import_module(f"pettingzoo.sisl.{version}")
+        except ImportError:
+            continue
+        except Exception as exc:  # PettingZoo raises DeprecatedEnv for a retired version
+            if type(exc).__name__ != "DeprecatedEnv":
+                raise
+    raise ImportError("pettingzoo_sisl_pursuit needs 'pettingzoo[sisl]' (pip install 'pettingzoo[sisl]')")
 
 
 def _print_table(rows: list[dict[str, Any]]) -> None:
@@ -211,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
             rows.append({"name": name, **res})
     if args.which in ("pettingzoo", "all"):
         res = pettingzoo_sisl_pursuit(seconds=args.seconds, seed=args.seed)
-        rows.append({"name": "pettingzoo sisl pursuit_v5 16x16 20v20", **res})
+        rows.append({"name": f"pettingzoo sisl {_sisl_pursuit().__name__.rsplit('.', 1)[1]} 16x16 20v20", **res})
 
     _print_table(rows)
     print(json.dumps({"peers": rows}))

@@ -307,7 +307,7 @@ class Grid:
     def cells_of(self, pos: Array) -> Array:
         """Flat map index of every body cell, ``[K]`` (``tables["owner"]`` gives the slot)."""
         t = self.tables
-        return self.flat(pos[t["owner"]] + t["cell_off"])
+        return self.flat(self.per_cell(pos) + t["cell_off"])
 
     def body_cells(self, pos: Array) -> Array:
         """Flat map indices of each slot's body cells, ``[N, wmax*wmax]`` (narrow bodies repeat a cell)."""
@@ -315,6 +315,15 @@ class Grid:
         full = np.asarray([(x, y) for y in range(wmax) for x in range(wmax)], np.int32)
         off = np.minimum(full[None], self.tables["width"][:, None, None] - 1)
         return self.flat(pos[:, None, :] + off)
+
+    def per_cell(self, x: Array) -> Array:
+        """Each slot's row of ``x [N, ...]`` once per body cell, ``[K, ...]`` (``x[tables["owner"]]``).
+
+        Built by broadcasting, which XLA fuses into its consumers; the gather by
+        ``owner`` it replaces is a loop of its own on CPU.
+        """
+        parts = [jnp.repeat(x[g.start: g.stop], g.body.width ** 2, axis=0) for g in self.groups]
+        return jnp.concatenate(parts) if len(parts) > 1 else parts[0]
 
     def all_cells(self, flags: Array) -> Array:
         """Per-slot AND of a per-cell boolean ``[K] -> [N]``."""
@@ -327,10 +336,9 @@ class Grid:
 
     def _scatter(self, m: Array, pos: Array, mask: Array, value: Array | int, op: str = "set") -> Array:
         """Write ``value`` (per slot, or a constant) into the body cells of the slots in ``mask``."""
-        owner = self.tables["owner"]
-        idx = jnp.where(mask[owner], self.cells_of(pos), self.cells)
+        idx = jnp.where(self.per_cell(mask), self.cells_of(pos), self.cells)
         val = jnp.asarray(value, m.dtype)
-        val = val[owner] if val.ndim else val
+        val = self.per_cell(val) if val.ndim else val
         return getattr(m.at[idx], op)(val, mode="drop")
 
     def _after(self, m: Array, x: Array) -> Array:
@@ -374,7 +382,7 @@ class Grid:
         ok = want & self.all_cells(free | (here == own))
 
         def round_(m, open_, won, cells, free):
-            m = m.at[jnp.where((open_ | won)[owner] & free, cells, self.cells)].min(own, mode="drop")
+            m = m.at[jnp.where(self.per_cell(open_ | won) & free, cells, self.cells)].min(own, mode="drop")
             claims = m[cells].astype(jnp.int32)
             won = won | (open_ & self.all_cells(claims == owner))
             beaten = ~self.all_cells(~won[jnp.minimum(claims, self.n - 1)] | (claims == owner) | (claims >= self.n))
@@ -392,9 +400,9 @@ class Grid:
         lost = free & (claims < self.n) & ~won[jnp.minimum(claims, self.n - 1)]  # a loser's claim on a free cell
         clear = [jnp.where(lost, cells, self.cells)]
         if vacate is not None:  # winners' old cells outside their new bodies
-            off = vacate[owner] + t["cell_off"] - pos[owner]
+            off = self.per_cell(vacate - pos) + t["cell_off"]
             left = ((off < 0) | (off >= t["width"][owner][:, None])).any(-1)
-            clear.append(jnp.where(won[owner] & left, self.cells_of(vacate), self.cells))
+            clear.append(jnp.where(self.per_cell(won) & left, self.cells_of(vacate), self.cells))
         m = m.at[jnp.concatenate(clear)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
         return m, won
 

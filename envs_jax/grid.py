@@ -262,10 +262,15 @@ class Grid:
             is_att[s, len(m): len(m) + len(a)] = True
             owner.append(np.repeat(np.arange(g.start, g.stop), len(b.body)))
             cell_off.append(np.tile(b.body, (g.size, 1)))
-        return dict(move=move, att=att, is_att=is_att, is_move=is_move,
+        eye = np.concatenate([np.full(g.size, g.body.width // 2, np.int32) for g in self.groups])
+        action = np.concatenate([move, att + eye[:, None, None], is_att[..., None], is_move[..., None]], -1)
+        group = np.concatenate([np.full(g.size, i, np.int32) for i, g in enumerate(self.groups)])
+        hittable = np.zeros((self.n, self.n + 2), bool)  # [attacker slot, cell code]: a live body it may hit
+        hittable[:, : self.n] = np.asarray(self.can_attack, bool)[group[:, None], group[None, :]]
+        return dict(move=move, att=att, is_att=is_att, is_move=is_move, action=action.astype(np.int32),
+                    hittable=hittable,
                     owner=np.concatenate(owner).astype(np.int32), cell_off=np.concatenate(cell_off),
-                    eye=np.concatenate([np.full(g.size, g.body.width // 2, np.int32) for g in self.groups]),
-                    group=np.concatenate([np.full(g.size, i, np.int32) for i, g in enumerate(self.groups)]),
+                    eye=eye, group=group,
                     width=np.concatenate([np.full(g.size, g.body.width, np.int32) for g in self.groups]),
                     damage=f32(lambda b: b.damage), max_hp=f32(lambda b: b.hp),
                     recover=f32(lambda b: b.step_recover), supply=f32(lambda b: b.kill_supply))
@@ -435,17 +440,15 @@ class Grid:
         slot = jnp.arange(n)
         alive = state.alive
         a = jnp.clip(actions.astype(jnp.int32), 0, t["move"].shape[1] - 1)
-        is_att = t["is_att"][slot, a] & alive
-        is_move = t["is_move"][slot, a] & alive
+        act = t["action"][slot, a]  # one gather: [move dx, dy, attacked cell dx, dy from pos, is attack, is move]
+        is_att = act[:, 4].astype(bool) & alive
+        is_move = act[:, 5].astype(bool) & alive
         m = state.map
 
         # attacks (pre-move positions)
-        cell = self.flat(state.pos + t["eye"][:, None] + t["att"][slot, a])
+        cell = self.flat(state.pos + act[:, 2:4])
         tid = m[jnp.where(is_att, cell, 0)].astype(jnp.int32)
-        group = t["group"]
-        is_agent = tid < n
-        allowed = jnp.asarray(np.array(self.can_attack, bool))[group, group[jnp.minimum(tid, n - 1)]]
-        hit = is_att & is_agent & allowed
+        hit = is_att & t["hittable"][slot, tid]
         target = jnp.where(hit, tid, -1)
         m = self._after(m, target)  # the attacks have read the map: from here on it is written in place
         tgt = jnp.where(hit, tid, n)
@@ -466,7 +469,7 @@ class Grid:
             m = self.erase(m, state.pos, killed)
 
         # moves (simultaneous; the lowest slot wins a contested cell)
-        dest = state.pos + t["move"][slot, a]
+        dest = state.pos + act[:, :2]
         mover = is_move & alive
         m, won = self._claim(m, dest, mover, vacate=state.pos)
         pos = jnp.where(won[:, None], dest, state.pos)

@@ -86,7 +86,8 @@ class AutoReset(Wrapper):
         k_step, k_reset = jax.random.split(key)
         after, out = self.env.transition(k_step, state, actions)
         done = out.terminated | out.truncated
-        nxt = when_any(done, lambda k, old: self.env.carry_over(old, self.env.init_state(k)), after, k_reset, after)
+        fresh = lambda k, old: self.env.carry_over(old, self.env.init_state(jax.random.split(k)[1]))
+        nxt = when_any(done, fresh, after, k_reset, after)
         view = self.env.observe(nxt)
         if self.final:
             out = out.replace(info={**out.info, "final": when_any(done, self.env.observe, view, after)})

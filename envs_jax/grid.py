@@ -403,12 +403,12 @@ class Grid:
             carry = while_any(lambda c: c[1].any(), again, carry)
         m, _, won, claims, _, _ = carry
         lost = free & (claims < self.n) & ~won[jnp.minimum(claims, self.n - 1)]  # a loser's claim on a free cell
-        clear = [jnp.where(lost, cells, self.cells)]
-        if vacate is not None:  # winners' old cells outside their new bodies
+        clear = jnp.where(lost, cells, self.cells)
+        if vacate is not None:  # winners' old cells outside their new bodies (a winner has no lost claims)
             off = self.per_cell(vacate - pos) + t["cell_off"]
             left = ((off < 0) | (off >= t["width"][owner][:, None])).any(-1)
-            clear.append(jnp.where(self.per_cell(won) & left, self.cells_of(vacate), self.cells))
-        m = m.at[jnp.concatenate(clear)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
+            clear = jnp.where(self.per_cell(won) & left, self.cells_of(vacate), clear)
+        m = m.at[clear].set(jnp.asarray(self.empty, m.dtype), mode="drop")
         return m, won
 
     def spawn(self, key: Array, m: Array, active: Array) -> tuple[Array, Array]:

@@ -394,8 +394,9 @@ class Grid:
             return m, open_ & ~won & ~beaten, won, claims, cells, free
 
         def again(carry):  # take the last round's claims back (they are all on free cells), claim without the losers
-            m, open_, won, _, cells, free = carry
-            m = m.at[jnp.where(free, cells, self.cells)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
+            m, open_, won, claims, cells, free = carry
+            taken = free & (claims < self.n)  # (depends on the round, so XLA does not hoist it out of the loop)
+            m = m.at[jnp.where(taken, cells, self.cells)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
             return round_(m, open_, won, cells, free)
 
         carry = round_(m, ok, jnp.zeros_like(ok), cells, free)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_jax.grid import BodyType, Grid, Group, circle_offsets
+from envs_jax.grid import Bodies, BodyType, Grid, Group, circle_offsets
 
 # --- bodies and grids shared by the tests (one compilation of ``step`` per grid) -------------
 # 1x1, speed 1 -> moves: 0 up (0,-1), 1 left, 2 stay, 3 right, 4 down;
@@ -453,3 +453,50 @@ def test_spawn_crowded_map_no_overlap(codes):
             assert 1 <= x and x + w <= CROWD.width - 1 and 1 <= y and y + w <= CROWD.height - 1
             assert (m[y: y + w, x: x + w] == s).all() and (m == s).sum() == w * w
         assert (m < CROWD.n).sum() == int((widths ** 2 * active).sum())
+
+
+def _sequential_moves(grid, codes_map, pos, alive, acts):
+    """Reference for moves: slots claim one after another in index order (numpy)."""
+    moves = grid.tables["move"]
+    widths = grid.tables["width"]
+    occupied = codes_map.copy()
+    claimed = np.zeros_like(codes_map, bool)
+    new = pos.copy()
+    for s in range(grid.n):
+        a = acts[s]
+        if not alive[s] or not grid.tables["is_move"][s, a]:
+            continue
+        w = widths[s]
+        x, y = pos[s] + moves[s, a]
+        if x < 0 or y < 0 or x + w > grid.width or y + w > grid.height:
+            continue
+        cells = occupied[y: y + w, x: x + w]
+        if not ((cells == grid.empty) | (cells == s)).all() or claimed[y: y + w, x: x + w].any():
+            continue
+        claimed[y: y + w, x: x + w] = True
+        new[s] = (x, y)
+    return new
+
+
+def test_moves_on_crowded_maps_match_claiming_one_slot_after_another(codes):
+    """Every body of a tightly packed map moves (2x2 and 1x1 bodies), 256 layouts in one batch.
+
+    Many moves are contested, and one layout at these keys holds a chain of contests that
+    takes more than one claim round (with the first round only, its result differs).
+    """
+    active = np.ones(CROWD.n, bool)
+    base = jnp.asarray(CROWD.base_map())
+    keys = jax.random.split(jax.random.PRNGKey(3), 256)
+    maps, pos = jax.jit(jax.vmap(lambda k: CROWD.spawn(k, base, jnp.asarray(active))))(keys)
+    bodies = jax.vmap(lambda m, p: Bodies(map=m, pos=p, hp=jnp.ones(CROWD.n), alive=jnp.asarray(active)))(maps, pos)
+    pick = np.asarray(jax.random.randint(jax.random.PRNGKey(4), (256, CROWD.n), 0, 4))
+    acts = np.array([UP, LEFT, RIGHT, DOWN])[pick]
+    nb, out = jax.jit(jax.vmap(CROWD.step))(bodies, jnp.asarray(acts, jnp.int32))
+    contested = 0
+    for e in range(256):
+        want = _sequential_moves(CROWD, codes(CROWD, maps[e]), np.asarray(pos[e]), active, acts[e])
+        assert (np.asarray(nb.pos[e]) == want).all(), e
+        painted = codes(CROWD, CROWD.paint(base, jnp.asarray(want), jnp.asarray(active)))
+        assert (codes(CROWD, nb.map[e]) == painted).all(), e
+        contested += int(np.asarray(out.blocked[e]).sum() > 0)
+    assert contested > 100

@@ -47,7 +47,7 @@ def _linear_policy(env, key):
     """A linear Q-function over the flattened uint8 view, acting epsilon-greedily (eps 0.1).
 
     int8 weights on the view's bytes read as int8 (255 reads as -1), an int8 dot with
-    int32 sums: the quantised layout a CPU inference policy uses (4x cheaper than bf16 here).
+    int32 sums: the quantised layout a CPU inference policy uses (half the cost of bf16 here).
     """
     w = jax.random.randint(key, (int(np.prod(env.obs_shape)), env.num_actions), -127, 128).astype(jnp.int8)
 

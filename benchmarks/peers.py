@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
             rows.append({"name": name, **res})
     if args.which in ("pettingzoo", "all"):
         res = pettingzoo_sisl_pursuit(seconds=args.seconds, seed=args.seed)
-        rows.append({"name": f"pettingzoo sisl {_sisl_pursuit().__name__.rsplit('.', 1)[1]} 16x16 20v20", **res})
+        rows.append({"name": f"pettingzoo sisl {res['version']} 16x16 20v20", **res})
 
     _print_table(rows)
     print(json.dumps({"peers": rows}))

@@ -267,10 +267,8 @@ class Grid:
         group = np.concatenate([np.full(g.size, i, np.int32) for i, g in enumerate(self.groups)])
         hittable = np.zeros((len(self.groups), self.n + 2), bool)  # [attacker's group, cell code]: a body it may hit
         hittable[:, : self.n] = np.asarray(self.can_attack, bool)[:, group]
-        return dict(move=move, att=att, is_att=is_att, is_move=is_move, action=action.astype(np.int32),
-                    hittable=hittable,
-                    owner=np.concatenate(owner).astype(np.int32), cell_off=np.concatenate(cell_off),
-                    eye=eye, group=group,
+        return dict(move=move, is_move=is_move, action=action.astype(np.int32), hittable=hittable,
+                    owner=np.concatenate(owner).astype(np.int32), cell_off=np.concatenate(cell_off), group=group,
                     width=np.concatenate([np.full(g.size, g.body.width, np.int32) for g in self.groups]),
                     damage=f32(lambda b: b.damage), max_hp=f32(lambda b: b.hp),
                     recover=f32(lambda b: b.step_recover), supply=f32(lambda b: b.kill_supply))
@@ -449,7 +447,7 @@ class Grid:
         # attacks (pre-move positions)
         cell = self.flat(state.pos + act[:, 2:4])
         tid = m[jnp.where(is_att, cell, 0)].astype(jnp.int32)
-        hit = is_att & t["hittable"][self.tables["group"], tid]
+        hit = is_att & t["hittable"][t["group"], tid]
         target = jnp.where(hit, tid, -1)
         m = self._after(m, target)  # the attacks have read the map: from here on it is written in place
         tgt = jnp.where(hit, tid, n)

@@ -86,6 +86,7 @@ class AutoReset(Wrapper):
         k_step, k_reset = jax.random.split(key)
         after, out = self.env.transition(k_step, state, actions)
         done = out.terminated | out.truncated
+        # the episode's key is a split of the reset key, as it always was (same episodes for a given key)
         fresh = lambda k, old: self.env.carry_over(old, self.env.init_state(jax.random.split(k)[1]))
         nxt = when_any(done, fresh, after, k_reset, after)
         view = self.env.observe(nxt)

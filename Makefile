@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export XLA_FLAGS ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint bench bench-env bench-train gif exp-pursuit clean
+.PHONY: install test lint bench bench-env bench-train gif exp-list exp-pursuit clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) (set PY=...)"; exit 1; }
@@ -37,10 +37,14 @@ bench-train: $(STAMP)
 gif: $(STAMP)
 	$(BIN)/python -m envs_jax.render pursuit --out pursuit.gif
 
-# Table II of the GCTDE-UDAN paper (full profile, ~35 min estimated on 2 cores); FAST=1 for a first look.
-# EXP_ARGS, e.g. "--algos qmix,udan --seeds 4 --out /tmp/pursuit" (python -m experiments.udan_pursuit --help)
+# Every paper table is a declared experiment (python -m jaxmarl_lab exp list); each target runs one.
+# Table II of the GCTDE-UDAN paper: full profile (under an hour on 2 cores); FAST=1 for a first look.
+# EXP_ARGS, e.g. "--algos qmix,udan --seeds 4 --out /tmp/pursuit" (python -m jaxmarl_lab exp run pursuit --help)
+exp-list: $(STAMP)
+	$(BIN)/python -m jaxmarl_lab exp list
+
 exp-pursuit: $(STAMP)
-	$(BIN)/python -m experiments.udan_pursuit $(if $(FAST),--profile fast,) $(EXP_ARGS)
+	$(BIN)/python -m jaxmarl_lab exp run pursuit $(if $(FAST),--profile fast,) $(EXP_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -2,7 +2,8 @@
 
 from envs_jax.core import Env, Step, TimeStep, View
 from envs_jax.registry import list_envs, make, register
-from envs_jax.wrappers import AutoReset, EpisodeStats, Opponent, PolicyOpponent, RandomOpponent, ScriptedOpponent
+from envs_jax.teams import Opponent, PolicyOpponent, RandomOpponent, ScriptedOpponent, Team, TwoTeamEnv
+from envs_jax.wrappers import AutoReset, EpisodeStats
 
 __all__ = ["Env", "Step", "TimeStep", "View", "make", "list_envs", "register", "AutoReset", "EpisodeStats",
-           "Opponent", "PolicyOpponent", "RandomOpponent", "ScriptedOpponent"]
+           "Opponent", "PolicyOpponent", "RandomOpponent", "ScriptedOpponent", "Team", "TwoTeamEnv"]

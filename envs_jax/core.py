@@ -115,6 +115,12 @@ def draw_count(key: Array, lo: int, hi: int) -> Array:
     return jax.random.randint(key, (), lo, hi + 1, dtype=jnp.int32)
 
 
+def agent_mean(values: Array, active: Array) -> Array:
+    """Mean of per-slot ``values [n]`` over the ``active`` slots, ``float32 []`` (0 without any)."""
+    n = jnp.maximum(active.sum(), 1).astype(jnp.float32)
+    return (jnp.where(active, values, 0.0).sum() / n).astype(jnp.float32)
+
+
 # ----------------------------------------------------------------------------- action specs
 @dataclasses.dataclass(frozen=True)
 class Discrete:
@@ -224,7 +230,23 @@ def validate(spec: ActionSpec, actions: Any, n: int) -> None:
 
 
 class Env:
-    """Base class of every world. Subclasses set ``n_max``, ``obs_shape``, ``num_actions``."""
+    """Base class of every world. Subclasses set ``n_max``, ``obs_shape``, ``num_actions``.
+
+    World metadata every world declares (class or instance attributes):
+
+    * ``max_steps``: the time limit, the step on which an episode still running is
+      truncated (every episode has ended by then); ``None`` for a world without one;
+    * ``agent_range``: the inclusive ``(lo, hi)`` range of the number of active agents at
+      the start of an episode (``(n, n)`` for a fixed count; ``hi <= n_max``);
+    * ``obs_channels``: names of the entries of the observation's last axis (the channels
+      of a grid view, the features of a vector); ``()`` where they have none. ``channel(name)``
+      gives an entry's index, e.g. ``obs[..., env.channel("other_presence")]``;
+    * ``pos_extent``: for a world that reports ``TimeStep.pos`` (in ``[0, 1]``), the length
+      in world units (grid cells) of one unit of ``pos``, so a distance ``d`` in cells is
+      ``d / pos_extent`` in ``pos``; ``None`` for a world without positions;
+    * ``optimal_return(state)``: the best mean per-agent return of the episode from ``state``
+      on, where the world knows it.
+    """
 
     name: str = "env"
     n_max: int
@@ -233,6 +255,27 @@ class Env:
     obs_scale: float = 1.0  # multiply observations by this to get their meaning
     num_actions: int
     state_shape: tuple[int, ...] | None = None
+    max_steps: int | None = None
+    agent_range: tuple[int, int]
+    obs_channels: tuple[str, ...] = ()
+    pos_extent: float | None = None
+
+    def channel(self, name: str) -> int:
+        """Index of the observation entry ``name`` on the last axis (``obs_channels``)."""
+        if name not in self.obs_channels:
+            known = ", ".join(self.obs_channels) or "none"
+            raise ValueError(f"{self.name} has no observation channel {name!r}; its channels: {known}")
+        return self.obs_channels.index(name)
+
+    def optimal_return(self, state: Any) -> Array:
+        """Best mean per-agent return ``float32 []`` of the episode from ``state`` on.
+
+        The mean over the agents active in ``state`` of the return each can still earn
+        (``EpisodeStats``' ``mean_return`` for a start state), with the actions the world's
+        own docstring names. A world that does not know it keeps this default, which raises
+        ``NotImplementedError``.
+        """
+        raise NotImplementedError(f"{self.name} does not know its optimal return")
 
     # --- to implement -----------------------------------------------------------
     def init_state(self, key: Array) -> Any:

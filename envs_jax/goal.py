@@ -20,13 +20,16 @@ cells, all distinct: no agent starts on a goal and no two agents share a goal.
 
 Observation (float32, per agent): ``(x, y, goal x, goal y) / (map_size - 1)``, so in
 ``[0, 1]``; with ``local_view=True`` followed by the 3 x 3 cells around the agent
-(row-major), 1.0 where the cell is a wall or another agent. Zero for inactive slots.
-Global state: the four coordinates of every slot, ``[n_max * 4]`` (zero for inactive).
+(row-major, north row first), 1.0 where the cell is a wall or another agent. Zero for
+inactive slots. ``obs_channels`` names them: ``x, y, goal_x, goal_y`` and ``blocked_nw``,
+``blocked_n``, ... ``blocked_se``. Global state: the four coordinates of every slot,
+``[n_max * 4]`` (zero for inactive). Positions (``TimeStep.pos``) are ``(x, y) / (map_size - 1)``
+(``pos_extent`` ``map_size - 1`` cells).
 
 Known optimum: an agent at Manhattan distance ``d`` from its goal that walks straight
 there earns ``goal_reward + step_penalty * (d - 1)``, i.e. ``1 - 0.05 (d - 1)`` with the
-defaults (exact for one agent; several agents may block each other);
-:meth:`Goal.optimal_returns` computes it.
+defaults (exact for one agent; several agents may block each other, so for them it is
+an upper bound); :meth:`Goal.optimal_return` gives its mean over the agents.
 """
 
 from __future__ import annotations
@@ -38,10 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, draw_count
+from envs_jax.core import Array, Env, Step, View, agent_mean, agent_range, build_config, check_int, draw_count
 from envs_jax.grid import Bodies, BodyType, Grid, Group
 
 WINDOW = np.asarray([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.int32)  # 3 x 3, row-major
+WINDOW_NAMES = tuple(f"blocked_{d}" for d in ("nw", "n", "ne", "w", "c", "e", "sw", "s", "se"))  # y grows south
 
 
 @dataclass(frozen=True)
@@ -90,7 +94,10 @@ class Goal(Env):
         self.num_actions = body.num_actions
         self.noop = body.noop
         self.obs_shape = (4 + 9 * cfg.local_view,)
+        self.obs_channels = ("x", "y", "goal_x", "goal_y") + WINDOW_NAMES * cfg.local_view
         self.state_shape = (4 * cfg.n_max,)
+        self.max_steps = cfg.max_steps
+        self.pos_extent = float(cfg.map_size - 1)
 
     # ----- episode ----------------------------------------------------------------
     def init_state(self, key: Array) -> GoalState:
@@ -137,8 +144,8 @@ class Goal(Env):
         return View(obs=obs, active=active, action_mask=mask, state=coords.reshape(-1), pos=coords[:, :2])
 
     # ----- known optimum ------------------------------------------------------------
-    def optimal_returns(self, state: GoalState) -> Array:
-        """Per-slot return of walking straight to the goal from ``state``, ``[n_max]`` (0 if inactive).
+    def optimal_return(self, state: GoalState) -> Array:
+        """Mean over the agents still on the map of the return of walking straight to the goal.
 
         ``goal_reward + step_penalty * (d - 1)`` for an agent at Manhattan distance ``d``
         from its goal when ``d`` fits in the steps left, else ``step_penalty`` per step
@@ -148,4 +155,4 @@ class Goal(Env):
         d = jnp.abs(state.bodies.pos - state.goal).sum(-1)
         left = cfg.max_steps - state.t
         ret = jnp.where(d <= left, cfg.goal_reward + cfg.step_penalty * (d - 1), cfg.step_penalty * left)
-        return jnp.where(state.bodies.alive, ret, 0.0).astype(jnp.float32)
+        return agent_mean(ret, state.bodies.alive)

@@ -38,12 +38,18 @@ by ``tests/test_magent_parity.py`` against the magent2 package):
   it and the others stay where they are (MAgent also favours earlier agents). Swaps
   and moves into a cell that is being vacated in the same step fail.
 * **Dead and inactive slots** are not on the map, cannot act and cannot be hit.
+* **Spawn** (``place``/``spawn``) puts bodies on uniformly random free cells in at most
+  ``SPAWN_ROUNDS`` rounds of rejection sampling; bodies still unplaced then go, widest
+  first, onto a random cell among those where they fit, and a body that fits nowhere is
+  left off the map (``place`` reports it). A ``Grid`` whose bodies cannot all fit its
+  interior (or with a body wider than the interior) is refused at construction.
 
 Observations (``view``) are ``uint8`` with channels ``[wall, (presence, hp) for each
 group starting with the observer's own, the others in cyclic order]``, as MAgent's
 ``group2channel``; presence is 255 and hp is ``round(255 * hp / max_hp)`` so a learner
 divides by 255 to get MAgent's values. Cells outside the view circle are zero in every
-channel; cells beyond the map are walls.
+channel; cells beyond the map are walls. ``Grid.channel_names`` names the channels
+(``wall``, ``own_presence``, ``own_hp``, ``other_presence``, ``other_hp`` for two groups).
 """
 
 from __future__ import annotations
@@ -62,6 +68,7 @@ from envs_jax.batching import while_any
 Array = jax.Array
 
 _EPS = 1e-8
+SPAWN_ROUNDS = 128  # default bound on the random rounds of ``Grid.place``
 
 
 def circle_offsets(radius: float, inner: float, parity: int) -> np.ndarray:
@@ -86,6 +93,13 @@ def view_window(radius: float, parity: int) -> tuple[int, np.ndarray]:
     ii, jj = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
     dist = np.hypot(jj - c + d, ii - c + d)
     return side, dist < radius + _EPS
+
+
+def _mix(x: Array) -> Array:
+    """MurmurHash3's 32-bit finalizer (a bijection of ``uint32`` that scrambles every bit)."""
+    x = (x ^ (x >> 16)) * jnp.uint32(0x85EBCA6B)
+    x = (x ^ (x >> 13)) * jnp.uint32(0xC2B2AE35)
+    return x ^ (x >> 16)
 
 
 @dataclass(frozen=True)
@@ -184,7 +198,9 @@ class Grid:
     """Static description of a grid world's geometry and bodies; methods are pure.
 
     ``can_attack[g][h]`` says whether group ``g`` may hit group ``h`` (defaults to
-    "every other group").
+    "every other group"). Every slot may be active at once, so the bodies of all slots
+    must fit the interior: a body wider than it, or a total body area above its cell
+    count, is a ``ValueError``.
     """
 
     height: int
@@ -202,6 +218,15 @@ class Grid:
             reach = max(reach, int(math.floor(b.view_range)) + b.width, int(math.ceil(b.speed)) + b.width,
                         int(math.ceil(b.attack_range)) + b.width)
         object.__setattr__(self, "pad", reach)
+        inner_h, inner_w = self.height - 2, self.width - 2
+        for g in self.groups:
+            if g.body.width > min(inner_h, inner_w):
+                raise ValueError(f"{g.body.name} bodies are {g.body.width}x{g.body.width} cells, larger than the"
+                                 f" {inner_w}x{inner_h} interior of a {self.width}x{self.height} map")
+        area = sum(g.size * g.body.width ** 2 for g in self.groups)
+        if area > inner_h * inner_w:
+            raise ValueError(f"{self.n} bodies cover {area} cells, more than the {inner_h * inner_w} interior cells"
+                             f" of a {self.width}x{self.height} map")
         if self.can_attack is None:
             n = len(self.groups)
             object.__setattr__(
@@ -410,25 +435,74 @@ class Grid:
         m = m.at[clear].set(jnp.asarray(self.empty, m.dtype), mode="drop")
         return m, won
 
-    def spawn(self, key: Array, m: Array, active: Array) -> tuple[Array, Array]:
-        """Place the ``active`` bodies on random free cells without overlap.
+    def place(self, key: Array, m: Array, active: Array,
+              max_rounds: int = SPAWN_ROUNDS) -> tuple[Array, Array, Array]:
+        """Place the ``active`` bodies on random free cells without overlap; always ends.
 
-        Rounds of parallel rejection sampling: every unplaced body draws a cell, those
-        whose cells are free and uncontested are placed (lowest slot wins a contest).
-        Returns ``(map with bodies, pos)``; inactive slots get ``pos = (0, 0)``.
+        Up to ``max_rounds`` (a static int) rounds of parallel rejection sampling: every
+        unplaced body draws a cell, those whose cells are free and uncontested are placed
+        (lowest slot wins a contest). Bodies still unplaced after the last round are placed
+        one by one, widest group first and by slot within a group, each on a random position
+        among those where it fits. A body that fits nowhere is left off the map (no cells
+        in ``m``, ``pos = (0, 0)``, ``placed`` false); a 1x1 body fits while a free cell is
+        left. A spawn that ends within the rounds draws nothing more.
+        Returns ``(map with bodies, pos, placed)``; inactive slots get ``pos = (0, 0)`` and
+        ``placed`` false, so ``(active & ~placed).sum()`` counts the bodies left out.
         """
+        if not isinstance(max_rounds, int) or isinstance(max_rounds, bool) or max_rounds < 0:
+            raise ValueError(f"max_rounds must be an int >= 0, got {max_rounds!r}")
         width = jnp.asarray(self.tables["width"])
         span = jnp.stack([self.width - 1 - width, self.height - 1 - width], -1)
 
         def round_(carry):
-            key, m, pos, placed = carry
+            key, m, pos, placed, r = carry
             key, sub = jax.random.split(key)
             cand = (jax.random.uniform(sub, (self.n, 2)) * span).astype(jnp.int32) + 1
             m, won = self._claim(m, cand, ~placed)
-            return key, m, jnp.where(won[:, None], cand, pos), placed | won
+            return key, m, jnp.where(won[:, None], cand, pos), placed | won, r + 1
 
-        init = (key, m, jnp.zeros((self.n, 2), jnp.int32), ~active)
-        _, m, pos, _ = jax.lax.while_loop(lambda c: ~c[3].all(), round_, init)
+        pos, done = jnp.zeros((self.n, 2), jnp.int32), ~active
+        if max_rounds:
+            init = (key, m, pos, done, jnp.zeros((), jnp.int32))
+            key, m, pos, done, _ = jax.lax.while_loop(lambda c: ~c[3].all() & (c[4] < max_rounds), round_, init)
+        m, pos, done = self._place_left(key, m, pos, done)  # its loops run no step when every body is placed
+        return m, pos, done & active
+
+    def _place_left(self, key: Array, m: Array, pos: Array, done: Array) -> tuple[Array, Array, Array]:
+        """Place each slot not ``done`` on a random position where it fits, widest group first.
+
+        A slot takes the fitting position with the largest hash of (position, the slot's
+        random seed): a random draw inside the loop would be slow to compile.
+        """
+        seed = jax.random.bits(key, (self.n,), jnp.uint32)
+        for g in sorted(self.groups, key=lambda g: -g.body.width):
+            w = g.body.width
+            fw = self.width - w + 1
+            body = jnp.asarray(g.body.body)
+
+            def try_one(carry, g=g, w=w, fw=fw, body=body):
+                m, pos, done, todo = carry
+                s = g.start + jnp.argmax(todo)
+                free = (self.unpad(m) == self.empty).astype(jnp.int32)
+                fit = jax.lax.reduce_window(free, 1, jax.lax.min, (w, w), (1, 1), "VALID").reshape(-1) > 0
+                h = _mix(jnp.arange(fit.size, dtype=jnp.uint32) ^ seed[s])
+                at = jnp.argmax(jnp.where(fit, h | jnp.uint32(1 << 31), h >> 1))  # a fitting one if any
+                ok = fit[at]
+                xy = jnp.stack([at % fw, at // fw]).astype(jnp.int32)
+                m = m.at[jnp.where(ok, self.flat(xy + body), self.cells)].set(s.astype(m.dtype), mode="drop")
+                pos = pos.at[s].set(jnp.where(ok, xy, pos[s]))
+                return m, pos, done.at[s].set(ok), todo.at[s - g.start].set(False)
+
+            m, pos, done, _ = jax.lax.while_loop(lambda c: c[3].any(), try_one, (m, pos, done, ~done[g.start: g.stop]))
+        return m, pos, done
+
+    def spawn(self, key: Array, m: Array, active: Array, max_rounds: int = SPAWN_ROUNDS) -> tuple[Array, Array]:
+        """``place`` without the ``placed`` mask: ``(map with bodies, pos)``.
+
+        For worlds whose bodies always fit (1x1 bodies with a free cell each); a world
+        with wider bodies uses ``place`` and keeps unplaced bodies inactive.
+        """
+        m, pos, _ = self.place(key, m, active, max_rounds)
         return m, pos
 
     # ----- one engine step -------------------------------------------------------
@@ -526,3 +600,11 @@ class Grid:
 
     def n_channels(self) -> int:
         return 1 + 2 * len(self.groups)
+
+    def channel_names(self) -> tuple[str, ...]:
+        """Names of the view's channels: ``wall``, then ``own_presence``, ``own_hp`` and the other
+        groups' ``other_presence``, ``other_hp`` (``other1_...``, ``other2_...`` in cyclic order with
+        more than two groups)."""
+        k = len(self.groups)
+        teams = ["own"] + (["other"] if k == 2 else [f"other{off}" for off in range(1, k)])
+        return ("wall", *(f"{t}_{what}" for t in teams for what in ("presence", "hp")))

@@ -12,19 +12,23 @@ of ``A`` actions at once; every agent receives ``payoff[a_0][a_1]...`` and the e
 terminates. The payoff is a nested tuple of depth ``n_agents`` with every axis of the
 same length ``A``; the default is the climbing game (Claus & Boutilier 1998),
 ``[[11, -30, 0], [-30, 7, 6], [0, 0, 5]]``, whose optimum (11) sits next to the
-heaviest penalties. Observation: ``[1.0]`` before the move, ``[0.0]`` after.
+heaviest penalties. Observation: ``[1.0]`` before the move, ``[0.0]`` after
+(``obs_channels`` ``("state_1",)``).
 
 :class:`TwoStepGame` (``"two_step"``): the two-step game of the QMIX paper (Rashid et
 al. 2018, Fig. 3), 2 agents with 2 actions. Step 1 (state ``1``): agent 0's action
 chooses the next state, ``2A`` for action 0 and ``2B`` for action 1; agent 1's action
 does nothing; no reward. Step 2: in ``2A`` every joint action pays ``payoff_2a``
 (7 everywhere), in ``2B`` the payoff is ``payoff_2b[a_0][a_1]`` (``[[0, 1], [1, 8]]``);
-then the episode terminates. Observation and state: one-hot over ``(1, 2A, 2B)``.
+then the episode terminates. Observation and state: one-hot over ``(1, 2A, 2B)``
+(``obs_channels`` ``("state_1", "state_2A", "state_2B")``).
 The optimum is 8 (agent 0 picks 2B, then both pick action 1); a value factorisation
 that cannot condition on the state (VDN, IQL) typically settles for 7.
 
 Both games accept ``max_steps`` (a time limit, truncating) for uniformity with the other
-worlds; it has no effect unless it is shorter than the game.
+worlds; it has no effect unless it is shorter than the game. The agent count is fixed
+(``agent_range`` ``(n, n)``); there are no positions. ``optimal_return(state)`` is the
+largest payoff still reachable from ``state`` in the steps left (0 once over).
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ class _Game(Env):
     obs_dtype = jnp.float32
     obs_scale = 1.0
     n_nodes: int
+    obs_channels: tuple[str, ...]  # one name per game state of the one-hot code
     horizon: int  # steps until the game terminates
     max_steps: int
 
@@ -105,6 +110,7 @@ class MatrixGame(_Game):
 
     name = "matrix"
     n_nodes = 1
+    obs_channels = ("state_1",)
     horizon = 1
 
     def __init__(self, **overrides):
@@ -114,14 +120,15 @@ class MatrixGame(_Game):
         self.payoff = payoff_table("payoff", cfg.payoff, n)
         self.cfg = cfg
         self.n_max = n
+        self.agent_range = (n, n)
         self.num_actions = self.payoff.shape[0]
         self.obs_shape = (1,)
         self.state_shape = (1,)
 
-    @property
-    def optimal_return(self) -> float:
-        """The best team return: the largest payoff."""
-        return float(self.payoff.max())
+    def optimal_return(self, state: GameState) -> Array:
+        """The largest payoff while the move is still to be made (and allowed), else 0."""
+        playing = (state.node == 0) & (state.t < self.max_steps)
+        return jnp.where(playing, float(self.payoff.max()), 0.0).astype(jnp.float32)
 
     def transition(self, key: Array, state: GameState, actions: Array) -> tuple[GameState, Step]:
         a = jnp.clip(actions.astype(jnp.int32), 0, self.num_actions - 1)
@@ -143,10 +150,12 @@ class TwoStepGame(_Game):
 
     name = "two_step"
     n_max = 2
+    agent_range = (2, 2)
     num_actions = 2
     obs_shape = (3,)
     state_shape = (3,)
-    n_nodes = 3  # 1, 2A, 2B
+    n_nodes = 3
+    obs_channels = ("state_1", "state_2A", "state_2B")
     horizon = 2
 
     def __init__(self, **overrides):
@@ -159,10 +168,16 @@ class TwoStepGame(_Game):
         self.cfg = cfg
         self.payoff = np.stack(tables)  # [2A/2B, a0, a1]
 
-    @property
-    def optimal_return(self) -> float:
-        """The best team return: the largest second-step payoff (the first step pays nothing)."""
-        return float(self.payoff.max())
+    def optimal_return(self, state: GameState) -> Array:
+        """The largest second-step payoff reachable from ``state`` in the steps left (the first step pays nothing).
+
+        In state 1 with two steps left: the best payoff of ``2A`` and ``2B``; in ``2A``/``2B``
+        with a step left: that state's best payoff; otherwise 0.
+        """
+        left = self.max_steps - state.t
+        best = jnp.asarray(self.payoff.reshape(2, -1).max(-1))  # [2A, 2B]
+        later = jnp.where(state.node == 0, best.max() * (left >= 2), best[jnp.clip(state.node - 1, 0, 1)])
+        return jnp.where((state.node >= 0) & (left >= 1), later, 0.0).astype(jnp.float32)
 
     def transition(self, key: Array, state: GameState, actions: Array) -> tuple[GameState, Step]:
         a = jnp.clip(actions.astype(jnp.int32), 0, 1)

@@ -1,7 +1,7 @@
 """Cooperative Pursuit (GCTDE-UDAN paper, Sec. V-A; MAgent's ``pursuit`` config).
 
-Wolves (the learning team) hunt sheep on a walled 100 x 100 map with about 1% random
-obstacle cells. Rules per step:
+Wolves hunt sheep on a walled 100 x 100 map with about 1% random obstacle cells. Rules
+per step:
 
 * a wolf (2 x 2 body, view 5, attack range 2, speed 1) either moves to one of its 5
   cells (including "stay") or attacks one of the 8 cells around its body;
@@ -10,7 +10,18 @@ obstacle cells. Rules per step:
   so a tag nets +0.8, as in MAgent. Wolves do no damage: sheep never die;
 * sheep (1 x 1, view 4, speed 1.5, so 9 moves) are faster than wolves, so wolves must
   surround them; four 2 x 2 wolves can pin a sheep;
-* the episode is truncated after ``max_steps`` (300) steps.
+* the episode is truncated after ``max_steps`` (300) steps (it terminates if a team has
+  no body on the map).
+
+Teams (:mod:`envs_jax.teams`): by default the wolves learn (``learner_team="wolves"``):
+they are the agent axis (``n_max`` slots, 13 actions, ``10 x 10 x 5`` views, rewards as
+above) and the sheep follow ``opponent`` (``"random"``, the scripted ``"flee"``, or a
+:class:`~envs_jax.teams.PolicyOpponent`). With ``learner_team="sheep"`` the sheep are the
+agents (``n_max_sheep`` slots, 9 moves, ``9 x 9 x 5`` views, a reward of ``sheep_penalty``
+per hit they take) and the wolves follow ``opponent`` (``"random"`` or a policy). Views
+have the engine's channels (``obs_channels``: wall, own team's presence and hp, the other
+team's presence and hp); positions are the eye cells over ``map_size - 1``
+(``pos_extent``). The optimal return is not known.
 
 Choices where the paper is silent: wolves are 2 x 2 as in MAgent's pursuit config
 (the paper's Table I matches that config exactly and "four wolves can pin a sheep"
@@ -29,9 +40,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, Step, View, agent_range, build_config, check_int, draw_count
+from envs_jax.core import Array, View, agent_range, build_config, check_int, draw_count
 from envs_jax.grid import Bodies, BodyType, Grid, Group
-from envs_jax.wrappers import Opponent, TwoTeamEnv
+from envs_jax.teams import Opponent, Team, TeamStep, TwoTeamEnv
 
 
 @dataclass(frozen=True)
@@ -54,7 +65,8 @@ class PursuitConfig:
     sheep_view: float = 4.0
     sheep_speed: float = 1.5
     sheep_penalty: float = -1.0
-    opponent: str | Opponent = "random"
+    opponent: str | Opponent = "random"  # drives the team that does not learn
+    learner_team: str = "wolves"  # "wolves" | "sheep": the team seen as the agents
 
 
 @struct.dataclass
@@ -66,10 +78,10 @@ class PursuitState:
 
 
 class Pursuit(TwoTeamEnv):
-    """Cooperative Pursuit; agents are the wolves, sheep follow ``config.opponent``."""
+    """Cooperative Pursuit; the agents are the ``learner_team`` (wolves by default), the others follow ``opponent``."""
 
     name = "pursuit"
-    scripted = {"flee": "flee"}
+    scripted = {"flee": ("sheep", "flee")}
 
     def __init__(self, **overrides):
         cfg = build_config(PursuitConfig, overrides, "pursuit")
@@ -78,9 +90,9 @@ class Pursuit(TwoTeamEnv):
         if cfg.n_max_sheep is not None:
             check_int("n_max_sheep", cfg.n_max_sheep, 1)
         n_sheep_max = cfg.n_max if cfg.n_max_sheep is None else cfg.n_max_sheep
-        self.wolf_range = agent_range("n_wolves", cfg.n_wolves, cfg.n_max)
-        self.sheep_range = None if cfg.n_sheep is None else agent_range("n_sheep", cfg.n_sheep, n_sheep_max)
-        if cfg.n_sheep is None and self.wolf_range[1] > n_sheep_max:
+        wolf_range = agent_range("n_wolves", cfg.n_wolves, cfg.n_max)
+        sheep_range = wolf_range if cfg.n_sheep is None else agent_range("n_sheep", cfg.n_sheep, n_sheep_max)
+        if cfg.n_sheep is None and wolf_range[1] > n_sheep_max:
             raise ValueError(f"n_wolves={cfg.n_wolves!r} needs as many sheep but n_max_sheep={n_sheep_max}")
         if not 0 <= cfg.walls < 1:
             raise ValueError(f"walls must be a fraction in [0, 1), got {cfg.walls}")
@@ -97,47 +109,52 @@ class Pursuit(TwoTeamEnv):
         self.cfg = cfg
         self.grid = Grid(cfg.map_size, cfg.map_size, (Group(wolf, 0, cfg.n_max), Group(sheep, cfg.n_max, n_sheep_max)),
                          can_attack=((False, True), (False, False)))
-        self.n_max = cfg.n_max
-        self.num_actions = wolf.num_actions
-        side = wolf.view_side
-        self.obs_shape = (side, side, self.grid.n_channels())
         self.obs_scale = 1 / 255
+        self.max_steps = cfg.max_steps
+        self.pos_extent = float(cfg.map_size - 1)
         self.n_walls = int(round(cfg.walls * cfg.map_size**2))
-        self._set_opponent(cfg.opponent)
+        channels = self.grid.channel_names()
+        view = lambda b: (b.view_side, b.view_side, len(channels))
+        teams = (Team("wolves", cfg.n_max, view(wolf), wolf.num_actions, wolf_range, channels),
+                 Team("sheep", n_sheep_max, view(sheep), sheep.num_actions, sheep_range, channels))
+        self._set_teams(teams, cfg.learner_team, cfg.opponent)
 
     # ----- episode ----------------------------------------------------------------
     def init_world(self, key: Array) -> PursuitState:
         k_nw, k_ns, k_walls, k_spawn = jax.random.split(key, 4)
-        n_w = draw_count(k_nw, *self.wolf_range)
-        n_s = n_w if self.sheep_range is None else draw_count(k_ns, *self.sheep_range)
+        wolf_team, sheep_team = self.teams
+        n_w = draw_count(k_nw, *wolf_team.agent_range)
+        n_s = n_w if self.cfg.n_sheep is None else draw_count(k_ns, *sheep_team.agent_range)
         g = self.grid
         wolves, sheep = g.groups
         slots = jnp.arange(g.n)
         active = jnp.where(slots < wolves.stop, slots < n_w, slots - sheep.start < n_s)
         m = g.add_walls(jnp.asarray(g.base_map()), g.random_walls(k_walls, self.n_walls))
-        m, pos = g.spawn(k_spawn, m, active)
+        m, pos, placed = g.place(k_spawn, m, active)  # a body that fits nowhere sits the episode out
         hp = jnp.ones(g.n, jnp.float32)
-        return PursuitState(bodies=Bodies(map=m, pos=pos, hp=hp, alive=active), n_wolves=n_w, n_sheep=n_s,
+        return PursuitState(bodies=Bodies(map=m, pos=pos, hp=hp, alive=placed), n_wolves=n_w, n_sheep=n_s,
                             t=jnp.zeros((), jnp.int32))
 
-    def transition_teams(self, key: Array, world: PursuitState, actions: Array, opp_actions: Array):
+    def transition_teams(self, key: Array, world: PursuitState, wolf_actions: Array,
+                         sheep_actions: Array) -> tuple[PursuitState, TeamStep]:
         cfg, g = self.cfg, self.grid
         wolves = g.groups[0]
-        acted = world.bodies.alive[: wolves.stop]
-        bodies, out = g.step(world.bodies, jnp.concatenate([actions, opp_actions]))
-        w = slice(0, wolves.stop)
+        acted = world.bodies.alive
+        bodies, out = g.step(world.bodies, jnp.concatenate([wolf_actions, sheep_actions]))
+        w, s = slice(0, wolves.stop), slice(wolves.stop, None)
         landed = out.target[w] >= 0
         reward = cfg.attack_penalty * out.attacked[w] + cfg.attack_reward * landed
-        reward = jnp.where(acted, reward, 0.0).astype(jnp.float32)
+        wolf_reward = jnp.where(acted[w], reward, 0.0).astype(jnp.float32)
+        sheep_reward = jnp.where(acted[s], cfg.sheep_penalty * out.hits[s], 0.0).astype(jnp.float32)
         t = world.t + 1
         info = {
             "hits": landed.sum(),
             "misses": (out.attacked[w] & ~landed).sum(),
-            "sheep_reward": (cfg.sheep_penalty * out.hits[wolves.stop:]).sum() / jnp.maximum(world.n_sheep, 1),
+            "sheep_reward": (cfg.sheep_penalty * out.hits[s]).sum() / jnp.maximum(world.n_sheep, 1),
         }
-        no_team_left = ~bodies.alive[w].any() | ~bodies.alive[wolves.stop:].any()
-        step = Step(reward=reward, terminated=no_team_left, truncated=(t >= cfg.max_steps) & ~no_team_left,
-                    info=info)
+        no_team_left = ~bodies.alive[w].any() | ~bodies.alive[s].any()
+        step = TeamStep(rewards=(wolf_reward, sheep_reward), terminated=no_team_left,
+                        truncated=(t >= cfg.max_steps) & ~no_team_left, info=info)
         return world.replace(bodies=bodies, t=t), step
 
     def info_spec(self) -> dict:
@@ -157,11 +174,11 @@ class Pursuit(TwoTeamEnv):
     def flee(self, key: Array, view: View, world: PursuitState) -> Array:
         """Move away from the centroid of the wolves in view (random when none is)."""
         sheep = self.grid.groups[1].body
-        obs = view.obs  # [n, V, V, C]; channel 3 is the other group (wolves)
+        obs = view.obs  # [n, V, V, C], the sheep's views: the other team is the wolves
         side = obs.shape[1]
         c = (side - 1) / 2
         ys, xs = jnp.meshgrid(jnp.arange(side) - c, jnp.arange(side) - c, indexing="ij")
-        wolf = obs[..., 3] > 0
+        wolf = obs[..., self.channel("other_presence")] > 0
         cnt = wolf.sum((1, 2))
         away = -jnp.stack([(wolf * xs).sum((1, 2)), (wolf * ys).sum((1, 2))], -1) / jnp.maximum(cnt, 1)[:, None]
         moves = jnp.asarray(sheep.moves, jnp.float32)

@@ -13,7 +13,9 @@ in the square. Agents do not interact. Rules per step:
 * agents never leave and episodes never terminate: they are truncated after
   ``max_steps`` (20) steps.
 
-Observation (float32, per agent): ``(x, y, target x, target y)``, zero for inactive slots.
+Observation (float32, per agent): ``(x, y, target x, target y)``, zero for inactive slots
+(``obs_channels`` ``x, y, target_x, target_y``); positions in ``TimeStep.pos``, in units of
+the square's side (``pos_extent`` 1).
 Global state: the four numbers of every slot, ``[n_max * 4]``. Action mask: the ``stop``
 leaf's, ``[n_max, 2]``: both legal for active agents, only ``stop = 1`` (the no-op) for
 inactive slots; ``[n_max, 1]`` and all True with ``continuous_only``. Actions of inactive
@@ -25,7 +27,7 @@ until it is aligned (``move = clip((target - pos) / speed, -1, 1)``, diagonally 
 straight) reaches the point of that square nearest the target at every ``k`` at once. So
 the best return is ``-sum_k || max(|target - start| - speed * k, 0) ||`` over the steps
 left, with reward 0 once on the target (stopping there or not);
-:meth:`Reach.optimal_return` computes it.
+:meth:`Reach.optimal_return` gives its mean over the agents.
 """
 
 from __future__ import annotations
@@ -37,7 +39,19 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, Box, Discrete, Env, Step, View, agent_range, build_config, check_int, draw_count
+from envs_jax.core import (
+    Array,
+    Box,
+    Discrete,
+    Env,
+    Step,
+    View,
+    agent_mean,
+    agent_range,
+    build_config,
+    check_int,
+    draw_count,
+)
 
 
 @dataclass(frozen=True)
@@ -65,6 +79,8 @@ class Reach(Env):
     name = "reach"
     obs_dtype = jnp.float32
     obs_scale = 1.0
+    obs_channels = ("x", "y", "target_x", "target_y")
+    pos_extent = 1.0
 
     def __init__(self, **overrides):
         cfg = build_config(ReachConfig, overrides, "reach")
@@ -80,6 +96,7 @@ class Reach(Env):
         self.num_actions = 1 if cfg.continuous_only else 2
         self.obs_shape = (4,)
         self.state_shape = (4 * cfg.n_max,)
+        self.max_steps = cfg.max_steps
 
     @property
     def action_spec(self) -> Box | dict[str, Box | Discrete]:
@@ -118,10 +135,10 @@ class Reach(Env):
 
     # ----- known optimum ------------------------------------------------------------
     def optimal_return(self, state: ReachState) -> Array:
-        """Best return of each slot from ``state`` over the steps left, ``[n_max]`` (0 if inactive)."""
+        """Mean over the active agents of each one's best return from ``state`` over the steps left."""
         cfg = self.cfg
         gap = jnp.abs(state.target - state.pos)  # [n, 2]
         k = jnp.arange(1, cfg.max_steps + 1, dtype=jnp.float32)  # steps ahead
         left = jnp.maximum(gap[:, None, :] - cfg.speed * k[None, :, None], 0.0)  # [n, T, 2]
         dist = jnp.linalg.norm(left, axis=-1) * (k <= cfg.max_steps - state.t)
-        return jnp.where(state.active, -dist.sum(-1), 0.0).astype(jnp.float32)
+        return agent_mean(-dist.sum(-1), state.active)

@@ -123,25 +123,34 @@ def random_policy(key: jax.Array, ts: TimeStep) -> jax.Array:
     return jax.random.categorical(key, logits).astype(jnp.int32)
 
 
-def rollout(env: Env, key: jax.Array, steps: int,
-            policy: Callable[[jax.Array, TimeStep], jax.Array] | None = None) -> list[Any]:
+def rollout(env: Env, key: jax.Array, steps: int, policy: Callable[..., Any] | None = None, *,
+            carry: Any = None, stateful: bool = False) -> list[Any]:
     """States of one episode: the reset state then one per step, up to ``steps`` steps or ``done``.
 
     ``policy(key, timestep) -> actions`` (random legal actions by default) runs inside ``jax.jit``
-    together with ``env.step``, so it must be traceable.
+    together with ``env.step``, so it must be traceable. With ``stateful``, ``policy(key, timestep,
+    carry) -> (actions, carry)`` carries a state from step to step (a recurrent agent's), starting
+    from ``carry``.
     """
-    policy = random_policy if policy is None else policy
+    if stateful and policy is None:
+        raise ValueError("a stateful rollout needs a policy")
+    if not stateful:
+        plain = random_policy if policy is None else policy
+
+        def policy(k, ts, c):
+            return plain(k, ts), c
 
     @jax.jit
-    def step(key, state, ts):
+    def step(key, state, ts, carry):
         k_act, k_step = jax.random.split(key)
-        return env.step(k_step, state, policy(k_act, ts))
+        actions, carry = policy(k_act, ts, carry)
+        return *env.step(k_step, state, actions), carry
 
     k_reset, key = jax.random.split(key)
     state, ts = jax.jit(env.reset)(k_reset)
     states = [state]
     for k in jax.random.split(key, steps):
-        state, ts = step(k, state, ts)
+        state, ts, carry = step(k, state, ts, carry)
         states.append(state)
         if bool(ts.done):
             break

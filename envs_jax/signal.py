@@ -9,13 +9,14 @@ the speaker, who is the only one to see it. Rules:
 * episodes never terminate: they are truncated after ``max_steps`` (1) rounds.
 
 Observation (float32, per agent): ``(is speaker, b if speaker else 0, 1)``, zero for
-inactive slots; no global state; positions in ``TimeStep.pos``. Inactive slots can only
-pick ``0`` (their action is ignored).
+inactive slots (``obs_channels`` ``is_speaker, bit, one``); no global state; positions in
+``TimeStep.pos``, in units of the square's side (``pos_extent`` 1). Inactive slots can
+only pick ``0`` (their action is ignored).
 
 Known optima, per-agent mean return per round: ``1`` for agents that communicate (the
-speaker's encoding reaches the others); ``(1 + (n - 1) / 2) / n`` for independent agents,
-which can do no better than chance on a bit they cannot see
-(:meth:`Signal.independent_return`).
+speaker's encoding reaches the others; :meth:`Signal.optimal_return`, over the rounds
+left); ``(1 + (n - 1) / 2) / n`` for independent agents, which can do no better than
+chance on a bit they cannot see (:meth:`Signal.independent_return`, also over the rounds left).
 """
 
 from __future__ import annotations
@@ -53,6 +54,8 @@ class Signal(Env):
     name = "signal"
     obs_dtype = jnp.float32
     obs_scale = 1.0
+    obs_channels = ("is_speaker", "bit", "one")
+    pos_extent = 1.0
 
     def __init__(self, **overrides):
         cfg = build_config(SignalConfig, overrides, "signal")
@@ -63,6 +66,7 @@ class Signal(Env):
         self.n_max = cfg.n_max
         self.num_actions = 2
         self.obs_shape = (3,)
+        self.max_steps = cfg.max_steps
 
     def init_state(self, key: Array) -> SignalState:
         k_n, k_round, k_pos = jax.random.split(key, 3)
@@ -91,7 +95,12 @@ class Signal(Env):
         mask = jnp.stack([jnp.ones(self.n_max, bool), state.active], -1)
         return View(obs=obs, active=state.active, action_mask=mask, pos=state.pos)
 
+    def optimal_return(self, state: SignalState) -> Array:
+        """Best per-agent mean return from ``state`` on, for agents that communicate: 1 per round left."""
+        return (self.cfg.max_steps - state.t).astype(jnp.float32)
+
     def independent_return(self, state: SignalState) -> Array:
-        """Best per-agent mean return of agents that cannot communicate: ``(1 + (n - 1) / 2) / n``."""
+        """Best per-agent mean return from ``state`` on for agents that cannot communicate:
+        ``(1 + (n - 1) / 2) / n`` per round left."""
         n = state.active.sum().astype(jnp.float32)
-        return (1.0 + (n - 1.0) / 2.0) / n
+        return (1.0 + (n - 1.0) / 2.0) / n * (self.cfg.max_steps - state.t)

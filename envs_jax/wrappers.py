@@ -1,18 +1,18 @@
-"""Wrappers shared by every world: auto-reset, episode statistics, opponents.
+"""Wrappers shared by every world: auto-reset, episode statistics.
 
 * :class:`AutoReset` starts a new episode inside ``step`` when the current one ends,
   with ``jnp.where`` (so it is safe under ``vmap``) and observes only once per step.
 * :class:`EpisodeStats` accumulates per-agent returns, lengths and the world's own
   metrics and reports them in ``info["episode"]`` on the step an episode ends.
-* :class:`TwoTeamEnv` is the one mechanism by which a two-team world exposes its
-  learning team as the agent axis while the other team follows an :class:`Opponent`
-  (``"random"``, one of the world's scripted policies by name, or a policy with
-  parameters, for self-play).
+
+Wrappers forward the world's spaces and metadata, ``optimal_return`` and the two-team
+worlds' ``opponent_params`` / ``with_opponent_params`` (taking and giving their own state).
+The two-team machinery (:class:`TwoTeamEnv`, the opponents) lives in :mod:`envs_jax.teams`
+and is re-exported here.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -21,6 +21,22 @@ from flax import struct
 
 from envs_jax.batching import select, when_any
 from envs_jax.core import Array, Env, Step, TimeStep, View
+from envs_jax.teams import (
+    Match,
+    Opponent,
+    PolicyOpponent,
+    RandomOpponent,
+    ScriptedOpponent,
+    Team,
+    TeamStep,
+    TwoTeamEnv,
+    uniform_legal,
+)
+
+__all__ = ["Wrapper", "AutoReset", "EpisodeStats", "StatsState",
+           # re-exported from envs_jax.teams, their former home
+           "Match", "Opponent", "PolicyOpponent", "RandomOpponent", "ScriptedOpponent", "Team", "TeamStep",
+           "TwoTeamEnv", "uniform_legal"]
 
 
 class Wrapper(Env):
@@ -43,6 +59,10 @@ class Wrapper(Env):
     num_actions = property(lambda self: self.env.num_actions)
     action_spec = property(lambda self: self.env.action_spec)
     state_shape = property(lambda self: self.env.state_shape)
+    max_steps = property(lambda self: self.env.max_steps)
+    agent_range = property(lambda self: self.env.agent_range)
+    obs_channels = property(lambda self: self.env.obs_channels)
+    pos_extent = property(lambda self: self.env.pos_extent)
 
     def init_state(self, key: Array) -> Any:
         return self.env.init_state(key)
@@ -58,6 +78,17 @@ class Wrapper(Env):
 
     def info_spec(self) -> dict:
         return self.env.info_spec()
+
+    def optimal_return(self, state: Any) -> Array:
+        return self.env.optimal_return(state)
+
+    def opponent_params(self, state: Any) -> Any:
+        """Two-team worlds: the opponent's parameters in ``state`` (:mod:`envs_jax.teams`)."""
+        return self.env.opponent_params(state)
+
+    def with_opponent_params(self, state: Any, params: Any) -> Any:
+        """Two-team worlds: ``state`` with the opponent's parameters replaced (:mod:`envs_jax.teams`)."""
+        return self.env.with_opponent_params(state, params)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.env!r})"
@@ -157,115 +188,11 @@ class EpisodeStats(Wrapper):
     def info_spec(self) -> dict:
         return self.env.info_spec()
 
+    def optimal_return(self, state: StatsState) -> Array:
+        return self.env.optimal_return(state.inner)
 
-# ----------------------------------------------------------------------------- opponents
-class Opponent:
-    """Chooses the actions of the non-learning team of a two-team world.
+    def opponent_params(self, state: StatsState) -> Any:
+        return self.env.opponent_params(state.inner)
 
-    ``params`` is kept in the environment state (``state.opponent``), so a learner can
-    swap in new parameters for self-play with ``state.replace(opponent=...)``; they
-    survive automatic resets.
-    """
-
-    needs_obs: bool = False
-    params: Any = None
-
-    def act(self, key: Array, params: Any, view: View, world: Any) -> Array:
-        raise NotImplementedError
-
-
-def uniform_legal(key: Array, mask: Array) -> Array:
-    """One uniformly random legal action per row of ``mask [n, A]`` (one uniform per row)."""
-    count = mask.sum(-1)
-    k = (jax.random.uniform(key, count.shape) * count).astype(jnp.int32)
-    seen, idx = jnp.zeros_like(k), jnp.zeros_like(k)
-    for a in range(mask.shape[-1]):  # idx counts the actions before the k-th legal one (one fused loop on CPU,
-        seen = seen + mask[:, a]  # where cumsum and argmax over the short action axis cost 3x as much)
-        idx = idx + (seen <= k)
-    return idx
-
-
-class RandomOpponent(Opponent):
-    """Uniformly random legal actions."""
-
-    def act(self, key: Array, params: Any, view: View, world: Any) -> Array:
-        return uniform_legal(key, view.action_mask)
-
-
-class ScriptedOpponent(Opponent):
-    """A hand-written policy ``fn(key, view, world) -> actions`` provided by the world."""
-
-    def __init__(self, fn: Callable, needs_obs: bool = True):
-        self.fn = fn
-        self.needs_obs = needs_obs
-
-    def act(self, key: Array, params: Any, view: View, world: Any) -> Array:
-        return self.fn(key, view, world)
-
-
-class PolicyOpponent(Opponent):
-    """A parameterised policy: ``apply_fn(params, obs, action_mask, key) -> actions``."""
-
-    needs_obs = True
-
-    def __init__(self, apply_fn: Callable, params: Any):
-        self.apply_fn = apply_fn
-        self.params = params
-
-    def act(self, key: Array, params: Any, view: View, world: Any) -> Array:
-        return self.apply_fn(params, view.obs, view.action_mask, key).astype(jnp.int32)
-
-
-@struct.dataclass
-class Match:
-    """State of a two-team world: the world itself and the opponent's parameters."""
-
-    world: Any
-    opponent: Any
-
-
-class TwoTeamEnv(Env):
-    """A two-team world seen from team 0; team 1 is driven by ``opponent``.
-
-    Worlds implement ``init_world``, ``transition_teams(key, world, actions, opp_actions)``
-    and ``observe_team(world, team, with_obs)``; ``scripted`` maps names to scripted
-    policies of team 1 usable as ``opponent="<name>"``.
-    """
-
-    scripted: dict[str, Callable] = {}
-
-    def _set_opponent(self, opponent: str | Opponent) -> None:
-        if isinstance(opponent, Opponent):
-            self.opponent = opponent
-        elif opponent == "random":
-            self.opponent = RandomOpponent()
-        elif isinstance(opponent, str) and opponent in self.scripted:
-            self.opponent = ScriptedOpponent(getattr(self, self.scripted[opponent]))
-        else:
-            known = ["random", *self.scripted]
-            raise ValueError(f"opponent must be one of {known} or an Opponent, got {opponent!r}")
-
-    def init_world(self, key: Array) -> Any:
-        raise NotImplementedError
-
-    def transition_teams(self, key: Array, world: Any, actions: Array, opp_actions: Array) -> tuple[Any, Step]:
-        raise NotImplementedError
-
-    def observe_team(self, world: Any, team: int, with_obs: bool = True) -> View:
-        raise NotImplementedError
-
-    def init_state(self, key: Array) -> Match:
-        return Match(world=self.init_world(key), opponent=self.opponent.params)
-
-    def transition(self, key: Array, state: Match, actions: Array) -> tuple[Match, Step]:
-        k_opp, k_step = jax.random.split(key)
-        view = self.observe_team(state.world, 1, with_obs=self.opponent.needs_obs)
-        opp = self.opponent.act(k_opp, state.opponent, view, state.world)
-        world, out = self.transition_teams(k_step, state.world, actions, opp)
-        return state.replace(world=world), out
-
-    def observe(self, state: Match) -> View:
-        return self.observe_team(state.world, 0)
-
-    def carry_over(self, old: Match, new: Match) -> Match:
-        return new.replace(opponent=old.opponent)
+    def with_opponent_params(self, state: StatsState, params: Any) -> StatsState:
+        return state.replace(inner=self.env.with_opponent_params(state.inner, params))

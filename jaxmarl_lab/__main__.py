@@ -1,9 +1,16 @@
-"""``python -m jaxmarl_lab``: see :mod:`jaxmarl_lab.cli`."""
+"""``python -m jaxmarl_lab``: ``train``/``eval`` (see jaxmarl_lab.cli) and ``exp`` (jaxmarl_lab.experiment.cli)."""
 
-import os
+import sys
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+if sys.argv[1:2] == ["exp"]:
+    from jaxmarl_lab.experiment.cli import main, setup_xla
 
-from jaxmarl_lab.cli import main  # noqa: E402
+    setup_xla()
+    main(sys.argv[2:])
+else:
+    import os
 
-main()
+    os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    from jaxmarl_lab.cli import main
+
+    main()

@@ -8,7 +8,8 @@ checkpoints and ``results.json`` under ``--out`` (default ``runs/<env>_<algo>``)
 ``--resume`` continues a killed run from its last checkpoint with the same result.
 ``eval`` restores the last checkpoint of a run and reports the greedy per-agent return
 of every seed, optionally on other world settings (``--env-set n_wolves=(8,20)``), and
-can render a GIF of seed 0's greedy policy.
+can render a GIF of seed 0's greedy policy (recurrent agents carry their state through it).
+Every learner is driven through the learner protocol (:mod:`jaxmarl_lab.learners.protocol`).
 """
 
 from __future__ import annotations
@@ -17,9 +18,12 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
 from rich.table import Table
@@ -27,7 +31,8 @@ from rich.table import Table
 import envs_jax
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab.config import learner_config, parse_overrides
-from jaxmarl_lab.learners import algorithms, family, make_train
+from jaxmarl_lab.learners import algorithms, make_train
+from jaxmarl_lab.learners.protocol import Trainer
 from jaxmarl_lab.logging import write_json
 from jaxmarl_lab.runner import run
 from jaxmarl_lab.sweep import seed_keys
@@ -44,13 +49,17 @@ def _evaluate(trainer, state, episodes: int, env, seeds: int, key: int = 12345) 
     return np.asarray(fn(state.params, jax.vmap(jax.random.key)(np.arange(seeds) + key)))
 
 
-def greedy_action(trainer, params, ts, key):
-    """The trainer's greedy actions for a batch of time steps (value learners: epsilon 0)."""
-    if getattr(trainer, "recurrent", False):
-        raise SystemExit("GIFs of recurrent agents are not supported yet")
-    if family(trainer.config.algo) == "value":  # epsilon-greedy acting (COMA has an epsilon too, not this act)
-        return trainer.act(params, ts, key, 0.0)
-    return trainer.act(params, ts, key, greedy=True)
+def greedy_policy(trainer: Trainer, params: Any, n_slots: int) -> tuple[Callable, Any]:
+    """The trainer's greedy policy on one (unbatched) episode of a world with ``n_slots`` slots, as a
+    stateful policy of :func:`envs_jax.render.rollout`: ``(policy(key, ts, carry) -> (actions, carry),
+    initial carry)``; the carry holds the learner's acting state and whether the next step is the first."""
+
+    def policy(key, ts, carry):
+        inner, first = carry
+        actions, inner = trainer.act(params, jax.tree.map(lambda x: x[None], ts), key, inner, first, greedy=True)
+        return jax.tree.map(lambda x: x[0], actions), (inner, jnp.zeros_like(first))
+
+    return policy, (trainer.initial_carry((1, n_slots)), jnp.ones(1, bool))
 
 
 def _table(title: str, returns: np.ndarray) -> Table:
@@ -126,11 +135,8 @@ def evaluate(args: argparse.Namespace) -> dict:
         from envs_jax.render import frame, rollout, save_gif
 
         params = jax.tree.map(lambda x: x[0], state.params)
-
-        def policy(key, ts):
-            return greedy_action(trainer, params, jax.tree.map(lambda x: x[None], ts), key)[0]
-
-        states = rollout(env, jax.random.key(args.seed), args.steps, policy=policy)
+        policy, carry = greedy_policy(trainer, params, env.n_max)
+        states = rollout(env, jax.random.key(args.seed), args.steps, policy=policy, carry=carry, stateful=True)
         n = save_gif([frame(env, s, cell=args.cell) for s in states], args.gif)
         con.print(f"wrote {args.gif}: {n} frames")
         out["gif"] = args.gif

@@ -11,23 +11,21 @@ from typing import Any
 
 from jaxmarl_lab.learners import config_class, family
 
-# Learner settings per world and family (the papers' where they state them, scaled to 2 CPU cores).
+# Learner settings per world and family (the papers' where they state them, scaled to 2 CPU cores; the
+# measurements behind the pursuit choices are in the README's Table II section).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # GCTDE-UDAN, Cooperative Pursuit: 300-step episodes, ~1400 episodes per run (SPEC section 1).
-    # MLP torso: on 2 CPU cores the CNN torso trains ~10x slower (574 vs 6,044 env-steps/s measured
-    # for 2 QMIX seeds); pass torso=cnn to use it.
+    # GCTDE-UDAN, Cooperative Pursuit: 300-step episodes, ~1400 episodes per run (SPEC section 1). MLP torso
+    # (the CNN torso is ~10x slower on 2 CPU cores; torso=cnn to use it); four gradient steps on 64 transitions
+    # per update of 8 envs x 30 steps.
     "pursuit": {
-        # 4 gradient steps on 64 transitions per 240 env-steps: with 1 step on 32 per 80 env-steps no value
-        # learner finds the hunt in 1,400 episodes (greedy return 0.00; QMIX on 10 wolves: 32.7 with this)
         "value": dict(num_envs=8, rollout_len=30, total_steps=420_000, buffer_size=20_000, batch_size=64,
                       grad_steps=4, learning_starts=5_000, eps_steps=150_000, target_update=67, lr=5e-4,
                       torso="mlp"),
         "ppo": dict(num_envs=16, rollout_len=30, total_steps=420_000, epochs=4, minibatches=4, lr=5e-4,
                     torso="mlp"),
         "coma": dict(num_envs=16, rollout_len=30, total_steps=420_000, torso="mlp"),
-        # the value schedule with 8 stored 30-step sequences per gradient step (16 envs per update, half
-        # the gradient steps per episode, never learned to hunt); group size 4 (the paper's), attention
-        # within the wolves' view (5 of 99 cells)
+        # the value schedule with 8 stored 30-step sequences per gradient step; groups of 4 (the paper's),
+        # attention within the wolves' view (5 of the default map's 99 cells)
         "udan": dict(num_envs=8, rollout_len=30, total_steps=420_000, buffer_size=20_000, batch_size=8,
                      grad_steps=4, learning_starts=5_000, eps_steps=150_000, target_update=67, lr=5e-4,
                      torso="mlp", group_size=4, attn_radius=5 / 99),

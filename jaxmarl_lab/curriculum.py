@@ -6,12 +6,14 @@
     trainer = curriculum_trainer("intersection", "ippo", stages)
     state, metrics = run(trainer, seed_keys(4), chunk=20, out_dir="runs/cl")   # checkpoint/resume as usual
 
-A :class:`CurriculumTrainer` is one trainer (the runner protocol) whose update runs the
+A :class:`CurriculumTrainer` is one trainer (the learner protocol,
+:class:`~jaxmarl_lab.learners.protocol.Trainer`) whose update runs the
 update of the current stage: network, optimiser state and replay buffer carry over
 from stage to stage, and every env is reset with the new stage's world when a stage
 begins. The stage is a function of the update counter in the state, so a run killed
 inside a stage resumes inside it. All stages must share the world class, agent slots,
-observation and action shapes, ``num_envs`` and ``rollout_len``.
+observation and action shapes, ``num_envs`` and ``rollout_len``. Acting and greedy evaluation
+are the last stage's (its world by default).
 
 Only the current stage's update is computed: under ``vmap`` (seeds), ``lax.switch`` on
 a per-seed index would compute every branch, so each branch runs in a
@@ -30,6 +32,8 @@ import numpy as np
 import envs_jax
 from jaxmarl_lab.config import learner_config
 from jaxmarl_lab.learners import make_train
+from jaxmarl_lab.learners.common import TrainerBase
+from jaxmarl_lab.learners.protocol import LearnerInfo
 
 _ENV_FIELDS = ("env_state", "ts", "hidden", "first")
 
@@ -64,7 +68,7 @@ def lazy_switch(index: jax.Array, branches: list, operand: Any, out_like: Any) -
     return out
 
 
-class CurriculumTrainer:
+class CurriculumTrainer(TrainerBase):
     """Runs ``trainers[k].update`` during stage ``k`` (see the module docstring)."""
 
     def __init__(self, trainers: list, updates: list[int], config: dict | None = None):
@@ -81,14 +85,35 @@ class CurriculumTrainer:
                 t.update_offset = int(start)
         self.num_updates = int(self.bounds[-1])
         self.config = config or {}
+        self.base = trainers[-1].base
+
+    @property
+    def info(self) -> LearnerInfo:
+        """The stages' learner: recurrent, slot-dependent or reading the state if any stage is, the action
+        specs every stage accepts."""
+        infos = [t.info for t in self.trainers]
+        return LearnerInfo(recurrent=any(i.recurrent for i in infos),
+                           slot_dependent=any(i.slot_dependent for i in infos),
+                           uses_state=any(i.uses_state for i in infos),
+                           action_specs=frozenset.intersection(*(i.action_specs for i in infos)))
 
     def stage_of(self, update: jax.Array) -> jax.Array:
         """Index of the stage that update number ``update`` (0-based) belongs to."""
         return jnp.clip(jnp.searchsorted(jnp.asarray(self.bounds[1:]), update, side="right"), 0,
                         len(self.trainers) - 1)
 
-    def init(self, key: jax.Array, hp: dict | None = None) -> Any:
-        return self.trainers[0].init(key, hp)
+    def init(self, key: jax.Array, hp: dict | None = None, params: Any = None) -> Any:
+        """The first stage's state of one seed."""
+        return self.trainers[0].init(key, hp, params)
+
+    def initial_carry(self, lead: tuple[int, ...]) -> Any:
+        """The last stage's acting carry."""
+        return self.trainers[-1].initial_carry(lead)
+
+    def act(self, params: Any, ts: Any, key: jax.Array, carry: Any = None, first: jax.Array | None = None, *,
+            greedy: bool = False) -> tuple[Any, Any]:
+        """The last stage's acting."""
+        return self.trainers[-1].act(params, ts, key, carry, first, greedy=greedy)
 
     def _enter(self, k: int, s: Any) -> Any:
         """Fresh envs of stage ``k``'s world, keeping everything the learner has."""
@@ -97,6 +122,7 @@ class CurriculumTrainer:
         return s.replace(key=key, **{f: getattr(fresh, f) for f in _ENV_FIELDS if hasattr(s, f)})
 
     def update(self, s: Any) -> tuple[Any, dict]:
+        """The current stage's update (entering the stage's world at its first update)."""
         k = self.stage_of(s.update)
         starts = jnp.asarray(self.bounds[:-1])
 
@@ -110,9 +136,6 @@ class CurriculumTrainer:
 
         like = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(branch(0), s))
         return lazy_switch(k, [branch(i) for i in range(len(self.trainers))], s, like)
-
-    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[Any, dict]:
-        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
 
 
 def curriculum_trainer(env_name: str, algo: str, stages: list[Stage], env: dict | None = None,

@@ -1,5 +1,8 @@
 """Run a :class:`Trainer` for many seeds: in jitted chunks with a host loop, or in one call.
 
+:class:`Trainer` is the learner protocol (:mod:`jaxmarl_lab.learners.protocol`); the runner uses only its
+``num_updates``, ``steps_per_update``, ``init(key)`` and ``update(state)``, so any object with those runs.
+
 Use: ``state, metrics = run(trainer, jax.random.split(jax.random.key(0), 8), chunk=50, out_dir="runs/x")``
 (progress bar, per-seed metrics files, NaN guard, orbax checkpoints; ``resume=True`` continues a
 killed run bitwise), or ``state, metrics = train_in_one_call(trainer, keys)`` (the whole sweep as
@@ -18,7 +21,7 @@ import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,29 +30,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab import logging as metrics_log
+from jaxmarl_lab.learners.protocol import Trainer
 
 __all__ = ["Trainer", "run", "train_in_one_call", "seed_mesh", "seed_vmap", "seed_jit", "shard_seeds", "check_metrics"]
 
 Callback = Callable[[int, dict[str, np.ndarray], Any], None]
-
-
-@runtime_checkable
-class Trainer(Protocol):
-    """What a learner gives the runner: a pure init and a pure, jittable single update.
-
-    A full run of one seed is ``lax.scan(lambda s, _: trainer.update(s), trainer.init(key), None, num_updates)``.
-    """
-
-    num_updates: int  # total updates of a full run
-    steps_per_update: int  # env-steps (summed over the parallel envs) per update, for steps/s
-
-    def init(self, key: jax.Array) -> Any:
-        """The whole runner state pytree of ONE seed (params, opt state, buffer, env state, rng, counter)."""
-        ...
-
-    def update(self, state: Any) -> tuple[Any, dict]:
-        """ONE update: ``(new state, {name: float32 scalar})``."""
-        ...
 
 
 # ----------------------------------------------------------------------------------------------- devices

@@ -21,12 +21,23 @@ import os
 if "--xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_jax.grid import Bodies, Grid
+# Programs that several tests compile alike (the same trainer on the same world, the same evaluation)
+# compile once per suite run: JAX's persistent cache, shared by the xdist workers. JAXMARL_TEST_CACHE=""
+# turns it off.
+_CACHE = os.environ.get("JAXMARL_TEST_CACHE", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
+if _CACHE:
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+from envs_jax.grid import Bodies, Grid  # noqa: E402
 
 
 @functools.cache

@@ -114,7 +114,8 @@ def test_rollout_stores_the_unclipped_action_tree_and_masks_the_discrete_leaf():
     assert (~act).any() and (np.asarray(stop)[~act] == 1).all()  # inactive slots: only stop (the no-op) is legal
     dist = tr.policy(s.params, batch.obs, batch.mask)
     np.testing.assert_allclose(batch.logp, log_prob(dist, batch.action), rtol=1e-5, atol=1e-5)
-    greedy = tr.act(s.params, jax.tree.map(lambda x: x[0], s.ts), jax.random.key(1), greedy=True)
+    greedy, carry = tr.act(s.params, s.ts, jax.random.key(1), greedy=True)
+    assert carry is None and greedy["move"].shape == (8, 3, 2)
     assert (np.abs(np.asarray(greedy["move"])) <= 1).all()
 
 
@@ -134,9 +135,7 @@ def reach_runs():
             got = jax.jit(jax.vmap(lambda p: tr.greedy_returns(p, key, episodes)))(state.params)
             # the same episodes as greedy_returns draws: its first resets
             starts, _ = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, episodes))
-            opt = jax.vmap(env.optimal_return)(starts.inner)
-            act = np.asarray(starts.inner.active)
-            best = ((np.asarray(opt) * act).sum(1) / act.sum(1)).mean()
+            best = np.asarray(jax.vmap(env.optimal_return)(starts.inner)).mean()  # per-agent means, averaged
             cache[k] = (np.asarray(got).mean(1), float(best), np.asarray(metrics["return"])[:, 0])
         return cache[k]
 

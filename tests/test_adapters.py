@@ -101,7 +101,7 @@ def test_matches_jaxmarl_step(spread):
 def test_split_time_limit_off():
     env = JaxMARLEnv(SPREAD, split_time_limit=False)
     state, ts = env.reset(jax.random.key(0))
-    for _ in range(env.max_steps + 1):
+    for _ in range(env.jaxmarl_max_steps + 1):
         state, ts = env.step(jax.random.key(1), state, jnp.zeros(3, jnp.int32))
     assert bool(ts.terminated) and not bool(ts.truncated)
 
@@ -111,12 +111,12 @@ def test_auto_reset(spread):
     keys = jax.random.split(jax.random.key(3), 2)
     state, ts = jax.vmap(env.reset)(keys)
     step = jax.jit(jax.vmap(env.step))
-    for t in range(2 * (spread.max_steps + 1)):
+    for t in range(2 * (spread.jaxmarl_max_steps + 1)):
         state, ts = step(jax.random.split(jax.random.fold_in(keys[0], t), 2), state, jnp.zeros((2, 3), jnp.int32))
-        if t % (spread.max_steps + 1) == spread.max_steps:  # every 26th step ends an episode
+        if t % (spread.jaxmarl_max_steps + 1) == spread.jaxmarl_max_steps:  # every 26th step ends an episode
             assert bool(ts.truncated.all())
             ep = ts.info["episode"]
-            assert (np.asarray(ep["length"]) == spread.max_steps + 1).all()
+            assert (np.asarray(ep["length"]) == spread.jaxmarl_max_steps + 1).all()
             assert (np.asarray(state.inner.inner.step) == 0).all()  # a fresh episode started
             assert not np.allclose(ts.info["final"].obs, ts.obs)  # the last obs of the old one is kept apart
             assert np.isfinite(np.asarray(ep["mean_return"])).all()

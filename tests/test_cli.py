@@ -16,8 +16,8 @@ from PIL import Image
 
 import envs_jax
 from jaxmarl_lab import checkpoint
-from jaxmarl_lab.cli import greedy_action, main
-from jaxmarl_lab.config import learner_config
+from jaxmarl_lab.cli import greedy_policy, main
+from jaxmarl_lab.config import learner_config, parse_overrides
 from jaxmarl_lab.learners import make_train
 
 TRAIN = ["train", "--env", "two_step", "--algo", "vdn", "--seeds", "2", "--no-progress", "--set", "total_steps=4000",
@@ -144,13 +144,53 @@ def test_eval_renders_a_gif_of_a_pursuit_run(tmp_path):
     assert total == 7 * 100  # the reset state and 6 steps (episodes last 10) at 10 frames/s
 
 
-def test_greedy_action_of_coma_is_the_policy_argmax_not_a_sample():
+GRU_TINY = ["recurrent=gru", "num_envs=2", "rollout_len=4", "total_steps=16", "buffer_size=32", "batch_size=2",
+            "learning_starts=8", "hidden=8", "torso=mlp"]
+GRU_WORLD = ["map_size=20", "n_max=3", "n_wolves=(2,3)", "max_steps=10"]
+
+
+def test_eval_renders_a_gif_of_a_recurrent_learner(tmp_path):
+    out, gif = tmp_path / "qmix_gru", tmp_path / "gru.gif"
+    main(["train", "--env", "pursuit", "--algo", "qmix", "--out", str(out), "--no-progress", "--eval-episodes", "1",
+          *[a for w in GRU_WORLD for a in ("--env-set", w)], *[a for o in GRU_TINY for a in ("--set", o)]])
+    ev = main(["eval", "--checkpoint", str(out), "--episodes", "1", "--gif", str(gif), "--steps", "6", "--cell", "2"])
+    assert ev["gif"] == str(gif) and gif.is_file()
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.size == (40, 40)
+        total = 0
+        for i in range(im.n_frames):
+            im.seek(i)
+            total += im.info["duration"]
+    assert total == 7 * 100  # the reset state and 6 steps
+
+
+def test_greedy_policy_of_a_recurrent_learner_carries_its_state():
+    env = envs_jax.make("pursuit", **parse_overrides(GRU_WORLD))
+    tr = make_train(learner_config("pursuit", "qmix", parse_overrides(GRU_TINY)), env)
+    assert tr.info.recurrent
+    state = tr.init(jax.random.key(0))
+    policy, carry = greedy_policy(tr, state.params, env.n_max)
+    assert carry[0].shape == (1, 3, 8) and bool(carry[1][0])  # zero GRU state, the first step
+    ts = jax.tree.map(lambda x: x[0], state.ts)
+    step = jax.jit(policy)
+    a1, after = step(jax.random.key(1), ts, carry)
+    assert jax.tree.structure(after) == jax.tree.structure(carry) and not bool(after[1][0])
+    assert np.abs(np.asarray(after[0])).sum() > 0  # the GRU state moved on
+    want, _ = tr.act(state.params, state.ts, jax.random.key(1), greedy=True)
+    np.testing.assert_array_equal(a1, want[0])  # the first step is the protocol's greedy act from a fresh carry
+
+
+def test_greedy_policy_of_coma_is_the_policy_argmax_not_a_sample():
     env = envs_jax.make("goal", n_agents=(1, 2), n_max=2)
     tr = make_train(learner_config("goal", "coma", {"num_envs": 4}), env)
     state = tr.init(jax.random.key(0))
-    want = jnp.argmax(tr.policy(state.params, state.ts.obs, state.ts.action_mask), -1)
+    policy, carry = greedy_policy(tr, state.params, env.n_max)
+    ts = jax.tree.map(lambda x: x[0], state.ts)  # the GIF's one episode
+    want = jnp.argmax(tr.policy(state.params, ts.obs, ts.action_mask), -1)
     for seed in range(3):  # a sample would differ between keys somewhere
-        assert (greedy_action(tr, state.params, state.ts, jax.random.key(seed)) == want).all()
+        actions, after = policy(jax.random.key(seed), ts, carry)
+        assert (actions == want).all()
+        assert after[0] is None and not bool(after[1][0])  # feed-forward: no carry; the next step is not first
 
 
 def test_set_values_are_python_literals_and_true_false_none_in_any_case():

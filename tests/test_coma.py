@@ -41,7 +41,7 @@ def two_step_run():
 
 def test_two_step_reaches_the_optimum(two_step_run):
     tr, _, state, metrics, ret = two_step_run
-    assert tr.base.optimal_return == 8.0
+    assert float(tr.base.optimal_return(tr.base.init_state(jax.random.key(0)))) == 8.0
     np.testing.assert_array_equal(ret, 8.0)  # both seeds, every greedy episode
     assert {"loss", "return", "actor_loss", "critic_loss", "entropy", "epsilon"} <= set(metrics)
     for k, v in metrics.items():
@@ -63,7 +63,7 @@ def test_goal_single_agent_reaches_the_optimal_return():
     key, episodes = jax.random.key(7), 256
     got = np.asarray(jax.jit(lambda p, k: tr.greedy_returns(p, k, episodes))(state.params, key))
     starts = jax.jit(jax.vmap(env.init_state))(jax.random.split(key, episodes))
-    best = np.asarray(jax.jit(jax.vmap(env.optimal_returns))(starts)).sum(-1)  # one agent: the per-agent mean
+    best = np.asarray(jax.jit(jax.vmap(env.optimal_return))(starts))  # the per-agent mean (one agent)
     assert best.min() > 0.5 and len(np.unique(best)) > 3  # varied starts, all reachable in time
     assert abs(got.mean() - best.mean()) <= 0.02, (got.mean(), best.mean())
     assert (got <= best + 1e-5).all()

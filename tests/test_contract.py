@@ -9,12 +9,16 @@ lists worlds whose episodes only end by truncation; ``FIXED_START`` lists worlds
 randomness (every episode starts in the same state and the key changes nothing), where
 "another key, another episode" becomes "another key, the same episode".
 
+The world metadata of :class:`envs_jax.core.Env` (``max_steps``, ``agent_range``,
+``obs_channels``, ``pos_extent``, ``optimal_return``) is checked against episodes of the world.
+
 Random actions come from the conftest sampler for discrete worlds and from the world's
 action spec (``envs_jax.core.sample_actions``) for continuous and mixed ones.
 """
 
 from __future__ import annotations
 
+import sys
 from types import SimpleNamespace
 
 import jax
@@ -24,10 +28,11 @@ import pytest
 
 import envs_jax
 from envs_jax import AutoReset, EpisodeStats
-from envs_jax.core import Box, Discrete, action_shapes, mask_size, spec_leaves, validate
+from envs_jax.core import Box, Discrete, Env, action_shapes, mask_size, spec_leaves, validate
 
 MAX_STEPS = 5
-VARIANTS = {"reach-continuous": ("reach", dict(continuous_only=True))}
+VARIANTS = {"reach-continuous": ("reach", dict(continuous_only=True)),
+            "pursuit-sheep": ("pursuit", dict(learner_team="sheep"))}
 OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8), "goal": dict(n_agents=(1, 2), n_max=3),
              "reach": dict(n_agents=(1, 2), n_max=3), "signal": dict(n_agents=(1, 2), n_max=3)}
 COUNT_RANGE = {"pursuit": (2, 5), "goal": (1, 2), "reach": (1, 2), "signal": (1, 2)}
@@ -394,9 +399,77 @@ def test_action_spec(world):
 # ----------------------------------------------------------------------------- wrappers
 @pytest.mark.parametrize("attr", [
     "n_max", "obs_shape", "num_actions", "action_spec", "obs_dtype", "state_shape",
-    "obs_scale", "name",
+    "obs_scale", "name", "max_steps", "agent_range", "obs_channels", "pos_extent",
 ])
 def test_wrappers_forward_the_spaces(world, attr):
     env = world.env
     for w in (AutoReset(env), EpisodeStats(AutoReset(env))):
         assert getattr(w, attr) == getattr(env, attr), (type(w).__name__, attr)
+
+
+# ----------------------------------------------------------------------------- metadata
+def test_max_steps_is_the_truncation_step(world):
+    env = world.env
+    assert env.max_steps == MAX_STEPS  # every world takes the option; None is for worlds without a time limit
+    steps = rollout(world.reset, world.act_step, jax.random.PRNGKey(61), MAX_STEPS + 1)[1:]
+    end = next(t for t, (_, ts) in enumerate(steps, 1) if bool(ts.done))  # an episode ends by max_steps
+    assert end <= env.max_steps
+    _, ts = steps[end - 1]
+    assert bool(ts.truncated) == (end == env.max_steps and not bool(ts.terminated))
+    if world.name in NEVER_TERMINATES:
+        assert end == env.max_steps and bool(ts.truncated)
+
+
+def test_agent_range_bounds_the_active_count(world):
+    env = world.env
+    lo, hi = env.agent_range
+    assert all(isinstance(v, int) for v in (lo, hi)) and 1 <= lo <= hi <= env.n_max
+    assert (lo, hi) == COUNT_RANGE.get(world.name, (lo, hi))
+    _, ts = world.vreset(jax.random.split(jax.random.PRNGKey(63), BATCH))
+    counts = np.asarray(ts.active).sum(1)
+    assert counts.min() == lo and counts.max() == hi
+
+
+def test_obs_channels_name_the_last_axis(world):
+    env = world.env
+    names = env.obs_channels
+    assert isinstance(names, tuple) and all(isinstance(c, str) and c for c in names)
+    assert len(set(names)) == len(names)
+    if names:
+        assert len(names) == env.obs_shape[-1]
+    for i, c in enumerate(names):
+        assert env.channel(c) == i
+    with pytest.raises(ValueError, match="no observation channel"):
+        env.channel("no such channel")
+
+
+def test_pos_extent_goes_with_positions(world):
+    _, ts = world.reset(jax.random.PRNGKey(0))
+    extent = world.env.pos_extent
+    if ts.pos is None:
+        assert extent is None
+    else:
+        assert isinstance(extent, float) and extent > 0
+
+
+def test_optimal_return_is_known_or_documented_unknown(world):
+    """A world either computes its optimum (a float32 scalar no random episode beats) or says it does not know it."""
+    env = world.env
+    if type(env).optimal_return is Env.optimal_return:
+        with pytest.raises(NotImplementedError):
+            env.optimal_return(world.reset(jax.random.PRNGKey(65))[0])
+        doc = sys.modules[type(env).__module__].__doc__ or ""
+        assert "optimal return is not known" in " ".join(doc.split()), "document the unknown optimum"
+        return
+    state, ts = jax.jit(jax.vmap(world.stats.reset))(jax.random.split(jax.random.PRNGKey(65), BATCH))
+    best = np.asarray(jax.jit(jax.vmap(world.stats.optimal_return))(state))  # wrappers forward it
+    assert best.shape == (BATCH,) and best.dtype == np.float32 and np.isfinite(best).all()
+    np.testing.assert_array_equal(best, np.asarray(jax.jit(jax.vmap(env.optimal_return))(state.inner)))
+    step = jax.jit(jax.vmap(world.stats_step))
+    got = np.full(BATCH, np.nan)
+    for k in range(MAX_STEPS):
+        state, ts = step(jax.random.split(jax.random.PRNGKey(70 + k), BATCH), state, ts.action_mask)
+        ep = jax.tree.map(np.asarray, ts.info["episode"])
+        got = np.where(np.isnan(got) & ep["done"], ep["mean_return"], got)
+    assert not np.isnan(got).any()  # every episode ended within max_steps
+    assert (got <= best + 1e-5).all()

@@ -84,7 +84,7 @@ def test_walk_to_the_goal_and_leave(env):
     # stepping on after the end: nothing moves, nothing is paid
     assert (np.asarray(t3.reward) == 0).all() and t3.terminated and not t3.active.any()
     total = float(t1.reward[0] + t2.reward[0])
-    assert total == pytest.approx(float(env.optimal_returns(start)[0])) == pytest.approx(0.95)
+    assert total == pytest.approx(float(env.optimal_return(start))) == pytest.approx(0.95)
 
 
 def test_walls_block_and_cost_the_step_penalty(env):
@@ -128,20 +128,29 @@ def test_local_view():
     assert obs[0, 4:].tolist() == [1, 1, 1, 1, 0, 1, 1, 0, 0]
     assert obs[1, 4:].tolist() == [1, 1, 1, 1, 0, 0, 0, 0, 0]
     assert (obs[2] == 0).all()
+    assert len(env.obs_channels) == 13 and obs[0, env.channel("blocked_e")] == 1 == obs[0, env.channel("blocked_n")]
+    assert obs[0, env.channel("blocked_s")] == 0 and obs[0, env.channel("goal_x")] == pytest.approx(5 / 6)
 
 
-def test_optimal_returns(env):
+def test_metadata(env):
+    assert env.max_steps == 20 and env.agent_range == (1, 3) and env.pos_extent == 6.0
+    assert env.obs_channels == ("x", "y", "goal_x", "goal_y")
+    ts = env.observe(craft(env, [(1, 2), (4, 5)], [(5, 5), (1, 1)]))
+    np.testing.assert_allclose(np.asarray(ts.pos)[:2] * env.pos_extent, [(1, 2), (4, 5)], atol=1e-5)  # cells
+
+
+def test_optimal_return(env):
     state = craft(env, [(1, 1), (3, 3)], [(5, 5), (3, 4)])
-    np.testing.assert_allclose(env.optimal_returns(state), [1 - 0.05 * 7, 1.0, 0.0], rtol=1e-6)  # d = 8, 1
+    assert float(env.optimal_return(state)) == pytest.approx((1 - 0.05 * 7 + 1.0) / 2)  # d = 8, 1: the mean
     late = craft(env, [(1, 1)], [(5, 5)], t=15)  # 5 steps left: the goal is out of reach
-    np.testing.assert_allclose(env.optimal_returns(late), [-0.05 * 5, 0, 0], rtol=1e-6)
+    assert float(env.optimal_return(late)) == pytest.approx(-0.05 * 5)
     short = make("goal", step_penalty=-0.1, goal_reward=2.0)
-    np.testing.assert_allclose(short.optimal_returns(craft(short, [(1, 1)], [(1, 4)])), [2 - 0.1 * 2, 0, 0],
-                               rtol=1e-6)
+    assert float(short.optimal_return(craft(short, [(1, 1)], [(1, 4)]))) == pytest.approx(2 - 0.1 * 2)
+    assert env.optimal_return(state).shape == () and env.optimal_return(state).dtype == jnp.float32
 
 
 def test_walking_straight_earns_the_optimum():
-    """A lone agent that walks straight to its goal earns ``optimal_returns`` of its start."""
+    """A lone agent that walks straight to its goal earns ``optimal_return`` of its start."""
     env = make("goal", n_agents=1)
 
     def episode(key):
@@ -155,11 +164,11 @@ def test_walking_straight_earns_the_optimum():
             return (state, ts), ts.reward
 
         _, rewards = jax.lax.scan(step, (state, ts), jax.random.split(key, env.cfg.max_steps))
-        return rewards.sum(0), env.optimal_returns(state)
+        return rewards.sum(0)[0], env.optimal_return(state)
 
     got, best = jax.jit(jax.vmap(episode))(jax.random.split(KEY, 64))
     np.testing.assert_allclose(got, best, atol=1e-5)
-    assert (np.asarray(best[:, 0]) > 0.6).all()
+    assert (np.asarray(best) > 0.6).all()
 
 
 def test_reset_draws_distinct_interior_cells(env):

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_jax.grid import Bodies, BodyType, Grid, Group, circle_offsets
+from envs_jax.grid import SPAWN_ROUNDS, Bodies, BodyType, Grid, Group, circle_offsets
 
 # --- bodies and grids shared by the tests (one compilation of ``step`` per grid) -------------
 # 1x1, speed 1 -> moves: 0 up (0,-1), 1 left, 2 stay, 3 right, 4 down;
@@ -33,6 +33,8 @@ HUNT = Grid(12, 12, (Group(DEER, 0, 2), Group(TIGER, 2, 2)))  # slots 0-1 deer, 
 WOLF = BodyType("wolf", width=2, hp=1, speed=1, view_range=5, attack_range=2)
 PECKER = BodyType("pecker", hp=1, speed=1, view_range=1, attack_range=1, damage=1)
 BIG = Grid(16, 16, (Group(WOLF, 0, 3), Group(PECKER, 3, 2)))  # slots 0-2 wolves, 3-4 peckers
+WALL, OWN, OWN_HP, OTHER, OTHER_HP = (DUEL.channel_names().index(c) for c in
+                                      ("wall", "own_presence", "own_hp", "other_presence", "other_hp"))
 
 
 def run(jit_step, grid, bodies, acts):
@@ -381,27 +383,36 @@ def views():
     return {(id(gr), gi): jax.jit(lambda bd, gr=gr, gi=gi: gr.view(bd, gi)) for gr in (DUEL, BIG) for gi in (0, 1)}
 
 
+def test_channel_names_follow_the_view_layout():
+    assert DUEL.channel_names() == ("wall", "own_presence", "own_hp", "other_presence", "other_hp")
+    three = Grid(12, 12, (Group(FIGHTER, 0, 1), Group(TARGET, 1, 1), Group(PECKER, 2, 1)))
+    assert three.channel_names() == ("wall", "own_presence", "own_hp", "other1_presence", "other1_hp",
+                                     "other2_presence", "other2_hp")
+    for g in (DUEL, BIG, three):
+        assert len(g.channel_names()) == g.n_channels()
+
+
 def test_view_channels_by_hand(make_bodies, views, codes):
     # fighter 0 at (1, 1) next to the border, view 3 (side 7, eye at (3, 3) of the window)
     b = make_bodies(DUEL, {0: (1, 1), 1: (2, 1), 3: (1, 3), 4: (6, 6)}, hp={1: 1.0, 3: 0.5}, walls=[(3, 2)])
     obs = np.asarray(views[(id(DUEL), 0)](b))
     assert obs.shape == (3, 7, 7, 5) and obs.dtype == np.uint8
     o = obs[0]
-    assert o[3, 3, 1] == 255 and o[3, 3, 2] == 255  # itself, full hp, own group first
-    assert o[3, 4, 1] == 255 and o[3, 4, 2] == 128  # fighter 1 at dx=+1, hp 1 of 2 -> round(127.5)
-    assert o[5, 3, 3] == 255 and o[5, 3, 4] == 64  # target 3 at dy=+2, hp 0.5 of 2 -> round(63.75)
-    assert o[5, 3, 1] == 0 and o[3, 4, 3] == 0  # groups do not leak into each other's channels
-    assert o[4, 5, 0] == 255  # the interior wall at (3, 2)
-    assert o[3, 2, 0] == 255 and o[2, 3, 0] == 255  # border ring x = 0 and y = 0
-    assert o[3, 0, 0] == 255 and o[0, 3, 0] == 255  # beyond the map (x = -2, y = -2) reads as wall
+    assert o[3, 3, OWN] == 255 and o[3, 3, OWN_HP] == 255  # itself, full hp, own group first
+    assert o[3, 4, OWN] == 255 and o[3, 4, OWN_HP] == 128  # fighter 1 at dx=+1, hp 1 of 2 -> round(127.5)
+    assert o[5, 3, OTHER] == 255 and o[5, 3, OTHER_HP] == 64  # target 3 at dy=+2, hp 0.5 of 2 -> round(63.75)
+    assert o[5, 3, OWN] == 0 and o[3, 4, OTHER] == 0  # groups do not leak into each other's channels
+    assert o[4, 5, WALL] == 255  # the interior wall at (3, 2)
+    assert o[3, 2, WALL] == 255 and o[2, 3, WALL] == 255  # border ring x = 0 and y = 0
+    assert o[3, 0, WALL] == 255 and o[0, 3, WALL] == 255  # beyond the map (x = -2, y = -2) reads as wall
     assert (o[0, 0] == 0).all() and (o[6, 6] == 0).all()  # corners lie outside the circle (dist 4.24 > 3)
-    assert o[..., 3].sum() == 255  # target 4 at (6, 6) is at dx=5: out of view
+    assert o[..., OTHER].sum() == 255  # target 4 at (6, 6) is at dx=5: out of view
     assert (obs[2] == 0).all()  # inactive slot: all zero
     # the target's view puts targets first
     t = np.asarray(views[(id(DUEL), 1)](b))
     assert t.shape == (3, 5, 5, 5)
-    assert t[0, 2, 2, 1] == 255 and t[0, 2, 2, 2] == 64
-    assert t[0, 0, 2, 3] == 255 and t[0, 0, 2, 4] == 255  # fighter 0 at dy=-2 in the fighters' channels
+    assert t[0, 2, 2, OWN] == 255 and t[0, 2, 2, OWN_HP] == 64
+    assert t[0, 0, 2, OTHER] == 255 and t[0, 0, 2, OTHER_HP] == 255  # fighter 0 at dy=-2 in the fighters' channels
     np.testing.assert_array_equal(obs, reference_view(DUEL, b, 0, codes))
     np.testing.assert_array_equal(t, reference_view(DUEL, b, 1, codes))
 
@@ -411,7 +422,7 @@ def test_view_of_2x2_body_matches_reference(make_bodies, views, codes):
                     walls=[(3, 6), (8, 2), (14, 7)])
     obs = np.asarray(views[(id(BIG), 0)](b))
     assert obs.shape == (3, 10, 10, 5)
-    assert obs[0, 4:6, 4:6, 1].tolist() == [[255, 255], [255, 255]]  # own 2x2 body at the centre
+    assert obs[0, 4:6, 4:6, OWN].tolist() == [[255, 255], [255, 255]]  # own 2x2 body at the centre
     np.testing.assert_array_equal(obs, reference_view(BIG, b, 0, codes))
     np.testing.assert_array_equal(np.asarray(views[(id(BIG), 1)](b)), reference_view(BIG, b, 1, codes))
 
@@ -422,22 +433,52 @@ def test_dead_body_sees_nothing(jit_step, make_bodies, actions, views):
     t = np.asarray(views[(id(DUEL), 1)](nb))
     assert (t[0] == 0).all()
     o = np.asarray(views[(id(DUEL), 0)](nb))
-    assert o[0, ..., 3].sum() == 0  # and the fighter no longer sees it
+    assert o[0, ..., OTHER].sum() == 0  # and the fighter no longer sees it
 
 
 # ------------------------------------------------------------------------------- spawn
 CROWD = Grid(12, 12, (Group(WOLF, 0, 8), Group(PECKER, 8, 24)))
 
 
+def _rejection_reference(grid, key, codes_map, active, rounds):
+    """``rounds`` rounds of rejection sampling with ``place``'s draws, slots claiming in index order (numpy).
+
+    Returns ``(pos, placed)``.
+    """
+    w = grid.tables["width"]
+    span = np.stack([grid.width - 1 - w, grid.height - 1 - w], -1).astype(np.float32)
+    occupied, placed, pos = codes_map.copy(), ~active, np.zeros((grid.n, 2), np.int32)
+    for _ in range(rounds):
+        if placed.all():
+            break
+        key, sub = jax.random.split(key)
+        cand = (np.asarray(jax.random.uniform(sub, (grid.n, 2))) * span).astype(np.int32) + 1
+        for s in np.flatnonzero(~placed):
+            (x, y), k = cand[s], w[s]
+            if (occupied[y: y + k, x: x + k] == grid.empty).all():
+                occupied[y: y + k, x: x + k] = s
+                pos[s], placed[s] = cand[s], True
+    return pos, placed & active
+
+
 def test_spawn_crowded_map_no_overlap(codes):
+    """The rounds are rejection sampling in slot order: a layout that ends within them is the
+    reference's; at these keys one does not (its last wolf is placed by the fallback)."""
     active = np.ones(CROWD.n, bool)
     active[[6, 7, 29, 30, 31]] = False
     walls = np.array([[2, 2], [5, 7], [9, 3], [4, 10], [10, 10]], np.int32)
     base = CROWD.add_walls(jnp.asarray(CROWD.base_map()), jnp.asarray(walls))
     spawn = jax.jit(jax.vmap(lambda k: CROWD.spawn(k, base, jnp.asarray(active))))
-    maps, pos = spawn(jax.random.split(jax.random.PRNGKey(0), 64))
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    maps, pos = spawn(keys)
     pos = np.asarray(pos)
     before = codes(CROWD, base)
+    fallback = 0
+    for k, p in zip(keys, pos, strict=True):
+        want, placed = _rejection_reference(CROWD, k, before, active, SPAWN_ROUNDS)
+        assert (p[placed] == want[placed]).all()
+        fallback += int((placed != active).any())
+    assert fallback == 1
     assert (before == CROWD.wall).sum() == 4 * 11 + 5
     widths = np.array([g.body.width for g in CROWD.groups for _ in range(g.size)])
     assert len({tuple(p.ravel()) for p in pos}) == 64  # different keys give different layouts
@@ -500,3 +541,73 @@ def test_moves_on_crowded_maps_match_claiming_one_slot_after_another(codes):
         assert (codes(CROWD, nb.map[e]) == painted).all(), e
         contested += int(np.asarray(out.blocked[e]).sum() > 0)
     assert contested > 100
+
+
+def _check_layouts(grid, base, maps, pos, placed, active):
+    """Spawn invariants on a batch: bodies own exactly their cells, each map is the base map
+    painted with the placed bodies, unplaced active bodies are off the map and fit nowhere."""
+    ys, xs = np.meshgrid(np.arange(grid.height), np.arange(grid.width), indexing="ij")
+    at = np.asarray(grid.flat(np.stack([xs, ys], -1)))
+    m, pos, placed = np.asarray(maps)[:, at], np.asarray(pos), np.asarray(placed)
+    before = np.asarray(base)[at]
+    assert not (placed & ~active).any()
+    assert ((m == grid.wall) == (before == grid.wall)).all()  # walls untouched, nobody on them
+    painted = jax.vmap(grid.paint, (None, 0, 0))(base, jnp.asarray(pos), jnp.asarray(placed))
+    assert (m == np.asarray(painted)[:, at]).all()
+    w = grid.tables["width"]
+    owned = np.stack([(m == s).sum((1, 2)) for s in range(grid.n)], 1)
+    assert (owned == np.where(placed, w * w, 0)).all()  # no overlaps: each placed body keeps all its cells
+    inside = (pos >= 1).all(-1) & (pos + w[:, None] <= np.array([grid.width, grid.height]) - 1).all(-1)
+    assert (inside | ~placed).all() and (pos[~placed] == 0).all()
+    for e, s in zip(*np.nonzero(active & ~placed), strict=True):  # left out only when no w x w window is free
+        free, k = m[e] == grid.empty, w[s]
+        assert not any(free[j: j + k, i: i + k].all()
+                       for j in range(grid.height - k + 1) for i in range(grid.width - k + 1)), (e, s)
+
+
+@pytest.mark.timeout(60)
+def test_spawn_on_a_packed_map_ends_and_leaves_bodies_that_fit_nowhere_off_the_map():
+    """56% of the interior in bodies: a few of 512 layouts leave no free 2x2 window for the last wolf."""
+    active = np.ones(CROWD.n, bool)
+    base = jnp.asarray(CROWD.base_map())
+    place = jax.jit(jax.vmap(lambda k: CROWD.place(k, base, jnp.asarray(active))))
+    maps, pos, placed = place(jax.random.split(jax.random.PRNGKey(0), 512))
+    _check_layouts(CROWD, base, maps, pos, placed, active)
+    unplaced = (~np.asarray(placed)).sum(1)
+    assert 0 < (unplaced > 0).sum() < 10 and unplaced.max() == 1  # one wolf, in a few layouts
+    assert np.asarray(placed)[:, 8:].all()  # 1x1 bodies always find a free cell
+
+
+def test_spawn_past_the_rounds_places_the_rest_where_they_fit():
+    """With no random rounds every body is placed by the fallback, widest first, at random positions."""
+    active = np.ones(CROWD.n, bool)
+    active[[6, 30]] = False
+    walls = np.array([[2, 2], [5, 7], [9, 3]], np.int32)
+    base = CROWD.add_walls(jnp.asarray(CROWD.base_map()), jnp.asarray(walls))
+    place = jax.jit(jax.vmap(lambda k: CROWD.place(k, base, jnp.asarray(active), max_rounds=0)))
+    maps, pos, placed = place(jax.random.split(jax.random.PRNGKey(1), 32))
+    assert (np.asarray(placed) == active).all()
+    assert len({tuple(np.asarray(p).ravel()) for p in pos}) == 32
+    _check_layouts(CROWD, base, maps, pos, placed, active)
+
+
+def test_spawn_fills_a_full_map_of_1x1_bodies(codes):
+    """16 bodies on 16 interior cells: 8 rounds leave up to 3 per layout, the fallback places them."""
+    grid = Grid(6, 6, (Group(PECKER, 0, 16),))
+    active = np.ones(grid.n, bool)
+    base = jnp.asarray(grid.base_map())
+    maps, pos, placed = jax.jit(jax.vmap(lambda k: grid.place(k, base, jnp.asarray(active), max_rounds=8)))(
+        jax.random.split(jax.random.PRNGKey(2), 16))
+    assert np.asarray(placed).all()
+    _check_layouts(grid, base, maps, pos, placed, active)
+    assert all((codes(grid, m) != grid.empty).all() for m in maps)
+
+
+def test_grid_that_cannot_hold_its_bodies_is_refused():
+    with pytest.raises(ValueError, match=r"26 bodies cover 101 cells, more than the 100 interior cells of a 12x12"):
+        Grid(12, 12, (Group(WOLF, 0, 25), Group(PECKER, 25, 1)))
+    with pytest.raises(ValueError, match=r"wolf bodies are 2x2 cells, larger than the 1x1 interior of a 3x3 map"):
+        Grid(3, 3, (Group(WOLF, 0, 1),))
+    Grid(12, 12, (Group(WOLF, 0, 25),))  # exactly full is allowed
+    with pytest.raises(ValueError, match="max_rounds"):
+        CROWD.place(jax.random.PRNGKey(0), jnp.asarray(CROWD.base_map()), jnp.ones(CROWD.n, bool), max_rounds=-1)

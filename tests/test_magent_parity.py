@@ -111,7 +111,8 @@ def test_view_circle(width, radius, make_bodies):
     ours = np.asarray(grid.view(make_bodies(grid, {0: at}, walls=walls), 0))[0]
     assert ours.shape == theirs.shape
     np.testing.assert_array_equal(ours, np.round(255 * theirs).astype(np.uint8))
-    assert ours[..., 0].sum() > 0 and (ours[..., 0] == 0).any()
+    wall = ours[..., grid.channel_names().index("wall")]
+    assert wall.sum() > 0 and (wall == 0).any()
 
 
 # ----------------------------------------------------------------------------- moves both engines agree on
@@ -160,10 +161,14 @@ def test_damage_and_death(jit_step, make_bodies):
     assert theirs == ours == [True, True, False]
 
 
+OWN_HP = Grid(12, 12, (Group(BodyType("a"), 0, 1), Group(BodyType("b"), 1, 1))).channel_names().index("own_hp")
+
+
 def _own_hp(env, handle, view):
+    """The own-hp channel at the eye of each of magent2's views (its channels are laid out as ours)."""
     v = np.asarray(env.get_observation(handle)[0])
     c = math.floor(view)
-    return v[:, c, c, 2]
+    return v[:, c, c, OWN_HP]
 
 
 def test_hp_observed_after_hits(jit_step, make_bodies):
@@ -177,7 +182,7 @@ def test_hp_observed_after_hits(jit_step, make_bodies):
     grid = Grid(12, 12, (Group(BodyType("att", view_range=2, attack_range=1, damage=1), 0, 1),
                          Group(BodyType("vic", hp=2, view_range=2), 1, 1)))
     b, _ = jit_step(grid)(make_bodies(grid, {0: (3, 3), 1: (4, 3)}), jnp.asarray([7, 2], jnp.int32))
-    ours = np.asarray(grid.view(b, 1))[:, 2, 2, 2]
+    ours = np.asarray(grid.view(b, 1))[:, 2, 2, grid.channel_names().index("own_hp")]
     assert theirs.tolist() == [0.5]
     assert ours.tolist() == np.round(255 * theirs).astype(int).tolist()
 
@@ -293,7 +298,9 @@ def test_pursuit_rewards(pursuit, wolves, sheep, wolf_acts):
     world = our_world(env, base, wolves, sheep)
     sheep_acts = jnp.full(env.grid.groups[1].size, noop_sheep, jnp.int32)
     _, step = teams(jax.random.PRNGKey(0), world, jnp.asarray(wolf_acts, jnp.int32), sheep_acts)
-    np.testing.assert_allclose(np.asarray(step.reward)[: len(wolves)], pred_rew, atol=1e-6)
+    wolf_rew, sheep_rew = (np.asarray(r) for r in step.rewards)
+    np.testing.assert_allclose(wolf_rew[: len(wolves)], pred_rew, atol=1e-6)
+    np.testing.assert_allclose(sheep_rew[: len(sheep)], prey_rew, atol=1e-6)  # what learning sheep receive
     assert float(step.info["sheep_reward"]) * len(sheep) == pytest.approx(prey_rew.sum(), abs=1e-6)
     assert int(step.info["hits"]) == int(round(-prey_rew.sum()))
 
@@ -331,7 +338,8 @@ def test_observation_layout(pursuit, wolves, sheep, walls, team):
         np.testing.assert_array_equal(ours[k][inside], np.round(255 * theirs[k][inside]).astype(np.uint8))
         # beyond the map: zero in magent2, wall (in the view circle) in ours
         assert (theirs[k][~inside] == 0).all()
-        assert (ours[k][~inside][:, 1:] == 0).all()
+        wall = env.channel("wall")
+        assert (np.delete(ours[k][~inside], wall, axis=-1) == 0).all()
         if team == 0 and k == 1 and wolves[1] == (1, 1):
-            assert (~inside).any() and (ours[k][~inside][:, 0] == 255).any()
-    assert (theirs[..., 3] > 0).any()  # the other team is in view somewhere (a meaningful comparison)
+            assert (~inside).any() and (ours[k][~inside][:, wall] == 255).any()
+    assert (theirs[..., env.channel("other_presence")] > 0).any()  # the other team is in view (a meaningful test)

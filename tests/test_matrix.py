@@ -21,6 +21,15 @@ def jitted(env):
     return jax.jit(env.reset), jax.jit(env.step)
 
 
+def optimum(env, *joint_actions):
+    """``env.optimal_return`` of the state reached by the joint actions from the (fixed) start."""
+    reset, step = jitted(env)
+    state, _ = reset(KEY)
+    for a in joint_actions:
+        state, _ = step(KEY, state, jnp.asarray(a, jnp.int32))
+    return float(env.optimal_return(state))
+
+
 def play(env, *joint_actions):
     """Reset, then step with each joint action in turn; the list of time steps (reset's first)."""
     reset, step = jitted(env)
@@ -46,7 +55,9 @@ def test_climbing_game_spaces(climbing):
     np.testing.assert_array_equal(ts.obs, np.ones((2, 1), np.float32))
     np.testing.assert_array_equal(ts.state, [1.0])
     assert ts.active.all() and ts.action_mask.all()
-    assert env.optimal_return == 11.0
+    assert optimum(env) == 11.0 and optimum(env, [0, 0]) == 0.0  # nothing left once the move is made
+    assert env.agent_range == (2, 2) and env.max_steps == 1 and env.obs_channels == ("state_1",)
+    assert env.pos_extent is None and ts.pos is None
 
 
 def test_climbing_game_pays_every_joint_action(climbing):
@@ -67,7 +78,7 @@ def test_finished_game_pays_nothing_and_stays_over(climbing):
 def test_n_player_payoff():
     payoff = (((1, 2), (3, 4)), ((5, 6), (7, 9)))
     env = make("matrix", payoff=payoff, n_agents=3)
-    assert env.n_max == 3 and env.num_actions == 2 and env.optimal_return == 9.0
+    assert env.n_max == 3 and env.num_actions == 2 and optimum(env) == 9.0 and env.agent_range == (3, 3)
     for a in itertools.product(range(2), repeat=3):
         np.testing.assert_array_equal(play(env, a)[1].reward, [payoff[a[0]][a[1]][a[2]]] * 3)
 
@@ -85,7 +96,9 @@ def two_step():
 def test_two_step_spaces(two_step):
     env = two_step
     assert (env.n_max, env.num_actions, env.obs_shape, env.state_shape) == (2, 2, (3,), (3,))
-    assert env.obs_dtype == jnp.float32 and env.optimal_return == 8.0
+    assert env.obs_dtype == jnp.float32 and optimum(env) == 8.0
+    assert env.agent_range == (2, 2) and env.max_steps == 2
+    assert env.obs_channels == ("state_1", "state_2A", "state_2B") and env.channel("state_2B") == 2
     ts = play(env)[0]
     np.testing.assert_array_equal(ts.obs, [ONE, ONE])
     np.testing.assert_array_equal(ts.state, ONE)
@@ -113,7 +126,7 @@ def test_second_step_payoffs(two_step, branch):
 
 def test_two_step_returns_and_after_the_end(two_step):
     ts = play(two_step, [1, 0], [1, 1], [1, 1])
-    assert sum(float(t.reward[0]) for t in ts) == 8.0 == two_step.optimal_return
+    assert sum(float(t.reward[0]) for t in ts) == 8.0 == optimum(two_step)
     assert [bool(t.terminated) for t in ts] == [False, False, True, True]
     assert float(ts[3].reward[0]) == 0.0
     assert sum(float(t.reward[0]) for t in play(two_step, [0, 1], [0, 0])) == 7.0
@@ -123,11 +136,17 @@ def test_two_step_time_limit():
     ts = play(make("two_step", max_steps=1), [1, 1])[1]
     assert ts.truncated and not ts.terminated
     np.testing.assert_array_equal(ts.state, TWO_B)
+    assert optimum(make("two_step", max_steps=1)) == 0.0  # the limit cuts the game before its payoff
+
+
+def test_two_step_optimum_from_every_state(two_step):
+    assert optimum(two_step, [0, 1]) == 7.0 and optimum(two_step, [1, 0]) == 8.0  # in 2A, in 2B
+    assert optimum(two_step, [1, 0], [1, 1]) == 0.0  # the game is over
 
 
 def test_custom_two_step_payoffs():
     env = make("two_step", payoff_2a=((1, 2), (3, 4)), payoff_2b=((0, 0), (0, 0)))
-    assert env.optimal_return == 4.0
+    assert optimum(env) == 4.0 and optimum(env, [1, 0]) == 0.0  # 2B pays nothing here
     assert float(play(env, [0, 0], [1, 0])[2].reward[0]) == 3.0
 
 

@@ -113,12 +113,16 @@ def test_networks_applied_per_row_match_the_batched_ones(algo):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+def two_step_optimum(env):
+    return float(env.optimal_return(env.init_state(jax.random.key(0))))
+
+
 @pytest.mark.parametrize("algo", ["ippo", "mappo"])
 def test_learns_the_two_step_optimum(algo):
     env = envs_jax.make("two_step")
     tr = make_train(learner_config("two_step", algo), env)
     state, m = jax.jit(tr.train)(jax.random.key(0))
-    assert float(tr.greedy_returns(state.params, jax.random.key(5), 32).mean()) == pytest.approx(env.optimal_return)
+    assert float(tr.greedy_returns(state.params, jax.random.key(5), 32).mean()) == pytest.approx(two_step_optimum(env))
     assert np.isfinite(np.asarray(m["loss"])).all()
 
 
@@ -129,7 +133,7 @@ def test_learns_the_goal_optimum():
     key = jax.random.key(5)
     got = tr.greedy_returns(state.params, key, 128)
     start = jax.vmap(env.init_state)(jax.random.split(key, 128))
-    best = jax.vmap(env.optimal_returns)(start)[:, 0]
+    best = jax.vmap(env.optimal_return)(start)
     assert float(got.mean()) == pytest.approx(float(best.mean()), abs=0.02)
 
 
@@ -165,7 +169,11 @@ class Cue(Env):
         self.n_agents, self.n_max, self.delay = n_agents, n_max, delay
         self.num_actions, self.obs_shape = 2, (delay + 2,)
         self.cfg = SimpleNamespace(max_steps=delay + 1)
-        self.optimal_return, self.memoryless_return = 1.0, 0.5
+        self.max_steps, self.agent_range = delay + 1, (n_agents, n_agents)
+        self.memoryless_return = 0.5
+
+    def optimal_return(self, state):
+        return jnp.asarray(1.0)  # every agent names its bit
 
     def init_state(self, key):
         active = jnp.arange(self.n_max) < self.n_agents
@@ -286,7 +294,7 @@ def test_norm_obs_and_norm_value_learn_the_two_step_optimum():
     env = envs_jax.make("two_step")
     tr = make_train(learner_config("two_step", "ippo", {"norm_obs": True, "norm_value": True}), env)
     state, m = jax.jit(tr.train)(jax.random.key(0))
-    assert float(tr.greedy_returns(state.params, jax.random.key(5), 32).mean()) == pytest.approx(env.optimal_return)
+    assert float(tr.greedy_returns(state.params, jax.random.key(5), 32).mean()) == pytest.approx(two_step_optimum(env))
     assert np.isfinite(np.asarray(m["loss"])).all()
     ret = state.params["norm"]["ret"]
     assert float(ret.count) > 0 and float(ret.var) > 0
@@ -306,7 +314,7 @@ def test_recurrent_ippo_remembers_the_cue_and_feed_forward_cannot():
         state, m = jax.jit(tr.train)(jax.random.key(0))
         assert np.isfinite(np.asarray(m["loss"])).all()
         got[rec] = float(tr.greedy_returns(state.params, jax.random.key(5), 64).mean())
-    assert got["gru"] == pytest.approx(env.optimal_return)
+    assert got["gru"] == pytest.approx(float(env.optimal_return(env.init_state(jax.random.key(0)))))
     assert got["none"] < 0.75  # chance on a bit it cannot see (0.5 in expectation)
 
 

@@ -139,13 +139,24 @@ def test_reset_draws_starts_and_targets_in_the_square(env):
 ])
 def test_optimal_return_by_hand(env, pos, target, t, expect):
     got = env.optimal_return(state([pos], [target], t=t))
-    np.testing.assert_allclose(got, [expect, 0.0, 0.0], atol=1e-5)
+    assert got.shape == () and got.dtype == jnp.float32
+    np.testing.assert_allclose(got, expect, atol=1e-5)
+
+
+def test_optimal_return_is_the_mean_over_active_agents(env):
+    two = state([(0.5, 0.5), (0.3, 0.3)], [(0.5, 0.8), (0.3, 0.3)])  # -0.3 and 0: inactive slot 2 not counted
+    np.testing.assert_allclose(env.optimal_return(two), -0.15, atol=1e-5)
+
+
+def test_metadata(env):
+    assert env.max_steps == 20 and env.agent_range == (1, 3) and env.pos_extent == 1.0
+    assert env.obs_channels == ("x", "y", "target_x", "target_y") and env.channel("target_y") == 3
 
 
 def test_greedy_policy_earns_the_optimal_return_and_nothing_beats_it(env):
     """From 64 random starts: the straight-to-target policy earns optimal_return; noisy ones earn less."""
     starts, _ = jax.vmap(env.reset)(jax.random.split(jax.random.key(3), 64))
-    best = np.asarray(jax.vmap(env.optimal_return)(starts))
+    best = np.asarray(jax.vmap(env.optimal_return)(starts))  # [64], the mean over each episode's agents
 
     def episode(st, key, noise):
         def body(carry, k):
@@ -160,10 +171,11 @@ def test_greedy_policy_earns_the_optimal_return_and_nothing_beats_it(env):
     keys = jax.random.split(jax.random.key(4), 64)
     exact = np.asarray(jax.jit(jax.vmap(lambda s, k: episode(s, k, 0.0)))(starts, keys))
     noisy = np.asarray(jax.jit(jax.vmap(lambda s, k: episode(s, k, 0.5)))(starts, keys))
-    np.testing.assert_allclose(exact, best, atol=1e-4)
     act = np.asarray(starts.active)
-    assert (noisy[act] < best[act] - 1e-4).mean() > 0.9 and (noisy <= best + 1e-4).all()
-    assert best[act].min() < -1.0 and best[act].max() > -0.5  # varied starts
+    exact, noisy = ((x * act).sum(1) / act.sum(1) for x in (exact, noisy))
+    np.testing.assert_allclose(exact, best, atol=1e-4)
+    assert (noisy < best - 1e-4).mean() > 0.9 and (noisy <= best + 1e-4).all()
+    assert best.min() < -1.0 and best.max() > -0.5  # varied starts
 
 
 @pytest.mark.parametrize("bad, field", [

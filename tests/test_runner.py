@@ -95,8 +95,13 @@ def _quiet():
         yield
 
 
-def test_toy_trainer_is_a_trainer():
-    assert isinstance(LinReg(), Trainer)
+def test_the_runner_takes_any_object_with_the_protocols_init_and_update():
+    from jaxmarl_lab.learners.protocol import Trainer as LearnerProtocol
+
+    assert Trainer is LearnerProtocol  # the runner's Trainer is the learner protocol
+    toy = LinReg()
+    assert all(hasattr(toy, a) for a in ("num_updates", "steps_per_update", "init", "update"))
+    assert not isinstance(toy, Trainer)  # no act, info, greedy_returns: the runs below need none of them
 
 
 def test_chunked_run_equals_one_call():

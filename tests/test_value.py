@@ -87,7 +87,7 @@ def two_step_runs():
 @pytest.mark.parametrize("algo", ["qmix", "vdn", "dqn", "manager"])
 def test_two_step_reaches_the_optimum(two_step_runs, algo):
     tr, state, metrics, ret = two_step_runs(algo)
-    assert tr.base.optimal_return == 8.0
+    assert float(tr.base.optimal_return(tr.base.init_state(jax.random.key(0)))) == 8.0
     np.testing.assert_array_equal(ret, 8.0)  # both seeds, every greedy episode
     assert {"loss", "q", "return", "episodes", "epsilon"} <= set(metrics)
     for v in metrics.values():
@@ -117,7 +117,7 @@ def test_goal_single_agent_dqn_walks_straight_to_the_goal():
     got = np.asarray(jax.jit(lambda p, k: tr.greedy_returns(p, k, episodes))(state.params, key))
     starts = jax.vmap(env.init_state)(jax.random.split(key, episodes))
     assert (np.asarray(starts.n_agents) == 1).all()
-    best = np.asarray(jax.vmap(env.optimal_returns)(starts)).sum(-1)  # one agent: the per-agent mean
+    best = np.asarray(jax.vmap(env.optimal_return)(starts))  # the per-agent mean (one agent)
     assert best.min() > 0.5 and len(np.unique(best)) > 3  # varied starts, all reachable in time
     hit = np.isclose(got, best, atol=1e-5)
     assert hit.mean() >= 0.95, f"greedy == optimal on only {hit.mean():.1%} of episodes"

@@ -26,7 +26,11 @@ How the JaxMARL API maps onto ours:
   does not say which it was). ``split_time_limit=False``, or an env without that counter,
   reports every end as ``terminated``, which is what JaxMARL's own baselines learn from.
   (MPE: ``done = step >= max_steps`` is evaluated before the step counter increments, so
-  an MPE episode lasts ``max_steps + 1 = 26`` steps, all of them truncated);
+  an MPE episode lasts ``max_steps + 1 = 26`` steps, all of them truncated). The env's own
+  value is ``jaxmarl_max_steps``; the protocol's ``max_steps`` is None, since what a
+  JaxMARL ``max_steps`` bounds differs between its envs;
+* metadata: ``agent_range`` is ``(n_max, n_max)``; no observation channel names, no
+  positions, no known optimal return;
 * resets: ``transition`` calls JaxMARL's ``step_env`` (no built-in auto-reset), so
   :class:`envs_jax.wrappers.AutoReset` resets with the env's own ``reset``;
 * ``info``: empty (JaxMARL's info dicts differ per env).
@@ -112,8 +116,10 @@ class JaxMARLEnv(Env):
         except NotImplementedError:
             self._avail = False
         self._own = np.arange(self.num_actions)[None, :] < np.asarray(sizes)[:, None]  # [n, A]
-        self.max_steps = getattr(env, "max_steps", None)
-        self.split_time_limit = bool(split_time_limit) and self.max_steps is not None and hasattr(inner, "step")
+        self.agent_range = (self.n_max, self.n_max)
+        self.jaxmarl_max_steps = getattr(env, "max_steps", None)
+        self.split_time_limit = (bool(split_time_limit) and self.jaxmarl_max_steps is not None
+                                 and hasattr(inner, "step"))
 
     # ----- pieces -------------------------------------------------------------------
     def _stack_obs(self, obs: dict) -> Array:
@@ -153,7 +159,7 @@ class JaxMARLEnv(Env):
         obs, inner, rewards, dones, _ = self.jaxmarl_env.step_env(key, state.inner, acts)
         done = jnp.asarray(dones["__all__"], bool)
         if self.split_time_limit:
-            truncated = done & (inner.step >= self.max_steps)
+            truncated = done & (inner.step >= self.jaxmarl_max_steps)
         else:
             truncated = jnp.asarray(False)
         reward = jnp.stack([jnp.asarray(rewards[a], jnp.float32) for a in self.agents])

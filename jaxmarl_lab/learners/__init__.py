@@ -1,6 +1,10 @@
 """Learners, one module per family (losses plus ``make_train``), and the dispatch by algorithm name.
 
     config = config_class("qmix")(algo="qmix", lr=1e-3); trainer = make_train(config, env)
+
+Every trainer follows the learner protocol, :class:`~jaxmarl_lab.learners.protocol.Trainer`
+(``init``, ``update``, ``train``, ``initial_carry``, ``act``, ``greedy_returns`` and its declared
+:class:`~jaxmarl_lab.learners.protocol.LearnerInfo`): callers need nothing else.
 """
 
 from __future__ import annotations
@@ -37,5 +41,5 @@ def config_class(algo: str) -> type:
 
 
 def make_train(config: Any, env: Any) -> Any:
-    """The trainer of ``config.algo`` on ``env`` (runner protocol: init, update, train)."""
+    """The trainer of ``config.algo`` on ``env`` (a :class:`~jaxmarl_lab.learners.protocol.Trainer`)."""
     return import_module(_FAMILIES[config.algo][0]).make_train(config, env)

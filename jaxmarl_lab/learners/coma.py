@@ -1,7 +1,7 @@
 """COMA: counterfactual multi-agent policy gradients (Foerster et al. 2018), pymarl's design, masked.
 
-``make_train(config, env)`` returns a :class:`COMATrainer` with the runner protocol
-(``init``, ``update``, ``train``), like the PPO and value learners. One update = an
+``make_train(config, env)`` returns a :class:`COMATrainer`, a learner of the protocol
+(:class:`~jaxmarl_lab.learners.protocol.Trainer`), like the PPO and value learners. One update = an
 on-policy rollout of ``rollout_len`` steps in ``num_envs`` envs, then ``critic_steps``
 full-rollout critic steps and one actor step (separate optimisers, as in pymarl).
 
@@ -44,9 +44,9 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners import evaluate
-from jaxmarl_lab.learners.common import clipped_optimizer
+from jaxmarl_lab.learners.common import TrainerBase, check_hp, clipped_optimizer, set_hyperparam
 from jaxmarl_lab.learners.onpolicy import masked_mean, mix_rewards, td_lambda_targets
+from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.networks.policy import Actor, QCritic
 
 ALGOS = ("coma",)
@@ -158,8 +158,11 @@ def actor_loss(logp_all: jax.Array, q: jax.Array, action: jax.Array, active: jax
                                  "advantage": masked_mean(jnp.abs(adv), active)}
 
 
-class COMATrainer:
+class COMATrainer(TrainerBase):
     """COMA bound to one world; see the module docstring."""
+
+    info = LearnerInfo(recurrent=False, slot_dependent=True, uses_state=True, action_specs=frozenset({"discrete"}))
+    """Feed-forward; the critic's input (others' actions, one-hot ids) is sized by ``n_max``; it reads the state."""
 
     def __init__(self, config: COMAConfig, env: Env):
         if not isinstance(env.action_spec, Discrete):
@@ -239,6 +242,7 @@ class COMATrainer:
     def init(self, key: jax.Array, hp: dict | None = None, params: Any = None) -> COMAState:
         """Runner state of one seed; ``hp`` overrides ``lr``/``critic_lr``/``gamma`` (traced); ``params`` continues."""
         cfg = self.config
+        check_hp(hp, ("lr", "critic_lr", "gamma"))
         hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "critic_lr": jnp.asarray(cfg.critic_lr, jnp.float32),
               **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
         k_a, k_c, k_env, key = jax.random.split(key, 4)
@@ -246,9 +250,8 @@ class COMATrainer:
         if params is None:
             params = {"actor": self.actor.init(k_a, self._prep(ts.obs[0])),
                       "critic": self.critic.init(k_c, jnp.zeros((self.n, self.critic_dim), jnp.float32))}
-        opt = {"actor": self.tx_actor.init(params["actor"]), "critic": self.tx_critic.init(params["critic"])}
-        opt["actor"][1].hyperparams["learning_rate"] = hp["lr"]
-        opt["critic"][1].hyperparams["learning_rate"] = hp["critic_lr"]
+        opt = {"actor": set_hyperparam(self.tx_actor.init(params["actor"]), learning_rate=hp["lr"]),
+               "critic": set_hyperparam(self.tx_critic.init(params["critic"]), learning_rate=hp["critic_lr"])}
         zero = jnp.zeros((), jnp.int32)
         return COMAState(params=params, target=params["critic"], opt=opt, env_state=env_state, ts=ts, key=key,
                          update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp)
@@ -349,23 +352,16 @@ class COMATrainer:
                    "episodes": n_done.astype(jnp.float32)}
         return s, {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
 
-    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[COMAState, dict]:
-        """The whole run of one seed as one scan."""
-        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
+    def initial_carry(self, lead: tuple[int, ...]) -> None:
+        """None: the actor is feed-forward."""
+        return None
 
-    def act(self, params, ts, key, greedy: bool = False):
-        """Actions ``[..., n]``: sampled from the policy (no epsilon), or its most likely ones."""
+    def act(self, params, ts, key: jax.Array, carry: Any = None, first: jax.Array | None = None, *,
+            greedy: bool = False) -> tuple[jax.Array, Any]:
+        """Actions ``[..., n]``: sampled from the policy (no epsilon), or its most likely ones (``greedy``);
+        the carry is passed on (feed-forward)."""
         logp = self.policy(params, ts.obs, ts.action_mask)
-        return (jnp.argmax(logp, -1) if greedy else jax.random.categorical(key, logp)).astype(jnp.int32)
-
-    def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
-        """Mean per-agent return ``[episodes]`` of episodes with the most likely actions (on ``env`` or the
-        training world), see :func:`jaxmarl_lab.learners.evaluate.greedy_returns`."""
-
-        def act(ts, k, carry, first):
-            return self.act(params, ts, k, True), carry
-
-        return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes)
+        return (jnp.argmax(logp, -1) if greedy else jax.random.categorical(key, logp)).astype(jnp.int32), carry
 
 
 def make_train(config: COMAConfig, env: Env) -> COMATrainer:

@@ -1,10 +1,18 @@
-"""Pieces shared by the learner families: the clipped, sweepable optimiser of the value learners and COMA."""
+"""Pieces shared by the learner families: the clipped, sweepable optimiser, setting its hyperparameters,
+the check of swept hyperparameters, and the protocol members written once (:class:`TrainerBase`)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import Any
+
+import jax
 import optax
 
-__all__ = ["clipped_optimizer"]
+from envs_jax.core import Env
+from jaxmarl_lab.learners import evaluate
+
+__all__ = ["TrainerBase", "check_hp", "clipped_optimizer", "set_hyperparam"]
 
 
 def clipped_optimizer(name: str, lr: float, max_grad_norm: float, *, rmsprop_decay: float,
@@ -12,8 +20,8 @@ def clipped_optimizer(name: str, lr: float, max_grad_norm: float, *, rmsprop_dec
     """``chain(clip_by_global_norm(max_grad_norm), inject_hyperparams(adam | rmsprop | radam)(learning_rate=lr, ...))``.
 
     ``name`` is ``"adam"`` or ``"radam"`` (optax's defaults) or ``"rmsprop"`` (``decay=rmsprop_decay``,
-    ``eps=rmsprop_eps``). The learning rate is a hyperparameter of the state,
-    ``opt_state[1].hyperparams["learning_rate"]``, where a traced (swept) value can be put.
+    ``eps=rmsprop_eps``). The learning rate is a hyperparameter of the state, where a traced (swept) value
+    can be put with :func:`set_hyperparam`.
     """
     if name == "adam":
         opt = optax.inject_hyperparams(optax.adam)(learning_rate=lr)
@@ -24,3 +32,40 @@ def clipped_optimizer(name: str, lr: float, max_grad_norm: float, *, rmsprop_dec
     else:
         raise ValueError(f"optimizer must be 'adam', 'rmsprop' or 'radam', got {name!r}")
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
+
+
+def set_hyperparam(opt_state: Any, **values: Any) -> Any:
+    """A copy of ``opt_state`` with the named injected hyperparameters (``optax.inject_hyperparams``) set,
+    wherever they are in the optimiser chain: ``set_hyperparam(opt, learning_rate=lr)``."""
+    try:
+        return optax.tree_utils.tree_set(opt_state, **values)
+    except KeyError:
+        raise ValueError(f"the optimiser state has no hyperparameter(s) {sorted(values)} to set "
+                         "(not built with optax.inject_hyperparams?)") from None
+
+
+def check_hp(hp: dict | None, allowed: Iterable[str]) -> None:
+    """Refuse (``ValueError``) swept hyperparameters a trainer does not trace."""
+    allowed = tuple(allowed)
+    unknown = sorted(set(hp or {}) - set(allowed))
+    if unknown:
+        names = allowed[0] if len(allowed) == 1 else f"{', '.join(allowed[:-1])} and {allowed[-1]}"
+        raise ValueError(f"hyperparameter(s) {unknown} cannot be swept (traced): only {names} can")
+
+
+class TrainerBase:
+    """The members of the learner protocol (:class:`~jaxmarl_lab.learners.protocol.Trainer`) that every
+    trainer shares: ``train`` on ``init``/``update`` and ``greedy_returns`` on ``act``/``initial_carry``.
+    A subclass sets ``num_updates`` and ``base`` (the world it was built for)."""
+
+    num_updates: int
+    base: Env
+
+    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[Any, dict]:
+        """The whole run of one seed as one scan: ``(final state, metrics [num_updates])``."""
+        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
+
+    def greedy_returns(self, params: Any, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
+        """Mean per-agent return ``[episodes]`` of greedy episodes (on ``env`` or the training world),
+        see :func:`jaxmarl_lab.learners.evaluate.trainer_returns`."""
+        return evaluate.trainer_returns(self, params, key, episodes, self.base if env is None else env)

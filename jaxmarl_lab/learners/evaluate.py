@@ -1,9 +1,11 @@
 """Evaluation shared by the learners: the returns of a batch of episodes played with a given policy.
 
     returns = greedy_returns(env, act, key, episodes)  # [episodes]
+    returns = trainer_returns(trainer, params, key, episodes, env)  # the trainer's greedy policy
 
 with ``act(ts, key, carry, first) -> (actions, carry)`` the (greedy) actions of a batch of
-time steps; the trainers' ``greedy_returns(params, key, episodes, env=None)`` methods wrap it.
+time steps; the trainers' ``greedy_returns(params, key, episodes, env=None)`` methods are
+:func:`trainer_returns`, built on the protocol's ``act`` and ``initial_carry``.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import jax.numpy as jnp
 from envs_jax.core import Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
 
-__all__ = ["Act", "default_cap", "greedy_returns"]
+__all__ = ["Act", "default_cap", "greedy_returns", "trainer_returns"]
 
 Act = Callable[[Any, jax.Array, Any, jax.Array], tuple[Any, Any]]
 
@@ -61,3 +63,14 @@ def greedy_returns(env: Env, act: Act, key: jax.Array, episodes: int, carry: Any
 
     init = (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key, carry, jnp.ones(episodes, bool))
     return jax.lax.while_loop(cond, body, init)[4]
+
+
+def trainer_returns(trainer: Any, params: Any, key: jax.Array, episodes: int, env: Env,
+                    cap: int | None = None) -> jax.Array:
+    """:func:`greedy_returns` of a trainer's greedy policy on ``env``: ``trainer.act(..., greedy=True)``
+    from ``trainer.initial_carry((episodes, env.n_max))`` (the slots of the test world)."""
+
+    def act(ts, k, carry, first):
+        return trainer.act(params, ts, k, carry, first, greedy=True)
+
+    return greedy_returns(env, act, key, episodes, trainer.initial_carry((episodes, env.n_max)), cap)

@@ -1,7 +1,7 @@
 """PPO with parameter sharing: IPPO (local critic) and MAPPO (centralised critic).
 
-``make_train(config, env)`` returns a :class:`PPOTrainer` with the runner protocol
-(``init``, ``update``, ``train``), so it shares the sweep, host loop, checkpoints and
+``make_train(config, env)`` returns a :class:`PPOTrainer`, a learner of the protocol
+(:class:`~jaxmarl_lab.learners.protocol.Trainer`), so it shares the sweep, host loop, checkpoints and
 CLI with the value learners. One update = a rollout of ``rollout_len`` steps in
 ``num_envs`` envs, GAE that bootstraps truncated episodes from their true last
 observation and stops at terminations and at agents that leave, then ``epochs``
@@ -57,7 +57,7 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env, mask_size
 from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners import evaluate
+from jaxmarl_lab.learners.common import TrainerBase, check_hp, set_hyperparam
 from jaxmarl_lab.learners.onpolicy import (
     RunningStats,
     denormalise,
@@ -69,6 +69,7 @@ from jaxmarl_lab.learners.onpolicy import (
     running_stats,
     update_stats,
 )
+from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.networks.policy import (
     NEG,
     Actor,
@@ -182,7 +183,7 @@ def masked_logits(logits, mask):
     return jnp.where(mask, logits, NEG)
 
 
-class PPOTrainer:
+class PPOTrainer(TrainerBase):
     """IPPO/MAPPO bound to one world; see the module docstring."""
 
     def __init__(self, config: PPOConfig, env: Env):
@@ -227,6 +228,16 @@ class PPOTrainer:
 
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                               optax.inject_hyperparams(make_opt)(learning_rate=cfg.lr))
+
+    @property
+    def info(self) -> LearnerInfo:
+        """Recurrent with ``recurrent="gru"``; tied to ``n_max`` by agent ids, or (MAPPO) by a global state
+        input, whose size may scale with the slots; MAPPO's critic reads the global state."""
+        cfg = self.config
+        mappo = cfg.algo == "mappo"
+        return LearnerInfo(recurrent=self.recurrent,
+                           slot_dependent=cfg.agent_id or (mappo and self.base.state_shape is not None),
+                           uses_state=mappo, action_specs=frozenset({"discrete", "box", "mixed"}))
 
     # ----- networks -------------------------------------------------------------------
     def _prep(self, obs):
@@ -307,8 +318,11 @@ class PPOTrainer:
         carry, v = self.critic.apply(params["critic"], carry, x[None], jnp.asarray(first)[None])
         return carry, (v[0] if raw else self._denorm_value(params, v[0]))
 
-    def initial_carry(self, lead: tuple[int, ...]) -> dict:
-        """Zero hidden states of the recurrent actor and critic for ``lead = (*batch, n)`` slots."""
+    def initial_carry(self, lead: tuple[int, ...]) -> dict | None:
+        """Zero hidden states of the recurrent actor and critic for ``lead = (*batch, n)`` slots (None for
+        feed-forward networks)."""
+        if not self.recurrent:
+            return None
         return {"actor": self.actor.initial_carry(lead), "critic": self.critic.initial_carry(lead)}
 
     @staticmethod
@@ -318,8 +332,10 @@ class PPOTrainer:
 
     # ----- runner protocol --------------------------------------------------------------
     def init(self, key: jax.Array, hp: dict | None = None, params: Any = None) -> PPOState:
-        """Runner state of one seed; ``hp`` overrides ``lr`` (traced); ``params`` continues from given weights."""
+        """Runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced); ``params`` continues from given
+        weights."""
         cfg = self.config
+        check_hp(hp, ("lr", "gamma"))
         hp = {"lr": jnp.asarray(cfg.lr, jnp.float32),
               **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
         k_a, k_c, k_env, key = jax.random.split(key, 4)
@@ -336,8 +352,7 @@ class PPOTrainer:
                 params = {"actor": self.actor.init(k_a, obs1), "critic": self.critic.init(k_c, crit1)}
         if (cfg.norm_obs or cfg.norm_value) and "norm" not in params:
             params = {**params, "norm": self.init_norm(ts)}
-        opt = self.tx.init(self.trained(params))
-        opt[1].hyperparams["learning_rate"] = hp["lr"]
+        opt = set_hyperparam(self.tx.init(self.trained(params)), learning_rate=hp["lr"])
         zero = jnp.zeros((), jnp.int32)
         hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
         first = jnp.ones(cfg.num_envs, bool) if self.recurrent else None
@@ -503,7 +518,7 @@ class PPOTrainer:
         if cfg.anneal_lr:
             # update_offset: where this trainer's updates start in a longer run (a curriculum stage)
             frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
-            s.opt[1].hyperparams["learning_rate"] = s.hp["lr"] * frac
+            s = s.replace(opt=set_hyperparam(s.opt, learning_rate=s.hp["lr"] * frac))
         key, sub = jax.random.split(s.key)
         params, opt, info = self.learn(s.params, s.opt, batch, sub)
         steps = s.steps + self.steps_per_update
@@ -512,32 +527,21 @@ class PPOTrainer:
         metrics.update({"return": mean_ret, "episodes": n_done.astype(jnp.float32)})
         return s, metrics
 
-    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[PPOState, dict]:
-        """The whole run of one seed as one scan."""
-        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
-
-    def act(self, params, ts, key, greedy: bool = False, carry=None, first=None):
-        """Actions for the world (Box leaves clipped to their bounds): sampled, or the argmax / mean.
-        Recurrent: give the actor's ``carry`` and the ``first`` flags; returns ``(actions, carry)``."""
+    def act(self, params, ts, key: jax.Array, carry: Any = None, first: jax.Array | None = None, *,
+            greedy: bool = False) -> tuple[Any, Any]:
+        """Actions for the world (Box leaves clipped to their bounds): sampled, or the argmax / mean
+        (``greedy``), and the new carry. Recurrent: the actor steps from ``carry["actor"]`` (default
+        :meth:`initial_carry`), reset where ``first`` (default all True); the critic's carry is passed on."""
         if self.recurrent:
-            carry, dist = self.policy_step(params, carry, ts.obs, ts.action_mask, first)
+            if carry is None:
+                carry = self.initial_carry(ts.active.shape)
+            if first is None:
+                first = jnp.ones(ts.active.shape[:-1], bool)
+            h_a, dist = self.policy_step(params, carry["actor"], ts.obs, ts.action_mask, first)
+            carry = {**carry, "actor": h_a}
         else:
             dist = self.policy(params, ts.obs, ts.action_mask)
-        action = clip_to_spec(self.spec, mode(dist) if greedy else sample(dist, key))
-        return (action, carry) if self.recurrent else action
-
-    def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
-        """Mean per-agent return ``[episodes]`` of episodes with the most likely actions (on ``env`` or the
-        training world; recurrent actors carry their hidden state), see
-        :func:`jaxmarl_lab.learners.evaluate.greedy_returns`."""
-
-        def act(ts, k, carry, first):
-            if self.recurrent:
-                return self.act(params, ts, k, True, carry, first)
-            return self.act(params, ts, k, True), carry
-
-        carry = self.actor.initial_carry((episodes, self.n)) if self.recurrent else None
-        return evaluate.greedy_returns(env if env is not None else self.base, act, key, episodes, carry)
+        return clip_to_spec(self.spec, mode(dist) if greedy else sample(dist, key)), carry
 
 
 def make_train(config: PPOConfig, env: Env) -> PPOTrainer:

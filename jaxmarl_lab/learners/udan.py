@@ -62,13 +62,14 @@ whatever the world draws per episode; every shape depends only on ``n_max``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 import optax
 
 from envs_jax.core import Env
+from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.learners.value import ValueConfig, ValueTrainer, epsilon_greedy, shifted_ok
 from jaxmarl_lab.networks.udan import (
     StatelessMixer,
@@ -126,6 +127,12 @@ class UDANConfig(ValueConfig):
 
 class UDANTrainer(ValueTrainer):
     """GCTDE-UDAN bound to one world; see the module docstring. Same protocol as every trainer."""
+
+    @property
+    def info(self) -> LearnerInfo:
+        """Recurrent, no parameter tied to ``n_max`` (no agent ids, a state-free mixer), no global state."""
+        return LearnerInfo(recurrent=True, slot_dependent=False, uses_state=False,
+                           action_specs=frozenset({"discrete"}))
 
     def __init__(self, config: UDANConfig, env: Env):
         super().__init__(config, env)
@@ -192,14 +199,15 @@ class UDANTrainer(ValueTrainer):
         q = self._net(params, UDANNet.q, e, self._talk(params, e, members, valid))
         return q, {"lstm": lstm, "members": members, "valid": valid, "age": age}
 
-    def act(self, params, ts, key, eps, hidden=None, first=None):
+    def explore(self, params, ts, key: jax.Array, eps, carry: Any = None, first: jax.Array | None = None
+                ) -> tuple[jax.Array, dict]:
         """Epsilon-greedy legal actions ``[E, n]`` with communication, and the new carry."""
-        if hidden is None:
-            hidden = self.initial_carry(ts.active.shape)
+        if carry is None:
+            carry = self.initial_carry(ts.active.shape)
         if first is None:
             first = jnp.ones(ts.active.shape[:-1], bool)
-        q, hidden = self.forward(params, ts, hidden, first)
-        return epsilon_greedy(key, q, ts.action_mask, eps), hidden
+        q, carry = self.forward(params, ts, carry, first)
+        return epsilon_greedy(key, q, ts.action_mask, eps), carry
 
     def _extra(self, ts, nxt, hidden):
         return {"members": hidden["members"], "valid": hidden["valid"], "pos": ts.pos,

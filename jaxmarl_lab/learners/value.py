@@ -1,13 +1,15 @@
 """The value-based family on one core: independent DQN / Double DQN, VDN, QMIX and the
 takeout paper's centralised manager DQN.
 
-``make_train(config, env)`` returns a :class:`ValueTrainer` with pure ``init(key)`` and
+``make_train(config, env)`` returns a :class:`ValueTrainer`, a learner of the protocol
+(:class:`~jaxmarl_lab.learners.protocol.Trainer`): pure ``init(key)`` and
 ``update(state)``; ``trainer.train(key)`` is the whole run as one ``lax.scan``, so
 ``jax.jit(jax.vmap(trainer.train))(keys)`` trains many seeds in one call, and the host
 loop (:mod:`jaxmarl_lab.runner`) runs the same ``update`` in jitted chunks.
 
 One update = a rollout of ``rollout_len`` steps in ``num_envs`` parallel envs with
-epsilon-greedy acting, the transitions added to a flashbax item buffer (observations
+epsilon-greedy acting (:meth:`ValueTrainer.explore` with the scheduled epsilon; the protocol's
+``act`` is the greedy policy, or epsilon ``eps_end``), the transitions added to a flashbax item buffer (observations
 kept in the world's dtype, ``uint8`` for grids), then ``grad_steps`` gradient steps on
 sampled batches and a target update (hard every ``target_update`` updates when it is
 > 1, soft with ``tau = target_update`` when <= 1).
@@ -49,9 +51,9 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners import evaluate
-from jaxmarl_lab.learners.common import clipped_optimizer
+from jaxmarl_lab.learners.common import TrainerBase, check_hp, clipped_optimizer, set_hyperparam
 from jaxmarl_lab.learners.onpolicy import masked_mean
+from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
 from jaxmarl_lab.networks.agents import ID_AT, INITS
 from jaxmarl_lab.networks.torsos import torso_kind
@@ -192,7 +194,7 @@ class ValueState:
     first: jax.Array  # [E] the current obs starts an episode
 
 
-class ValueTrainer:
+class ValueTrainer(TrainerBase):
     """A value-based learner bound to one world; see the module docstring."""
 
     def __init__(self, config: ValueConfig, env: Env):
@@ -231,6 +233,15 @@ class ValueTrainer:
         self.buffer = fbx.make_item_buffer(max_length=items, min_length=cfg.batch_size,
                                            sample_batch_size=cfg.batch_size, add_sequences=True)
 
+    @property
+    def info(self) -> LearnerInfo:
+        """Recurrent with ``recurrent`` set; tied to ``n_max`` by agent ids, per-agent networks, the manager's
+        joint layers or QMIX's mixer; QMIX reads the global state."""
+        cfg = self.config
+        slots = cfg.agent_id or not cfg.share_params or cfg.algo in ("manager", "qmix")
+        return LearnerInfo(recurrent=self.recurrent, slot_dependent=slots, uses_state=cfg.algo == "qmix",
+                           action_specs=frozenset({"discrete"}))
+
     # ----- networks ---------------------------------------------------------------
     def _prep(self, obs):
         return obs.astype(jnp.float32) * self.base.obs_scale
@@ -264,9 +275,7 @@ class ValueTrainer:
         """The whole runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced, for sweeps);
         ``params`` continues from given weights (e.g. the previous stage of a curriculum)."""
         cfg = self.config
-        unknown = sorted(set(hp or {}) - {"lr", "gamma"})
-        if unknown:
-            raise ValueError(f"hyperparameter(s) {unknown} cannot be swept (traced): only lr and gamma can")
+        check_hp(hp, ("lr", "gamma"))
         hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "gamma": jnp.asarray(cfg.gamma, jnp.float32),
               **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
         k_net, k_mix, k_env, key = jax.random.split(key, 4)
@@ -274,8 +283,7 @@ class ValueTrainer:
         hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
         if params is None:
             params = self.init_params(k_net, k_mix, jax.tree.map(lambda x: x[0], ts))
-        opt = self.tx.init(params)
-        opt[1].hyperparams["learning_rate"] = hp["lr"]
+        opt = set_hyperparam(self.tx.init(params), learning_rate=hp["lr"])
         first = jnp.ones(cfg.num_envs, bool)
         example = jax.tree.map(lambda x: x[0], self._transition(ts, jnp.zeros((cfg.num_envs, self.n), jnp.int32),
                                                                 ts, first, hidden))
@@ -288,9 +296,9 @@ class ValueTrainer:
                           key=key, update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp,
                           hidden=hidden, first=first)
 
-    def initial_carry(self, lead: tuple[int, ...]):
-        """The recurrent agents' zero carry for ``lead = (*batch, n)`` slots."""
-        return self.net.initial_carry(lead)
+    def initial_carry(self, lead: tuple[int, ...]) -> Any:
+        """The recurrent agents' zero carry for ``lead = (*batch, n)`` slots (None for feed-forward agents)."""
+        return self.net.initial_carry(lead) if self.recurrent else None
 
     def init_params(self, k_net: jax.Array, k_mix: jax.Array, ts) -> dict:
         """Fresh network parameters (agents from ``k_net``, mixer from ``k_mix``) from one env's time step."""
@@ -314,14 +322,25 @@ class ValueTrainer:
             return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
         return cfg.eps_start * (cfg.eps_end / max(cfg.eps_start, 1e-8)) ** frac
 
-    def act(self, params, ts, key, eps, hidden=None, first=None):
-        """Epsilon-greedy legal actions ``[E, n]`` (and the new carry of recurrent agents)."""
+    def explore(self, params, ts, key: jax.Array, eps, carry: Any = None, first: jax.Array | None = None
+                ) -> tuple[jax.Array, Any]:
+        """Epsilon-greedy legal actions ``[E, n]`` and the new carry (None for feed-forward agents); the
+        recurrent agents need ``carry`` and ``first``."""
         if self.recurrent:
-            hidden, q = self.q_step(params, hidden, ts.obs, first)
+            carry, q = self.q_step(params, carry, ts.obs, first)
         else:
             q = self.q_values(params, ts.obs, ts.active)
-        action = epsilon_greedy(key, q, ts.action_mask, eps)
-        return (action, hidden) if self.recurrent else action
+        return epsilon_greedy(key, q, ts.action_mask, eps), carry
+
+    def act(self, params, ts, key: jax.Array, carry: Any = None, first: jax.Array | None = None, *,
+            greedy: bool = False) -> tuple[jax.Array, Any]:
+        """The protocol's acting: :meth:`explore` with epsilon 0 (``greedy``) or ``eps_end``, from
+        :meth:`initial_carry` when ``carry`` is None, every observation first when ``first`` is None."""
+        if carry is None:
+            carry = self.initial_carry(ts.active.shape)
+        if first is None:
+            first = jnp.ones(ts.active.shape[:-1], bool)
+        return self.explore(params, ts, key, 0.0 if greedy else self.config.eps_end, carry, first)
 
     def _transition(self, ts, action, nxt, first, hidden=None) -> Transition:
         final = nxt.info["final"]
@@ -339,11 +358,7 @@ class ValueTrainer:
         def step(carry, key):
             env_state, ts, hidden, first = carry
             k_act, k_env = jax.random.split(key)
-            eps = self.epsilon(s.steps)
-            if self.recurrent:
-                action, hidden = self.act(s.params, ts, k_act, eps, hidden, first)
-            else:
-                action = self.act(s.params, ts, k_act, eps)
+            action, hidden = self.explore(s.params, ts, k_act, self.epsilon(s.steps), hidden, first)
             env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
             ep = nxt.info["episode"]
             out = (self._transition(ts, action, nxt, first, hidden), ep["done"], ep["mean_return"])
@@ -429,7 +444,7 @@ class ValueTrainer:
         cfg = self.config
         if cfg.anneal_lr:  # linear to 0 over this trainer's updates, from the state's (maybe swept) lr
             frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
-            s.opt[1].hyperparams["learning_rate"] = s.hp["lr"] * frac
+            s = s.replace(opt=set_hyperparam(s.opt, learning_rate=s.hp["lr"] * frac))
         s, trans, mean_ret, n_done = self._rollout(s)
         buffer = self.buffer.add(s.buffer, trans)
         steps = s.steps + self.steps_per_update
@@ -462,24 +477,6 @@ class ValueTrainer:
                    "return": mean_ret, "episodes": n_done.astype(jnp.float32),
                    "epsilon": self.epsilon(steps).astype(jnp.float32)}
         return s, metrics
-
-    def train(self, key: jax.Array, hp: dict | None = None) -> tuple[ValueState, dict]:
-        """The whole run of one seed as one scan: ``(final state, metrics [num_updates])``."""
-        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
-
-    # ----- evaluation ---------------------------------------------------------------
-    def greedy_returns(self, params, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
-        """Mean per-agent return ``[episodes]`` of greedy episodes (on ``env`` or the training world),
-        see :func:`jaxmarl_lab.learners.evaluate.greedy_returns`."""
-
-        def act(ts, k, hidden, first):
-            if self.recurrent:
-                return self.act(params, ts, k, 0.0, hidden, first)
-            return self.act(params, ts, k, 0.0), hidden
-
-        env = env if env is not None else self.base
-        hidden = self.initial_carry((episodes, env.n_max)) if self.recurrent else None  # slots of the test world
-        return evaluate.greedy_returns(env, act, key, episodes, hidden)
 
 
 def shifted_ok(first: jax.Array, terminated: jax.Array) -> jax.Array:

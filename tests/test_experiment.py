@@ -1,18 +1,18 @@
-"""The flagship experiment (Table II of the GCTDE-UDAN paper) on its smoke profile: every file is
-written, the CSV has one row per model and test, the returns are finite, the markdown table carries
-the paper's numbers; bad arguments raise ``ValueError`` before anything trains. Resuming: every
-finished run is saved under ``<out>/runs/``, a second invocation reuses them all (nothing trains,
-same files), runs trained in pieces give the same table as all at once, saved runs made with other
-test settings are evaluated again without training, and saved runs made with other training
-settings are an error unless ``--fresh``."""
+"""The experiment framework on the flagship declaration (Table II of the GCTDE-UDAN paper) at its smoke
+profile: every file is written, the CSV has one row per model and test, the returns are finite, the
+markdown table carries the paper's numbers; bad arguments raise ``ValueError`` before anything trains.
+Resuming: every finished run is saved under ``<out>/runs/``, a second invocation reuses them all
+(nothing trains, same files), runs trained in pieces give the same table as all at once, saved runs
+made with other test settings are evaluated again without training, and saved runs made with other
+training settings are an error unless ``--fresh``. ``exp list`` finds the declaration."""
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import jax
@@ -21,23 +21,30 @@ import pytest
 from PIL import Image
 from rich.console import Console
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `experiments` lives at the repo root
+from jaxmarl_lab.experiment import cli, engine, outputs, programs, registry, store
+from jaxmarl_lab.learners import algorithms
 
-from experiments import udan_pursuit as exp  # noqa: E402
-from jaxmarl_lab.learners import algorithms  # noqa: E402
+EXP = registry.get("pursuit")
+from experiments import udan_pursuit as decl  # noqa: E402  (importable once the registry has put the repo on the path)
 
+SILENT = "8-20 silent"
+SMOKE = EXP.profiles["smoke"]
 # one algorithm per family (the value core, COMA's policy gradient, GCTDE-UDAN): DQN and VDN take
-# QMIX's path through the script, and every training program is one more compile (~10 s) in CI
+# QMIX's path, and every training program is one more compile (~10 s) in CI
 ALGOS = [a for a in ("qmix", "coma", "udan") if a in algorithms()]
-SEEDS = exp.PROFILES["smoke"].seeds
+SEEDS = SMOKE.seeds
 NAMES = [f"{a}_{'8-20' if a == 'udan' else '10'}" for a in ALGOS]  # the runs' directories under <out>/runs
+
+
+def _main(argv: list[str], console: Console) -> dict:
+    return cli.run(EXP, argv, console)
 
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp_pursuit")
-    summary = exp.main(["--profile", "smoke", "--algos", ",".join(ALGOS), "--out", str(out)],
-                       console=Console(file=io.StringIO(), width=120))
+    summary = _main(["--profile", "smoke", "--algos", ",".join(ALGOS), "--out", str(out)],
+                    console=Console(file=io.StringIO(), width=120))
     return out, summary
 
 
@@ -72,11 +79,11 @@ def test_csv_has_a_row_per_model_and_test(smoke):
         for train in counts:
             for seed in range(SEEDS):
                 assert (algo, train, seed, "8-20") in keys, (algo, train, seed)
-    tests = exp.PROFILES["smoke"].tests
+    tests = SMOKE.tests
     if "udan" in ALGOS:  # UDAN is always trained so that it can be tested on more than 20 wolves
         assert all(("udan", "8-20", s, t) in keys for s in range(SEEDS) for t in tests)
-    assert {r["test"] for r in rows} <= {*tests, exp.SILENT} and "8-20" in tests
-    assert all(int(r["episodes"]) == exp.PROFILES["smoke"].eval_episodes for r in rows)
+    assert {r["test"] for r in rows} <= {*tests, SILENT} and "8-20" in tests
+    assert all(int(r["episodes"]) == SMOKE.eval_episodes for r in rows)
 
 
 def test_returns_are_finite(smoke):
@@ -90,8 +97,8 @@ def test_returns_are_finite(smoke):
 
 def test_communicating_runs_are_also_tested_with_every_code_0(smoke):
     out, summary = smoke
-    rows = [r for r in csv.DictReader((out / "results.csv").open()) if r["test"] == exp.SILENT]
-    talking = {r["algo"] for r in summary["results"] if exp.silenced(exp._config(r["algo"], exp.PROFILES["smoke"], {}))}
+    rows = [r for r in csv.DictReader((out / "results.csv").open()) if r["test"] == SILENT]
+    talking = {r["algo"] for r in summary["results"] if decl.silenced(engine.learner(EXP, r["algo"], SMOKE, {}))}
     assert {r["algo"] for r in rows} == talking and len(rows) == SEEDS * len(talking)
     if "udan" in ALGOS:
         assert talking == {"udan"}
@@ -102,17 +109,15 @@ def test_communicating_runs_are_also_tested_with_every_code_0(smoke):
 
 
 def test_reevaluation_of_the_saved_runs_reproduces_their_test_and_takes_other_episodes(smoke):
-    from experiments import reevaluate
-
     out, summary = smoke
-    profile = exp.PROFILES["smoke"]
-    same = reevaluate.main(["--out", str(out), "--profile", "smoke", "--episodes", str(profile.eval_episodes),
-                            "--seed", str(exp.episode_seed("8-20"))],
-                           console=Console(file=io.StringIO(), width=120))
+    profile = SMOKE
+    same = cli.main(["reevaluate", "pursuit", "--out", str(out), "--profile", "smoke", "--episodes",
+                     str(profile.eval_episodes), "--seed", str(EXP.test("8-20").seed)],
+                    console=Console(file=io.StringIO(), width=120))
     key = lambda r: (r["algo"], r["train"], int(r["seed"]), r["test"])  # noqa: E731
-    saved = {key(r): r["return"] for r in summary["results"] if r["test"] in ("8-20", exp.SILENT)}
+    saved = {key(r): r["return"] for r in summary["results"] if r["test"] in ("8-20", SILENT)}
     assert {key(r): r["return"] for r in same} == pytest.approx(saved, abs=1e-5)  # the experiment's own test
-    other = reevaluate.reevaluate(out, "smoke", episodes=3, seed=7, console=Console(file=io.StringIO()))
+    other = engine.reevaluate(EXP, out, "smoke", episodes=3, seed=7, console=Console(file=io.StringIO()))
     assert {key(r) for r in other} == set(saved) and all(r["episodes"] == 3 for r in other)
     assert (out / f"reevaluation_{profile.eval_episodes}x10000.csv").is_file()
 
@@ -120,19 +125,19 @@ def test_reevaluation_of_the_saved_runs_reproduces_their_test_and_takes_other_ep
 def test_only_communicating_learners_are_silenced():
     if "udan" not in algorithms():
         pytest.skip("udan is not registered")
-    cfg = exp._config("udan", exp.PROFILES["smoke"], {})
-    quiet = exp.silenced(cfg)
-    assert quiet is not None and not quiet.communicate and exp.silenced(quiet) is None
-    assert exp.silenced(exp._config("qmix", exp.PROFILES["smoke"], {})) is None  # no codes to silence
+    cfg = engine.learner(EXP, "udan", SMOKE, {})
+    quiet = decl.silenced(cfg)
+    assert quiet is not None and not quiet.communicate and decl.silenced(quiet) is None
+    assert decl.silenced(engine.learner(EXP, "qmix", SMOKE, {})) is None  # no codes to silence
 
 
 def test_table_has_the_paper_numbers(smoke):
     out, _ = smoke
     text = (out / "table.md").read_text()
-    for values in exp.PAPER.values():
+    for values in decl.PAPER.values():
         for v in values.values():
             assert f"| {v:g} |" in text, v
-    for name in exp.NAMES.values():
+    for name in [a.label for a in EXP.algos]:
         assert f"| {name} |" in text
     assert "43.98" in text and "71" in text and "-0.71" in text
     # ours: mean +- std over seeds in the trained columns
@@ -140,7 +145,7 @@ def test_table_has_the_paper_numbers(smoke):
 
 
 def test_table_rows_without_results_still_show_the_paper():
-    rows = exp.table_rows([])
+    rows = outputs.table_rows(EXP, [])
     flat = " ".join(" ".join(r) for r in rows)
     for v in ("8.5", "7.91", "6.26", "-0.71", "-0.68", "-0.73", "7.5", "14.32", "3.03", "43.98", "46.18", "34.35",
               "71"):
@@ -150,9 +155,9 @@ def test_table_rows_without_results_still_show_the_paper():
 @pytest.mark.parametrize("argv, match", [
     (["--algos", "dqn,foo"], "unknown algo"),
     (["--algos", ""], "no algorithm"),
-    (["--counts", "0"], "bad wolf count"),
-    (["--counts", "10,21"], "bad wolf count"),
-    (["--counts", "ten"], "bad wolf count"),
+    (["--train", "0"], "bad wolf count"),
+    (["--train", "10,21"], "bad wolf count"),
+    (["--train", "ten"], "bad wolf count"),
     (["--seeds", "0"], "--seeds"),
     (["--episodes", "0"], "--episodes"),
     (["--set", "no_such_option=1"], "no learner option"),
@@ -160,24 +165,24 @@ def test_table_rows_without_results_still_show_the_paper():
 ])
 def test_bad_arguments_raise_value_error(argv, match, tmp_path):
     with pytest.raises(ValueError, match=match):
-        exp.main(["--profile", "smoke", "--out", str(tmp_path), *argv], console=Console(file=io.StringIO()))
+        _main(["--profile", "smoke", "--out", str(tmp_path), *argv], console=Console(file=io.StringIO()))
     assert not any(tmp_path.iterdir())  # nothing ran, nothing written
 
 
 def test_missing_udan_is_reported_and_skipped():
     buf = io.StringIO()
     baselines = ["dqn", "vdn", "qmix", "coma"]
-    assert exp.parse_algos("qmix,udan,dqn", available=baselines, console=Console(file=buf)) == ["dqn", "qmix"]
+    assert engine.parse_algos(EXP, "qmix,udan,dqn", available=baselines, console=Console(file=buf)) == ["dqn", "qmix"]
     assert "udan is not available" in buf.getvalue()
     with pytest.raises(ValueError, match="none of the requested"):
-        exp.parse_algos("udan", available=baselines, console=Console(file=io.StringIO()))
-    assert exp.parse_algos(None, available=baselines) == baselines
+        engine.parse_algos(EXP, "udan", available=baselines, console=Console(file=io.StringIO()))
+    assert engine.parse_algos(EXP, None, available=baselines) == baselines
 
 
 def test_set_targets_one_algorithm_or_every_one_that_has_the_option():
-    sets = exp.parse_sets(["lr=1e-3", "coma:critic_hidden=32"], ["dqn", "coma"])
+    sets = engine.parse_sets(EXP, ["lr=1e-3", "coma:critic_hidden=32"], ["dqn", "coma"])
     assert sets == {"dqn": {"lr": 1e-3}, "coma": {"lr": 1e-3, "critic_hidden": 32}}
-    assert exp.parse_sets(["rollout_len=5"], ["qmix"]) == {"qmix": {"rollout_len": 5}}
+    assert engine.parse_sets(EXP, ["rollout_len=5"], ["qmix"]) == {"qmix": {"rollout_len": 5}}
 
 
 # ----------------------------------------------------------------------------------------------- resuming
@@ -185,7 +190,7 @@ def test_set_targets_one_algorithm_or_every_one_that_has_the_option():
 
 def _run(out: Path, *argv: str) -> tuple[dict, str]:
     buf = io.StringIO()
-    summary = exp.main(["--profile", "smoke", "--out", str(out), *argv], console=Console(file=buf, width=200))
+    summary = _main(["--profile", "smoke", "--out", str(out), *argv], console=Console(file=buf, width=200))
     return summary, buf.getvalue()
 
 
@@ -212,11 +217,11 @@ def test_every_finished_run_is_saved(smoke):
     rows = list(csv.DictReader((out / "results.csv").open()))
     for name in NAMES:
         d = out / "runs" / name
-        assert all((d / f).is_file() for f in exp.RUN_FILES), name
+        assert all((d / f).exists() for f in store.RUN_FILES), name
         meta = json.loads((d / "run.json").read_text())
         cfg = meta["config"]
-        assert cfg["profile"] == "smoke" and cfg["seeds"] == SEEDS and cfg["tests"] == list(exp.PROFILES["smoke"].tests)
-        assert cfg["learner"]["algo"] == meta["algo"] and cfg["world"] == exp.PROFILES["smoke"].world
+        assert cfg["profile"] == "smoke" and cfg["seeds"] == SEEDS and cfg["tests"] == list(SMOKE.tests)
+        assert cfg["learner"]["algo"] == meta["algo"] and cfg["world"] == SMOKE.world
         assert {"compile_s", "train_s", "env_steps_per_s", "eval_s", "wall_s"} <= set(meta["timing"])
         assert list(csv.DictReader((d / "results.csv").open())) == [r for r in rows if
                                                                     f"{r['algo']}_{r['train']}" == name]
@@ -231,7 +236,7 @@ def test_a_second_invocation_reuses_every_run(smoke, tmp_path, monkeypatch):
     again = tmp_path / "again"
     shutil.copytree(out, again)
     for name in ("train_program", "run_training", "eval_program", "run_eval"):
-        monkeypatch.setattr(exp, name, _no_training)
+        monkeypatch.setattr(engine, name, _no_training)
     summary, text = _run(again, "--algos", ",".join(ALGOS))
     assert sorted(summary["reused"]) == sorted(NAMES) and all(st == "done" for _, _, st in summary["runs"])
     assert text.count(": reused (") == len(ALGOS) and f"{len(ALGOS)} of them finished earlier" in text
@@ -266,30 +271,28 @@ def test_other_settings_are_an_error_unless_fresh(smoke, tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=r"qmix_10: learner\.lr"):  # a saved run outside --algos: --set reaches it
         _run(d, "--algos", "coma", "--set", "lr=1e-3")
     assert (d / "runs" / "qmix_10" / "run.json").is_file()  # nothing discarded
-    monkeypatch.setattr(exp, "train_program", _no_training)
+    monkeypatch.setattr(engine, "train_program", _no_training)
     with pytest.raises(_Trained):  # --fresh: no error, the saved runs are gone and QMIX trains again
         _run(d, "--algos", "qmix", "--set", "qmix:lr=1e-3", "--fresh", "--no-gif")
     assert not (d / "runs").exists()
 
 
 def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smoke, tmp_path, monkeypatch):
-    from experiments import reevaluate
-
     out, first = smoke
     d = tmp_path / "retest"
     _copy_runs(out, d, NAMES)
     for name in ("train_program", "run_training"):
-        monkeypatch.setattr(exp, name, _no_training)
+        monkeypatch.setattr(engine, name, _no_training)
     summary, text = _run(d, "--algos", ",".join(ALGOS), "--episodes", "3", "--no-gif")
     assert sorted(summary["reused"]) == sorted(NAMES) and text.count("evaluating again (eval_episodes") == len(ALGOS)
     rows = summary["results"]
     assert rows and all(r["episodes"] == 3 for r in rows)
     assert {(r["algo"], r["test"]) for r in rows} == {(r["algo"], r["test"]) for r in first["results"]}
     # the 8-20 test (and with every code 0) of a run trained now: what the re-evaluation tool reproduces
-    fresh = reevaluate.reevaluate(d, "smoke", episodes=3, seed=exp.episode_seed("8-20"),
-                                  console=Console(file=io.StringIO()))
+    fresh = engine.reevaluate(EXP, d, "smoke", episodes=3, seed=EXP.test("8-20").seed,
+                              console=Console(file=io.StringIO()))
     key = lambda r: (r["algo"], r["train"], int(r["seed"]), r["test"])  # noqa: E731
-    assert {key(r): r["return"] for r in rows if r["test"] in ("8-20", exp.SILENT)} == pytest.approx(
+    assert {key(r): r["return"] for r in rows if r["test"] in ("8-20", SILENT)} == pytest.approx(
         {key(r): r["return"] for r in fresh}, abs=1e-5)
     for name in NAMES:  # saved with the new test settings, the training and its timings kept
         meta = json.loads((d / "runs" / name / "run.json").read_text())
@@ -299,7 +302,7 @@ def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smok
         assert meta["timing"]["train_s"] == old["timing"]["train_s"] and meta["versions"] == old["versions"]
         assert meta["timing"]["wall_s"] > meta["timing"]["train_s"]
     for name in ("eval_program", "run_eval", "evaluate"):  # the same command again evaluates nothing
-        monkeypatch.setattr(exp, name, _no_training)
+        monkeypatch.setattr(engine, name, _no_training)
     again, text = _run(d, "--algos", ",".join(ALGOS), "--episodes", "3", "--no-gif")
     assert "evaluating again" not in text and again["table"] == summary["table"]
 
@@ -310,20 +313,21 @@ def test_more_seeds_train_only_the_missing_ones(smoke, tmp_path, monkeypatch):
     d = tmp_path / "more"
     _copy_runs(out, d, [name])
     calls = []
-    real = exp.train_program
-    monkeypatch.setattr(exp, "train_program", lambda *a: calls.append(a[1:]) or real(*a))
+    real = engine.train_program
+    monkeypatch.setattr(engine, "train_program", lambda *a: calls.append(a[1:3]) or real(*a))
     summary, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{SEEDS + 1}", "--no-gif")
     assert calls == [(1, SEEDS)] and f"1 more seed(s), {SEEDS}-{SEEDS}" in text  # seed SEEDS only
     meta = json.loads((d / "runs" / name / "run.json").read_text())
     old = json.loads((out / "runs" / name / "run.json").read_text())
     assert meta["config"]["seeds"] == SEEDS + 1 and meta["timing"]["extended"]["from_seeds"] == SEEDS
     assert meta["timing"]["train_s"] > old["timing"]["train_s"]
-    with np.load(d / "runs" / name / "params.npz") as new, np.load(out / "runs" / name / "params.npz") as saved:
-        assert all(new[k].shape[0] == SEEDS + 1 and np.array_equal(new[k][:SEEDS], saved[k]) for k in saved.files)
-        r = exp.plan_runs([algo], exp.PROFILES["smoke"], (10,), {algo: {}})[0]
-        alone, _, _ = exp.train_seeds(r.trainer, 1, fast_compile=True, base_seed=SEEDS)  # seed SEEDS on its own
-        for k, x in zip(sorted(new.files), jax.tree.leaves(alone), strict=True):
-            np.testing.assert_allclose(new[k][SEEDS:], np.asarray(x), rtol=1e-5, atol=1e-6)
+    r = engine.plan_runs(EXP, [algo], SMOKE, None, {algo: {}})[0]
+    new = jax.tree.leaves(store.load_params(r, d / "runs" / name, SEEDS + 1))
+    saved = jax.tree.leaves(store.load_params(r, out / "runs" / name, SEEDS))
+    assert all(a.shape[0] == SEEDS + 1 and np.array_equal(a[:SEEDS], b) for a, b in zip(new, saved, strict=True))
+    alone, _, _ = programs.train_seeds(r.trainer, 1, fast_compile=True, base_seed=SEEDS)  # seed SEEDS on its own
+    for a, x in zip(new, jax.tree.leaves(alone), strict=True):
+        np.testing.assert_allclose(a[SEEDS:], np.asarray(x), rtol=1e-5, atol=1e-6)
     with np.load(d / "runs" / name / "metrics.npz") as m:
         assert m["return"].shape[0] == SEEDS + 1
     # every seed evaluated again on the same episodes: the saved seeds score what they scored
@@ -332,7 +336,7 @@ def test_more_seeds_train_only_the_missing_ones(smoke, tmp_path, monkeypatch):
     assert sorted({s for _, s in now}) == list(range(SEEDS + 1))
     assert {k: v for k, v in now.items() if k[1] < SEEDS} == pytest.approx({key(x): x["return"]
                                                                              for x in old["results"]}, abs=1e-4)
-    monkeypatch.setattr(exp, "train_program", _no_training)  # the same command again trains nothing
+    monkeypatch.setattr(engine, "train_program", _no_training)  # the same command again trains nothing
     again, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{SEEDS + 1}", "--no-gif")
     assert again["reused"] == [name] and again["table"] == summary["table"]
     with pytest.raises(ValueError, match="seeds"):  # fewer seeds than saved: an error, as any other difference
@@ -340,33 +344,54 @@ def test_more_seeds_train_only_the_missing_ones(smoke, tmp_path, monkeypatch):
 
 
 def test_seeds_per_algorithm():
-    prof = exp.PROFILES["smoke"]
-    assert exp.parse_seeds(None, prof)["udan"] == prof.seeds
-    per = exp.parse_seeds(["udan:4", "3"], prof)  # ALGO:N wins over N whatever the order
+    prof = SMOKE
+    assert engine.parse_seeds(EXP, None, prof)["udan"] == prof.seeds
+    per = engine.parse_seeds(EXP, ["udan:4", "3"], prof)  # ALGO:N wins over N whatever the order
     assert per["udan"] == 4 and per["qmix"] == 3
-    runs = exp.plan_runs(["qmix", "udan"], prof, (10,), {"qmix": {}, "udan": {}}, per)
-    assert [r.seeds for r in runs] == [3, 4] and exp.seeds_text(runs) in ("3 (GCTDE-UDAN: 4)", "4 (QMIX: 3)")
+    runs = engine.plan_runs(EXP, ["qmix", "udan"], prof, None, {"qmix": {}, "udan": {}}, per)
+    assert [r.seeds for r in runs] == [3, 4] and outputs.seeds_text(runs, EXP) in ("3 (GCTDE-UDAN: 4)", "4 (QMIX: 3)")
     for bad in (["0"], ["udan:x"], ["sarsa:2"]):
         with pytest.raises(ValueError, match="--seeds"):
-            exp.parse_seeds(bad, prof)
+            engine.parse_seeds(EXP, bad, prof)
 
 
 def test_unfinished_saves_are_not_reused(smoke, tmp_path):
     out, _ = smoke
-    store = tmp_path / "runs"
+    runs = tmp_path / "runs"
     _copy_runs(out, tmp_path, ["qmix_10"])
-    (store / ".coma_10.tmp-12345").mkdir()  # a save killed before its rename
-    (store / ".coma_10.tmp-12345" / "params.npz").write_bytes(b"")
-    (store / "coma_10").mkdir()  # a directory without run.json
+    (runs / ".coma_10.tmp-12345").mkdir()  # a save killed before its rename
+    (runs / ".coma_10.tmp-12345" / "params").write_bytes(b"")
+    (runs / "coma_10").mkdir()  # a directory without run.json
     buf = io.StringIO()
-    assert list(exp.load_saved(store, Console(file=buf, width=200))) == ["qmix_10"]
-    assert not (store / ".coma_10.tmp-12345").exists() and "not a finished run" in buf.getvalue()
+    assert list(store.load_saved(runs, Console(file=buf, width=200))) == ["qmix_10"]
+    assert not (runs / ".coma_10.tmp-12345").exists() and "not a finished run" in buf.getvalue()
 
 
 def test_config_diff_names_the_dotted_keys():
     saved = {"seeds": 2, "world": {"map_size": 40}, "learner": {"lr": 5e-4, "hidden": 16}}
     now = {"seeds": 2, "world": {}, "learner": {"lr": 1e-3, "hidden": 16, "new": True}}
-    assert exp.config_diff(saved, saved) == []
-    assert exp.config_diff(saved, now) == [
+    assert store.config_diff(saved, saved) == []
+    assert store.config_diff(saved, now) == [
         "learner.lr (saved 0.0005, now 0.001)", "learner.new (saved unset, now true)",
         "world.map_size (saved 40, now unset)"]
+
+
+def test_exp_list_shows_the_declared_experiments():
+    buf = io.StringIO()
+    cli.main(["list"], console=Console(file=buf, width=200))
+    assert "pursuit" in buf.getvalue() and "GCTDE-UDAN" in buf.getvalue()
+    with pytest.raises(SystemExit, match="unknown experiment 'nope'"):
+        cli.main(["run", "nope"], console=Console(file=io.StringIO()))
+
+
+def test_train_settings_go_to_the_algorithms_that_have_them():
+    per = engine.parse_train(EXP, ["10,15"], SMOKE, ["qmix", "udan"])
+    assert per == {"qmix": ("10", "15"), "udan": ("8-20",)}  # a count is not a setting of GCTDE-UDAN
+    assert engine.parse_train(EXP, ["udan:8-12"], SMOKE, ["qmix", "udan"])["udan"] == ("8-12",)
+    with pytest.raises(ValueError, match="has no training setting"):
+        engine.parse_train(EXP, ["udan:10"], SMOKE, ["udan"])
+
+
+def test_declarations_are_checked():
+    with pytest.raises(ValueError, match="table's test"):
+        dataclasses.replace(EXP, table=dataclasses.replace(EXP.table, test="nope"))

@@ -1,0 +1,244 @@
+"""The compiled programs of an experiment: every seed's training in one call, greedy evaluation, a GIF episode.
+
+Programs are lowered on the calling thread and compiled on two threads at once (:class:`Compiler`:
+XLA compiles outside the GIL, so on 2 cores two programs compile in about the time of one). A
+training program runs ``lax.scan`` over the trainer's ``update`` from its ``init`` for every seed
+under :func:`jaxmarl_lab.runner.seed_jit` (the seed axis split over the host devices) and returns
+only the parameters and the metrics, not the replay buffers. While it runs, a host callback every
+1% of the updates feeds a progress bar (updates, env-steps/s, ETA); the callback reads only the
+update counter, so the numbers are those of ``trainer.train``. JAX does not keep programs with host
+callbacks in its persistent cache: ``progress=False`` gives a cacheable program.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+
+from jaxmarl_lab.runner import check_metrics, seed_jit, seed_mesh, shard_seeds
+from jaxmarl_lab.sweep import seed_keys
+
+__all__ = ["Compiler", "Progress", "abstract_params", "enable_cache", "eval_program", "evaluate", "play",
+           "run_eval", "run_training", "train_program", "train_seeds"]
+
+
+def mesh_for(n: int) -> Mesh | None:
+    """A ``"seed"`` mesh over every device when ``n`` splits evenly over them, else over the first one."""
+    devices = jax.devices()
+    return seed_mesh(n, devices if n % len(devices) == 0 else devices[:1])
+
+
+def enable_cache(directory: Path) -> None:
+    """Keep compiled XLA programs in ``directory``: a rerun with the same settings skips most compiling."""
+    directory.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+class Compiler:
+    """Lowers jitted programs on the calling thread and compiles them on ``workers`` threads at once.
+
+    ``fast=True`` compiles with XLA's backend optimisation level 0 (about half the compile time,
+    several times slower code: for tiny runs).
+    """
+
+    def __init__(self, fast: bool = False, workers: int = 2) -> None:
+        self.options = {"xla_backend_optimization_level": 0} if fast else None
+        self.pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="xla-compile")
+        self.compile_s = 0.0  # summed over programs (thread time)
+        self._lock = threading.Lock()
+
+    def submit(self, fn: Any, *args: Any) -> Future:
+        """Lower ``fn`` on ``args`` (arrays or ``ShapeDtypeStruct``s) now; the future gives ``(compiled, seconds)``."""
+        t0 = time.perf_counter()
+        lowered = fn.lower(*args)
+        t_lower = time.perf_counter() - t0
+
+        def work() -> tuple[Any, float]:
+            t1 = time.perf_counter()
+            compiled = lowered.compile(compiler_options=self.options)
+            seconds = t_lower + time.perf_counter() - t1
+            with self._lock:
+                self.compile_s += seconds
+            return compiled, seconds
+
+        return self.pool.submit(work)
+
+    def close(self) -> None:
+        """Stop the worker threads (programs not yet compiled are dropped)."""
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class Progress:
+    """Updates done by a running training program, as reported by its host callback (thread-safe)."""
+
+    def __init__(self) -> None:
+        self.done = 0
+        self._lock = threading.Lock()
+
+    def __call__(self, update: Any) -> None:
+        with self._lock:
+            self.done = max(self.done, int(update) + 1)
+
+    def reset(self) -> None:
+        with self._lock:
+            self.done = 0
+
+
+_ABSTRACT: dict[int, tuple[Any, Any]] = {}
+
+
+def abstract_params(trainer: Any) -> Any:
+    """``jax.ShapeDtypeStruct`` of every parameter of ONE seed's ``trainer.init`` (traced, not run; memoised)."""
+    hit = _ABSTRACT.get(id(trainer))
+    if hit is None or hit[0] is not trainer:
+        hit = _ABSTRACT[id(trainer)] = (trainer, jax.eval_shape(lambda k: trainer.init(k).params, jax.random.key(0)))
+    return hit[1]
+
+
+def train_program(trainer: Any, seeds: int, base_seed: int = 0,
+                  progress: Progress | None = None) -> tuple[Any, jax.Array]:
+    """``(jitted fn, seed keys)``: seeds ``base_seed ..`` of the whole run in ONE call -> ``(params, metrics)``."""
+    mesh = mesh_for(seeds)
+    n = int(trainer.num_updates)
+    every = max(1, n // 100)
+
+    def one(key: jax.Array) -> tuple[Any, dict]:
+        if progress is None:
+            state, metrics = trainer.train(key)
+            return state.params, metrics
+
+        def body(s: Any, i: jax.Array) -> tuple[Any, dict]:
+            s, m = trainer.update(s)
+            jax.lax.cond((i + 1) % every == 0, lambda: jax.debug.callback(progress, i), lambda: None)
+            return s, m
+
+        state, metrics = jax.lax.scan(body, trainer.init(key), jnp.arange(n))
+        return state.params, metrics
+
+    return seed_jit(one, mesh), shard_seeds(seed_keys(seeds, base_seed), mesh)
+
+
+def _wait(out: Any, progress: Progress | None, total: int, show: Any) -> None:
+    """Block until ``out`` is computed, calling ``show(done, total)`` twice a second meanwhile."""
+    leaves = jax.tree.leaves(out)
+    while show is not None and progress is not None and not all(x.is_ready() for x in leaves):
+        show(progress.done, total)
+        time.sleep(0.5)
+    jax.block_until_ready(out)
+
+
+def run_training(compiled: Any, keys: jax.Array, trainer: Any, progress: Progress | None = None,
+                 show: Any = None) -> tuple[Any, dict[str, np.ndarray], dict]:
+    """Run a compiled :func:`train_program`: host ``(params [S, ...], {metric: [S, updates]}, timing)``.
+
+    ``show(done, total)`` is called while it runs (with the ``progress`` the program was built with).
+    Raises ``FloatingPointError`` naming the first update with a non-finite metric.
+    """
+    if progress is not None:
+        progress.reset()
+    t0 = time.perf_counter()
+    out = compiled(keys)
+    _wait(out, progress, int(trainer.num_updates), show)
+    t_train = time.perf_counter() - t0
+    params, metrics = jax.device_get(out)
+    metrics = {k: np.asarray(v) for k, v in metrics.items()}
+    check_metrics(metrics, 1)
+    steps = int(keys.shape[0]) * int(trainer.num_updates) * int(trainer.steps_per_update)
+    return params, metrics, {"train_s": t_train, "env_steps": steps, "env_steps_per_s": steps / max(t_train, 1e-9)}
+
+
+def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
+                base_seed: int = 0) -> tuple[Any, dict[str, np.ndarray], dict[str, float]]:
+    """Compile and run :func:`train_program` now: ``(params, metrics, {compile_s, train_s, env_steps, ...})``."""
+    compiler = Compiler(fast_compile, workers=1)
+    try:
+        fn, keys = train_program(trainer, seeds, base_seed)
+        compiled, t_compile = compiler.submit(fn, keys).result()
+    finally:
+        compiler.close()
+    params, metrics, timing = run_training(compiled, keys, trainer)
+    return params, metrics, {"compile_s": t_compile, **timing}
+
+
+def eval_program(trainer: Any, env: Any, episodes: int, models: int) -> tuple[Any, tuple]:
+    """``(jitted fn, abstract args)``: greedy mean per-agent return ``[M]`` of M stacked models on ``env``."""
+    fn = seed_jit(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean(), mesh_for(models))
+    params = jax.tree.map(lambda x: jax.ShapeDtypeStruct((models, *x.shape), x.dtype), abstract_params(trainer))
+    keys = jax.eval_shape(lambda: jax.vmap(jax.random.key)(jnp.zeros(models, jnp.int32)))
+    return fn, (params, keys)
+
+
+def run_eval(compiled: Any, params: Any, seed: int) -> tuple[np.ndarray, float]:
+    """Run a compiled :func:`eval_program` on stacked host params; every model plays the SAME test episodes."""
+    m = int(jax.tree.leaves(params)[0].shape[0])
+    mesh = mesh_for(m)
+    args = (shard_seeds(params, mesh), shard_seeds(jax.vmap(jax.random.key)(jnp.full(m, seed)), mesh))
+    t0 = time.perf_counter()
+    out = np.asarray(jax.block_until_ready(compiled(*args)))
+    return out, time.perf_counter() - t0
+
+
+def evaluate(trainer: Any, params: Any, env: Any, episodes: int, seed: int,
+             fast_compile: bool = False) -> tuple[np.ndarray, dict[str, float]]:
+    """Compile and run :func:`eval_program` now: ``(returns [M], {compile_s, eval_s})``."""
+    m = int(jax.tree.leaves(params)[0].shape[0])
+    compiler = Compiler(fast_compile, workers=1)
+    try:
+        fn, args = eval_program(trainer, env, episodes, m)
+        compiled, t_compile = compiler.submit(fn, *args).result()
+    finally:
+        compiler.close()
+    out, t_eval = run_eval(compiled, params, seed)
+    return out, {"compile_s": t_compile, "eval_s": t_eval}
+
+
+def stack(trees: Sequence[Any]) -> Any:
+    """Concatenate seed-batched pytrees along the seed axis."""
+    return jax.tree.map(lambda *x: np.concatenate(x, 0), *trees)
+
+
+def index(tree: Any, i: int) -> Any:
+    """Seed ``i`` of a seed-batched pytree."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def play(trainer: Any, params: Any, env: Any, key: jax.Array, steps: int, fast_compile: bool = False) -> list[Any]:
+    """World states of one greedy episode of ``params`` on ``env`` (reset state first), at most ``steps`` steps.
+
+    Recurrent learners carry their state (``trainer.initial_carry``) from step to step.
+    """
+
+    def step(key, state, ts, carry, first):
+        k_act, k_env = jax.random.split(key)
+        batch = jax.tree.map(lambda x: x[None], ts)
+        action, carry = trainer.act(params, batch, k_act, carry, first[None], greedy=True)
+        state, ts = env.step(k_env, state, action[0])
+        return state, ts, carry
+
+    k_reset, key = jax.random.split(key)
+    state, ts = jax.jit(env.reset)(k_reset)
+    carry, states = trainer.initial_carry((1, env.n_max)), [state]
+    keys = jax.random.split(key, steps)
+    options = {"xla_backend_optimization_level": 0} if fast_compile else None
+    compiled, signature = None, None
+    for i in range(steps):
+        args = (keys[i], state, ts, carry, jnp.asarray(i == 0))
+        sig = jax.tree.structure(args), [(x.shape, x.dtype) for x in jax.tree.leaves(args)]
+        if sig != signature:  # the reset's time step may differ in types from a step's
+            compiled, signature = jax.jit(step).lower(*args).compile(compiler_options=options), sig
+        state, ts, carry = compiled(*args)
+        states.append(state)
+        if bool(ts.done):
+            break
+    return states

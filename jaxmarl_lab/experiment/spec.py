@@ -1,0 +1,155 @@
+"""What an experiment declares: the paper's table, its training and test settings, algorithms, profiles.
+
+An experiment is data plus two small functions (the world of a setting, and which settings an
+algorithm accepts); :mod:`jaxmarl_lab.experiment.engine` does the planning, compiling, training,
+evaluation, storing and reporting for every declaration alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["Algo", "Experiment", "Profile", "TableSpec", "Test", "Variant"]
+
+
+@dataclass(frozen=True)
+class Algo:
+    """One algorithm of the table: its registered learner name, the label the table prints and a colour."""
+
+    name: str  # a name of jaxmarl_lab.learners.algorithms()
+    label: str
+    colour: str = "tab:gray"
+    emphasis: bool = False  # drawn with a thicker line (the paper's method)
+
+
+@dataclass(frozen=True)
+class Test:
+    """A test setting: the world overrides its episodes are played on, and the seed that draws them."""
+
+    name: str
+    world: Mapping[str, Any]
+    seed: int  # draws the test episodes: every model of the experiment plays the same ones
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A test of the same models with a changed config (e.g. communication off), on the episodes of ``test``.
+
+    ``config(cfg)`` returns the changed config, or None where the variant does not apply to that learner.
+    """
+
+    name: str
+    test: str
+    config: Callable[[Any], Any | None]
+    title: str  # the heading of its table in table.md
+    column: str  # the header of the variant's column ("test 8-20, codes 0")
+    gain: str = "gain"  # the header of the (test - variant) column
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """The paper's table: rows are algorithms, columns training settings, cells the return on one test."""
+
+    title: str
+    test: str  # the test setting the cells report
+    columns: tuple[str, ...]  # training settings, in the paper's order
+    paper: Mapping[str, Mapping[str, float]]  # algo -> column -> the paper's number
+    caption: str = ""  # what the numbers are (markdown)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One size of the experiment: budgets, seeds, training settings per algorithm, tests, overrides."""
+
+    name: str
+    seeds: int  # per run; ``algo_seeds`` overrides it per algorithm
+    settings: Mapping[str, tuple[str, ...]]  # algo -> its training settings
+    eval_episodes: int  # test episodes per model and test setting
+    budget_s: float  # wall-time budget of the whole experiment
+    tests: tuple[str, ...]  # names of the experiment's tests; the table's test first
+    gif_steps: int = 100
+    learner: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # per algo; keys a config lacks dropped
+    world: Mapping[str, Any] = field(default_factory=dict)  # overrides of every world (train and test)
+    variants: bool = True  # also run the experiment's variants
+    fast_compile: bool = False  # XLA backend optimisation level 0: about half the compile time, slower code
+    algo_seeds: Mapping[str, int] = field(default_factory=dict)
+    note: str = ""  # said in table.md (e.g. "not the paper's setting")
+
+    def seeds_of(self, algo: str) -> int:
+        """Seeds per run of ``algo``."""
+        return int(self.algo_seeds.get(algo, self.seeds))
+
+    def to_dict(self) -> dict:
+        """JSON-ready fields."""
+        return json.loads(json.dumps(dataclasses.asdict(self), default=list))
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A paper's table as a declaration; see :mod:`jaxmarl_lab.experiment`.
+
+    ``setting_world(algo, setting, slot_dependent)`` gives the world overrides of a training
+    setting (None: not a setting of that algorithm; ``ValueError``: a malformed one); it is told
+    whether the learner's parameter shapes depend on the number of slots, so that a world can be
+    built wide enough for every test. ``world_name`` is the registered world every setting and
+    test builds on, ``env_steps_per_episode`` what an "episode" on the curves' axis is.
+    """
+
+    name: str  # python -m jaxmarl_lab exp run NAME
+    title: str
+    world_name: str
+    algos: tuple[Algo, ...]
+    tests: tuple[Test, ...]
+    table: TableSpec
+    profiles: Mapping[str, Profile]
+    setting_world: Callable[[str, str, bool], dict | None]
+    variants: tuple[Variant, ...] = ()
+    unit: str = "agents"  # what a setting counts, for the console ("QMIX on 10 wolves")
+    metric: str = "average per-agent episode return"
+    gif: str = "episode.gif"
+    slots_key: str = "n_max"  # the world option that sets the number of agent slots
+    preset: str | None = None  # the learner presets' world (jaxmarl_lab.config.PRESETS); default world_name
+    choices: tuple[str, ...] = ()  # the choices where the paper is silent, for config.json
+    line_styles: Mapping[str, str] = field(default_factory=dict)  # training setting -> matplotlib style
+    default_profile: str = "full"
+
+    def __post_init__(self) -> None:
+        names = [a.name for a in self.algos]
+        tests = [t.name for t in self.tests]
+        if len(set(names)) != len(names) or len(set(tests)) != len(tests):
+            raise ValueError(f"experiment {self.name!r}: algorithm and test names must be unique")
+        if self.table.test not in tests:
+            raise ValueError(f"experiment {self.name!r}: the table's test {self.table.test!r} is not a test")
+        for v in self.variants:
+            if v.test not in tests or v.name in tests:
+                raise ValueError(f"experiment {self.name!r}: variant {v.name!r} needs a test of its own name's "
+                                 f"base ({v.test!r}) and a name no test has")
+        for p in self.profiles.values():
+            bad = [t for t in p.tests if t not in tests] + [a for a in p.settings if a not in names]
+            if bad:
+                raise ValueError(f"experiment {self.name!r}, profile {p.name!r}: unknown test(s)/algo(s) {bad}")
+        if self.default_profile not in self.profiles:
+            raise ValueError(f"experiment {self.name!r}: no profile {self.default_profile!r}")
+
+    def algo(self, name: str) -> Algo:
+        """The declared algorithm ``name``."""
+        return next(a for a in self.algos if a.name == name)
+
+    def test(self, name: str) -> Test:
+        """The test (or a variant's base test) of this name."""
+        for v in self.variants:
+            if v.name == name:
+                name = v.test
+        return next(t for t in self.tests if t.name == name)
+
+    @property
+    def algo_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.algos)
+
+    def label(self, algo: str) -> str:
+        """The table's label of an algorithm."""
+        return self.algo(algo).label

@@ -39,7 +39,6 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
@@ -52,7 +51,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.common import keep_skipped, run_child, run_jaxmarl_script, write_json  # noqa: E402
+from benchmarks.common import run_child, run_jaxmarl_script, start, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
@@ -378,20 +377,12 @@ def main(argv: list[str] | None = None) -> dict:
         Path(args.child_out).write_text(json.dumps(r))
         return r
 
-    con = Console()
+    note = ("peak_rss_mb: ru_maxrss of a child process running only that learner (jax's memory_stats() is None on "
+            "CPU); xla_*_mb: compiled.memory_analysis() of the chunk")
+    con, results = start("bench-train", note, RESULTS, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
     chunk = args.chunk or (2 if args.quick else 3)
     repeats = args.repeats or (1 if args.quick else 2)
     total = args.total_timesteps or (208_000 if args.quick else 1_000_000)
-    con.print(f"[bold]bench-train[/] on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-              f"jax {jax.__version__}, devices {jax.devices()}, load average {os.getloadavg()[0]:.1f}")
-    results: dict[str, Any] = {
-        "machine": {"processor": platform.processor(), "cores": os.cpu_count(), "jax": jax.__version__,
-                    "devices": [str(d) for d in jax.devices()], "load_average_start": os.getloadavg()},
-        "memory_note": "peak_rss_mb: ru_maxrss of a child process running only that learner (jax's "
-                       "memory_stats() is None on CPU); xla_*_mb: compiled.memory_analysis() of the chunk",
-    }
-    # a run of one part keeps the other part's last results (with the machine state they were measured in)
-    keep_skipped(results, RESULTS, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
     learners = [] if args.skip_a else [n for n in args.learners.split(",") if n]
     rows = []
     for name in learners:

@@ -82,3 +82,24 @@ def run_jaxmarl_script(runner: str, script: str, repo: Path, args: list[str], ov
             "cpu_over_wall": res["cpu_s"] / res["run_s"], "train_return": float(sum(res["final_train_return"]) /
                                                                                  len(res["final_train_return"])),
             "greedy_return": None if greedy is None else float(sum(greedy) / len(greedy))}
+
+
+def start(title: str, memory_note: str, previous: Path, skipped: dict[str, bool]) -> tuple[Any, dict]:
+    """``(console, results)`` of a benchmark run: a header line naming the machine, and the results dict
+    with the machine, the memory note and the last results of the parts this run skips."""
+    import platform
+
+    import jax
+    from rich.console import Console
+
+    con = Console()
+    con.print(f"[bold]{title}[/] on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+              f"jax {jax.__version__}, devices {jax.devices()}, load average {os.getloadavg()[0]:.1f}")
+    results: dict[str, Any] = {
+        "machine": {"processor": platform.processor(), "cores": os.cpu_count(), "jax": jax.__version__,
+                    "devices": [str(d) for d in jax.devices()], "load_average_start": os.getloadavg()},
+        "memory_note": memory_note,
+    }
+    # a run of one part keeps the other part's last results (with the machine state they were measured in)
+    keep_skipped(results, previous, skipped)
+    return con, results

@@ -25,10 +25,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                     torso="mlp"),
         "coma": dict(num_envs=16, rollout_len=30, total_steps=420_000, torso="mlp"),
         # the value schedule with 8 stored 30-step sequences per gradient step; groups of 4 (the paper's),
-        # attention within the wolves' view (5 of the default map's 99 cells)
+        # attention within 5 cells (the wolves' view radius)
         "udan": dict(num_envs=8, rollout_len=30, total_steps=420_000, buffer_size=20_000, batch_size=8,
                      grad_steps=4, learning_starts=5_000, eps_steps=150_000, target_update=67, lr=5e-4,
-                     torso="mlp", group_size=4, attn_radius=5 / 99),
+                     torso="mlp", group_size=4, attn_radius=5),
     },
     "signal": {
         "value": dict(num_envs=32, rollout_len=1, total_steps=12_000, buffer_size=4_000, batch_size=64,

@@ -1,9 +1,9 @@
 """Curricula: a run that walks through stages of world and learner settings.
 
-    stages = [Stage(100_000, env={"n_agents": 1}),
-              Stage(200_000, env={"n_agents": 4, "collision_reward": 0.0}, learner={"reward_alpha": 0.5}),
-              Stage(200_000, env={"n_agents": 4})]
-    trainer = curriculum_trainer("intersection", "ippo", stages)
+    stages = [Stage(50_000, env={"n_agents": 1}),
+              Stage(100_000, env={"n_agents": (1, 3), "step_penalty": 0.0}, learner={"reward_alpha": 0.5}),
+              Stage(100_000, env={"n_agents": (1, 3)})]
+    trainer = curriculum_trainer("goal", "ippo", stages)
     state, metrics = run(trainer, seed_keys(4), chunk=20, out_dir="runs/cl")   # checkpoint/resume as usual
 
 A :class:`CurriculumTrainer` is one trainer (the learner protocol,

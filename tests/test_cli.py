@@ -126,24 +126,6 @@ def test_bad_env_set_and_missing_run_exit_with_a_message(tmp_path):
         main(["train", "--env", "two_step", "--algo", "nope"])
 
 
-def test_eval_renders_a_gif_of_a_pursuit_run(tmp_path):
-    out, gif = tmp_path / "pursuit", tmp_path / "wolves.gif"
-    main(["train", "--env", "pursuit", "--algo", "vdn", "--out", str(out), "--no-progress", "--eval-episodes", "1",
-          "--env-set", "map_size=20", "--env-set", "n_max=2", "--env-set", "n_wolves=2", "--env-set", "max_steps=10",
-          "--set", "total_steps=400", "--set", "torso=mlp", "--set", "hidden=16"])
-    meta = json.loads((out / "run.json").read_text())
-    assert meta["env_overrides"] == {"map_size": 20, "n_max": 2, "n_wolves": 2, "max_steps": 10}
-    ev = main(["eval", "--checkpoint", str(out), "--episodes", "1", "--gif", str(gif), "--steps", "6", "--cell", "2"])
-    assert ev["gif"] == str(gif) and gif.is_file()
-    with Image.open(gif) as im:
-        assert im.format == "GIF" and im.size == (40, 40)  # 20 cells of 2 pixels
-        total = 0
-        for i in range(im.n_frames):
-            im.seek(i)
-            total += im.info["duration"]
-    assert total == 7 * 100  # the reset state and 6 steps (episodes last 10) at 10 frames/s
-
-
 GRU_TINY = ["recurrent=gru", "num_envs=2", "rollout_len=4", "total_steps=16", "buffer_size=32", "batch_size=2",
             "learning_starts=8", "hidden=8", "torso=mlp"]
 GRU_WORLD = ["map_size=20", "n_max=3", "n_wolves=(2,3)", "max_steps=10"]
@@ -153,6 +135,8 @@ def test_eval_renders_a_gif_of_a_recurrent_learner(tmp_path):
     out, gif = tmp_path / "qmix_gru", tmp_path / "gru.gif"
     main(["train", "--env", "pursuit", "--algo", "qmix", "--out", str(out), "--no-progress", "--eval-episodes", "1",
           *[a for w in GRU_WORLD for a in ("--env-set", w)], *[a for o in GRU_TINY for a in ("--set", o)]])
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["env_overrides"] == {"map_size": 20, "n_max": 3, "n_wolves": [2, 3], "max_steps": 10}
     ev = main(["eval", "--checkpoint", str(out), "--episodes", "1", "--gif", str(gif), "--steps", "6", "--cell", "2"])
     assert ev["gif"] == str(gif) and gif.is_file()
     with Image.open(gif) as im:
@@ -161,7 +145,7 @@ def test_eval_renders_a_gif_of_a_recurrent_learner(tmp_path):
         for i in range(im.n_frames):
             im.seek(i)
             total += im.info["duration"]
-    assert total == 7 * 100  # the reset state and 6 steps
+    assert total == 7 * 100  # the reset state and 6 steps (episodes last 10) at 10 frames/s
 
 
 def test_greedy_policy_of_a_recurrent_learner_carries_its_state():

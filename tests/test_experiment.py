@@ -108,7 +108,7 @@ def test_communicating_runs_are_also_tested_with_every_code_0(smoke):
     assert silent.keys() == with_codes.keys()  # the same seeds, so the table's difference pairs them
 
 
-def test_reevaluation_of_the_saved_runs_reproduces_their_test_and_takes_other_episodes(smoke):
+def test_reevaluation_of_the_saved_runs_reproduces_their_test(smoke):  # other episodes: the retest test
     out, summary = smoke
     profile = SMOKE
     same = cli.main(["reevaluate", "pursuit", "--out", str(out), "--profile", "smoke", "--episodes",
@@ -117,8 +117,6 @@ def test_reevaluation_of_the_saved_runs_reproduces_their_test_and_takes_other_ep
     key = lambda r: (r["algo"], r["train"], int(r["seed"]), r["test"])  # noqa: E731
     saved = {key(r): r["return"] for r in summary["results"] if r["test"] in ("8-20", SILENT)}
     assert {key(r): r["return"] for r in same} == pytest.approx(saved, abs=1e-5)  # the experiment's own test
-    other = engine.reevaluate(EXP, out, "smoke", episodes=3, seed=7, console=Console(file=io.StringIO()))
-    assert {key(r) for r in other} == set(saved) and all(r["episodes"] == 3 for r in other)
     assert (out / f"reevaluation_{profile.eval_episodes}x10000.csv").is_file()
 
 

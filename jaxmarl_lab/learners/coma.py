@@ -44,7 +44,14 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners.common import TrainerBase, check_hp, clipped_optimizer, set_hyperparam
+from jaxmarl_lab.learners.common import (
+    TrainerBase,
+    check_hp,
+    clipped_optimizer,
+    finished_return,
+    global_state,
+    set_hyperparam,
+)
 from jaxmarl_lab.learners.onpolicy import masked_mean, mix_rewards, td_lambda_targets
 from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.networks.policy import Actor, QCritic
@@ -195,10 +202,7 @@ class COMATrainer(TrainerBase):
         """The critic's observation blocks: ``state [..., S]`` (or the masked mean of the observations)
         and the flat own observations ``[..., n, F]``."""
         flat = self._prep(obs).reshape(*obs.shape[: obs.ndim - len(self.base.obs_shape)], -1)  # [..., n, F]
-        if state is None:
-            w = active[..., None].astype(jnp.float32)
-            return (flat * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0), flat
-        return state.reshape(*state.shape[: state.ndim - len(self.base.state_shape)], -1).astype(jnp.float32), flat
+        return global_state(flat, state, active, self.base), flat
 
     def critic_input(self, obs, state, action, active):
         """Per-agent critic inputs ``[..., n, critic_dim]``: ``[state | own obs | others' actions | id]``.
@@ -277,9 +281,7 @@ class COMATrainer(TrainerBase):
         (env_state, ts), tr = jax.lax.scan(step, (s.env_state, s.ts), jax.random.split(k_roll, cfg.rollout_len))
         tr["final_action"] = jax.random.categorical(
             k_final, self.policy(s.params, tr["final"].obs, tr["final"].action_mask, eps)).astype(jnp.int32)
-        n_done = tr["ep_done"].sum()
-        mean_ret = jnp.where(n_done > 0, (tr["ep_ret"] * tr["ep_done"]).sum() / jnp.maximum(n_done, 1),
-                             s.last_return)
+        mean_ret, n_done = finished_return(tr["ep_done"], tr["ep_ret"], s.last_return)
         return s.replace(env_state=env_state, ts=ts, key=key), tr, mean_ret, n_done
 
     def targets(self, params, target, tr: dict, gamma, eps=0.0) -> jax.Array:

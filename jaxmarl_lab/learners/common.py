@@ -7,12 +7,13 @@ from collections.abc import Iterable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import optax
 
 from envs_jax.core import Env
 from jaxmarl_lab.learners import evaluate
 
-__all__ = ["TrainerBase", "check_hp", "clipped_optimizer", "set_hyperparam"]
+__all__ = ["TrainerBase", "check_hp", "clipped_optimizer", "finished_return", "global_state", "set_hyperparam"]
 
 
 def clipped_optimizer(name: str, lr: float, max_grad_norm: float, *, rmsprop_decay: float,
@@ -69,3 +70,21 @@ class TrainerBase:
         """Mean per-agent return ``[episodes]`` of greedy episodes (on ``env`` or the training world),
         see :func:`jaxmarl_lab.learners.evaluate.trainer_returns`."""
         return evaluate.trainer_returns(self, params, key, episodes, self.base if env is None else env)
+
+
+def global_state(flat_obs: jax.Array, state: jax.Array | None, active: jax.Array, env: Env) -> jax.Array:
+    """The centralised input ``[..., S]``: the world's global state flattened, or, for a world without one,
+    the mean of the active agents' flat observations ``flat_obs [..., n, F]``."""
+    if state is not None:
+        ndim = len(getattr(env, "state_shape", state.shape[-1:]))
+        return state.reshape(*state.shape[: state.ndim - ndim], -1).astype(jnp.float32)
+    w = active[..., None].astype(jnp.float32)
+    return (flat_obs * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
+
+
+def finished_return(done: jax.Array, ret: jax.Array, last: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(mean return of the episodes that ended in a rollout, how many ended)``; ``last`` when none did.
+
+    ``done`` and ``ret`` are the rollout's per-step, per-env ``info["episode"]`` flags and mean returns."""
+    n_done = done.sum()
+    return jnp.where(n_done > 0, (ret * done).sum() / jnp.maximum(n_done, 1), last), n_done

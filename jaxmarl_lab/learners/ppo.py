@@ -57,7 +57,7 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env, mask_size
 from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners.common import TrainerBase, check_hp, set_hyperparam
+from jaxmarl_lab.learners.common import TrainerBase, check_hp, finished_return, global_state, set_hyperparam
 from jaxmarl_lab.learners.onpolicy import (
     RunningStats,
     denormalise,
@@ -250,11 +250,7 @@ class PPOTrainer(TrainerBase):
         if self.config.algo == "ippo":
             return x
         flat = x.reshape(*x.shape[: -len(self.base.obs_shape)], -1)  # [..., n, F]
-        if state is None:
-            w = active[..., None].astype(jnp.float32)
-            g = (flat * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
-        else:
-            g = state.reshape(*state.shape[: state.ndim - len(self.base.state_shape)], -1).astype(jnp.float32)
+        g = global_state(flat, state, active, self.base)
         g = jnp.broadcast_to(g[..., None, :], (*flat.shape[:-1], g.shape[-1]))
         return jnp.concatenate([g, flat], -1)
 
@@ -420,9 +416,7 @@ class PPOTrainer(TrainerBase):
         batch = Rollout(obs=tr["obs"], state=tr["state"], action=tr["action"], mask=tr["mask"], logp=tr["logp"],
                         value=tr["value"], reward=reward, active=active, adv=adv, ret=ret,
                         first=tr.get("first"), h0=s.hidden)
-        n_done = tr["ep_done"].sum()
-        mean_ret = jnp.where(n_done > 0, (tr["ep_ret"] * tr["ep_done"]).sum() / jnp.maximum(n_done, 1),
-                             s.last_return)
+        mean_ret, n_done = finished_return(tr["ep_done"], tr["ep_ret"], s.last_return)
         return s.replace(env_state=env_state, ts=ts, key=key, hidden=hidden, first=first), batch, mean_ret, n_done
 
     def _unroll(self, params, mb: Rollout):

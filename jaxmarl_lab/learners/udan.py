@@ -5,7 +5,8 @@ Per step and agent slot (modules in :mod:`jaxmarl_lab.networks.udan`):
 
 1. an LSTM encoder turns the observation into an encoding ``e_i`` (reset at episode starts);
 2. scaled dot-product self-attention over the agents in view (``Q = K = V = e``, masked for
-   inactive agents and agents farther than ``attn_radius``), a dense layer and a sigmoid give
+   inactive agents and agents farther than ``attn_radius`` world units, e.g. grid cells), a dense
+   layer and a sigmoid give
    each agent's probability of leading a group (paper eq. 1, 5);
 3. every ``group_interval`` steps (T, and at episode starts) groups are rebuilt: each agent
    with probability above ``leader_threshold`` leads, and the most likely agent always leads,
@@ -26,20 +27,13 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
 
 * TD loss of the mixed value with communication (double Q, target network). ``td_alone_coef``
   (default 0) adds the same TD loss with every code 0, training what an agent is worth alone
-  for the leader targets; the paper has no such term, and in pursuit it costs return: at 1.0
-  the trained Q-network ignores its codes (the codes are worth -0.7 on 64 test episodes) and
-  scores 54.8 on 8-20, at 0 its codes are worth +4.7 and it scores 67.5 (full profile, 2
-  seeds, 32 test episodes). Those two seeds were lucky: four seeds of the same config (128 test
-  episodes, commit 40408a3) score 52.4 ± 6.5 (41-57), codes worth -0.1 to +5.1 (measured).
-  With ``grad_steps=8`` instead of the full profile's 4 it scores 72.2 ± 2.5, codes worth +5.8
-  (2 seeds, measured 2026-12-13): with 4 it is under-trained;
+  for the leader targets; the paper has no such term (the README's Table II section shows what
+  it does to pursuit);
 * ``seq_targets="shifted"`` (as in the value core) takes each step's next encoding from the next
   stored step (one torso and cell pass per stored step instead of two, for the online and the
   target network) and drops the steps of a time-limit end before a sequence's last step. Where
   episodes end only at sequence ends (pursuit: 300-step episodes, 30-step rollouts) it is the
-  exact loss. It cuts a gradient step's FLOPs by a third (2.46 -> 1.65 GFLOP in pursuit's full
-  profile) but not its time on 2 CPU cores (83-93 ms either way, measured): the step is bound
-  by its many small sequential ops (the encoder's and the groups' LSTMs), not by FLOPs;
+  exact loss;
 * the leader classifier by binary cross-entropy (eq. 9) against the min-max normalised gain
   of communicating (eqs. 4, 7): for every active agent ``i``, the group it would lead talks
   on its own, and the gain is the mean over the group's members of
@@ -48,7 +42,7 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
   encoder (it is a separate net trained by its own loss, as in the paper); ``leader_coef``
   weighs it. It is trained on every ``leader_every``-th stored step (default T: leaders only
   matter where groups are rebuilt, and the gain of every would-be leader costs ~20 group
-  exchanges per step against 5 for acting; 19% of a gradient step in pursuit, measured).
+  exchanges per step against 5 for acting).
 
 Choices where the paper is silent (configurable): ``group_size`` 4 (the paper's pursuit
 value), T = ``group_interval`` 10 steps, ``max_groups`` 5, the gain averaged over a group's
@@ -93,7 +87,7 @@ class UDANConfig(ValueConfig):
     group_interval: int = 10  # T: steps between group rebuilds
     max_groups: int = 5  # leaders kept per step
     leader_threshold: float = 0.5
-    attn_radius: float | None = None  # attention over agents within this distance (positions in [0, 1]); None: all
+    attn_radius: float | None = None  # attention over agents within this distance in world units (cells); None: all
     leader_coef: float = 1.0
     td_alone_coef: float = 0.0
     leader_every: int | None = None  # leader loss on every k-th stored step of a sequence; None: group_interval
@@ -140,6 +134,8 @@ class UDANTrainer(ValueTrainer):
         if probe.pos is None:
             raise ValueError(f"udan groups agents by distance: {env!r} reports no positions (TimeStep.pos)")
         cfg = config
+        extent = env.pos_extent or 1.0  # world units per unit of TimeStep.pos
+        self.attn_radius = None if cfg.attn_radius is None else cfg.attn_radius / extent  # in pos units
         self.k = min(cfg.group_size, self.n)
         self.g = min(cfg.max_groups, self.n)
         self.net = UDANNet(env.num_actions, tuple(env.obs_shape), cfg.torso, cfg.hidden, cfg.code, self.k, self.g,
@@ -174,9 +170,9 @@ class UDANTrainer(ValueTrainer):
     def visible(self, pos, active):
         """Who each slot attends to ``[..., n, n]``: active agents within ``attn_radius``."""
         vis = active[..., None, :] & active[..., :, None]
-        if self.config.attn_radius is not None:
+        if self.attn_radius is not None:
             d = jnp.linalg.norm(pos[..., :, None, :] - pos[..., None, :, :], axis=-1)
-            vis = vis & (d <= self.config.attn_radius)
+            vis = vis & (d <= self.attn_radius)
         return vis
 
     def step_groups(self, params, e, ts, carry, first):

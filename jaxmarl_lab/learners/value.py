@@ -51,7 +51,14 @@ from flax import struct
 
 from envs_jax.core import Discrete, Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners.common import TrainerBase, check_hp, clipped_optimizer, set_hyperparam
+from jaxmarl_lab.learners.common import (
+    TrainerBase,
+    check_hp,
+    clipped_optimizer,
+    finished_return,
+    global_state,
+    set_hyperparam,
+)
 from jaxmarl_lab.learners.onpolicy import masked_mean
 from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
@@ -258,11 +265,8 @@ class ValueTrainer(TrainerBase):
         return self.net.apply(params["agent"], carry, self._prep(obs), first)
 
     def _mixer_state(self, obs, state, active):
-        if state is not None:
-            return state.astype(jnp.float32)
-        x = self._prep(obs).reshape(*obs.shape[:-len(self.base.obs_shape)], -1)
-        w = active[..., None].astype(jnp.float32)
-        return (x * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
+        x = None if state is not None else self._prep(obs).reshape(*obs.shape[:-len(self.base.obs_shape)], -1)
+        return global_state(x, state, active, self.base)
 
     def mix(self, params, qs, obs, state, active):
         """Team value from per-agent values ``qs [..., n]``."""
@@ -368,8 +372,7 @@ class ValueTrainer(TrainerBase):
         init = (s.env_state, s.ts, s.hidden, s.first)
         (env_state, ts, hidden, first), (trans, done, ret) = jax.lax.scan(step, init,
                                                                           jax.random.split(sub, cfg.rollout_len))
-        n_done = done.sum()
-        mean_ret = jnp.where(n_done > 0, (ret * done).sum() / jnp.maximum(n_done, 1), s.last_return)
+        mean_ret, n_done = finished_return(done, ret, s.last_return)
         if self.recurrent:  # one stored sequence per env, with the carry it started from
             items = Sequence(trans=jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trans), h0=s.hidden)
         else:

@@ -57,8 +57,8 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE, _jaxmarl_version  # noqa: E402
-from benchmarks.common import run_child, run_jaxmarl_script, start, write_json  # noqa: E402
+from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE  # noqa: E402
+from benchmarks.common import jaxmarl_version, run_child, run_jaxmarl_script, start, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
@@ -358,7 +358,7 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int, profile: int
         repo = None
     jm = PUBLISHED if repo is None else jaxmarl_ippo_config(repo)
     cfg, gaps = mapped_config(jm, total)
-    out: dict[str, Any] = {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": _jaxmarl_version(),
+    out: dict[str, Any] = {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": jaxmarl_version(),
                            "jaxmarl_repo": None if repo is None else str(repo), "jaxmarl_config": jm,
                            "not_mapped": gaps,
                            "metric": "team return (sum over agents of episode returns = the agent mean of JaxMARL "

@@ -51,7 +51,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.common import run_child, run_jaxmarl_script, start, write_json  # noqa: E402
+from benchmarks.common import jaxmarl_version, run_child, run_jaxmarl_script, start, write_json  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
@@ -291,15 +291,6 @@ def _write(results: dict) -> None:
     write_json(RESULTS, results)
 
 
-def _jaxmarl_version() -> str | None:
-    try:
-        from importlib.metadata import version
-
-        return version("jaxmarl")
-    except Exception:  # noqa: BLE001 - absent or broken install
-        return None
-
-
 def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
     """Ours vs JaxMARL's qmix_rnn.py on MPE simple spread; a dict with a 'skipped' reason where it cannot run."""
     try:
@@ -322,7 +313,7 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
                      EPS_FINISH=0.05, EPS_DECAY=0.1, MAX_GRAD_NORM=25, TARGET_UPDATE_INTERVAL=200, TAU=1.0,
                      NUM_EPOCHS=1, LR=0.005, LEARNING_STARTS=10000, LR_LINEAR_DECAY=True, GAMMA=0.9)
     cfg, gaps = mapped_config(alg, total)
-    out: dict[str, Any] = {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": _jaxmarl_version(),
+    out: dict[str, Any] = {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": jaxmarl_version(),
                            "jaxmarl_repo": None if repo is None else str(repo),
                            "jaxmarl_alg_config": alg, "not_mapped": gaps,
                            "metric": "team return (sum over agents of episode returns = JaxMARL MPELogWrapper's "

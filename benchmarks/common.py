@@ -103,3 +103,13 @@ def start(title: str, memory_note: str, previous: Path, skipped: dict[str, bool]
     # a run of one part keeps the other part's last results (with the machine state they were measured in)
     keep_skipped(results, previous, skipped)
     return con, results
+
+
+def jaxmarl_version() -> str | None:
+    """The installed jaxmarl's version, or None where it is absent."""
+    try:
+        from importlib.metadata import version
+
+        return version("jaxmarl")
+    except Exception:  # noqa: BLE001 - absent or broken install
+        return None

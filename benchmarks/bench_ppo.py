@@ -44,7 +44,6 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
-import json  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
@@ -58,7 +57,15 @@ from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE  # noqa: E402
-from benchmarks.common import jaxmarl_version, run_child, run_jaxmarl_script, start, write_json  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    add_part_args,
+    jaxmarl_version,
+    run_child,
+    run_jaxmarl_script,
+    serve_child,
+    start,
+    write_json,
+)
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
@@ -416,16 +423,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--profile", type=int, default=0, metavar="STEPS",
                    help="part b: also split each side's update time into rollout+GAE and epochs, from 1-seed runs "
                         "of STEPS env-steps with 1 and 4 epochs (e.g. 409600; default off)")
-    p.add_argument("--skip-a", action="store_true", help="part b only")
-    p.add_argument("--skip-b", action="store_true", help="part a only")
-    p.add_argument("--child", help=argparse.SUPPRESS)
-    p.add_argument("--child-out", help=argparse.SUPPRESS)
-    p.add_argument("--child-kw", default="{}", help=argparse.SUPPRESS)
+    add_part_args(p)
     args, _ = p.parse_known_args(argv)  # make bench-train passes bench_train's BENCH_ARGS to both modules
-    if args.child:
-        r = time_ippo(args.child, **json.loads(args.child_kw))
-        Path(args.child_out).write_text(json.dumps(r))
-        return r
+    child = serve_child(args, time_ippo)
+    if child is not None:
+        return child
 
     note = ("peak_rss_mb: ru_maxrss of a child process running only that torso (jax's memory_stats() is None on "
             "CPU); xla_*_mb: compiled.memory_analysis() of the timed chunk")

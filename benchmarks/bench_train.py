@@ -38,7 +38,6 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
@@ -51,7 +50,15 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.common import jaxmarl_version, run_child, run_jaxmarl_script, start, write_json  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    add_part_args,
+    jaxmarl_version,
+    run_child,
+    run_jaxmarl_script,
+    serve_child,
+    start,
+    write_json,
+)
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
@@ -357,16 +364,11 @@ def main(argv: list[str] | None = None) -> dict:
                    help="part b: env-steps of each run (default 1,000,000, quick 208,000)")
     p.add_argument("--seeds", type=int, default=2, help="part b: seeds of each run (JaxMARL vmaps them on one "
                                                          "device, ours shards them over the host devices)")
-    p.add_argument("--skip-a", action="store_true", help="part b only")
-    p.add_argument("--skip-b", action="store_true", help="part a only")
-    p.add_argument("--child", help=argparse.SUPPRESS)
-    p.add_argument("--child-out", help=argparse.SUPPRESS)
-    p.add_argument("--child-kw", default="{}", help=argparse.SUPPRESS)
+    add_part_args(p)
     args = p.parse_args(argv)
-    if args.child:
-        r = time_learner(args.child, **json.loads(args.child_kw))
-        Path(args.child_out).write_text(json.dumps(r))
-        return r
+    child = serve_child(args, time_learner)
+    if child is not None:
+        return child
 
     note = ("peak_rss_mb: ru_maxrss of a child process running only that learner (jax's memory_stats() is None on "
             "CPU); xla_*_mb: compiled.memory_analysis() of the chunk")

@@ -113,3 +113,23 @@ def jaxmarl_version() -> str | None:
         return version("jaxmarl")
     except Exception:  # noqa: BLE001 - absent or broken install
         return None
+
+
+def add_part_args(p: Any) -> None:
+    """The options every training benchmark has: ``--skip-a``/``--skip-b`` and the hidden child-process ones."""
+    import argparse
+
+    p.add_argument("--skip-a", action="store_true", help="part b only")
+    p.add_argument("--skip-b", action="store_true", help="part a only")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--child-out", help=argparse.SUPPRESS)
+    p.add_argument("--child-kw", default="{}", help=argparse.SUPPRESS)
+
+
+def serve_child(args: Any, fn: Any) -> dict | None:
+    """In a child process (``--child NAME``): ``fn(NAME, **kw)`` written to ``--child-out``; None otherwise."""
+    if not args.child:
+        return None
+    r = fn(args.child, **json.loads(args.child_kw))
+    Path(args.child_out).write_text(json.dumps(r))
+    return r

@@ -67,6 +67,7 @@ from benchmarks.common import (  # noqa: E402
     write_json,
 )
 from jaxmarl_lab.config import learner_config  # noqa: E402
+from jaxmarl_lab.learners.common import run_updates  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
 from jaxmarl_lab.sweep import seed_keys  # noqa: E402
@@ -91,7 +92,7 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
     state = jax.block_until_ready(seed_jit(trainer.init, mesh)(keys))
 
     def run_chunk(s):
-        return jax.lax.scan(lambda s, _: trainer.update(s), s, None, chunk)
+        return run_updates(trainer, s, chunk)
 
     t0 = time.perf_counter()
     compiled = seed_jit(run_chunk, mesh, donate_argnums=0).lower(state).compile()

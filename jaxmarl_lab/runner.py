@@ -30,6 +30,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab import logging as metrics_log
+from jaxmarl_lab.learners.common import run_updates
 from jaxmarl_lab.learners.protocol import Trainer
 
 __all__ = ["Trainer", "run", "train_in_one_call", "seed_mesh", "seed_vmap", "seed_jit", "shard_seeds", "check_metrics"]
@@ -166,7 +167,7 @@ def _cached(build: Callable[..., Callable], *args: Any) -> Callable:
 
 def _scan(trainer: Trainer, length: int) -> Callable[[Any], tuple[Any, dict]]:
     def one_seed(state: Any) -> tuple[Any, dict]:
-        return jax.lax.scan(lambda s, _: trainer.update(s), state, None, length)
+        return run_updates(trainer, state, length)
 
     return one_seed
 

@@ -241,7 +241,7 @@ def plan_runs(exp: Experiment, algos: Sequence[str], profile: Profile, settings:
 
 def episode_steps(env: Any) -> int:
     """Env-steps of one episode on the curves' axis: the world's ``max_steps``."""
-    return int(env.max_steps or default_cap(env))
+    return int(default_cap(env))
 
 
 def schedule(r: Run) -> dict[str, float]:
@@ -254,16 +254,20 @@ def schedule(r: Run) -> dict[str, float]:
             "episodes": updates * spu / ep, "updates_per_episode": ep / spu, "grad_steps_per_episode": grad * ep / spu}
 
 
+def test_world(exp: Experiment, r: Run, profile: Profile, name: str) -> Any:
+    """The world of test ``name`` for run ``r``: the test's, with at least the training world's slots."""
+    kwargs = dict(exp.test(name).world)
+    if exp.slots_key in kwargs:
+        kwargs[exp.slots_key] = max(int(kwargs[exp.slots_key]), int(r.env.n_max))
+    return world(exp, profile, kwargs)
+
+
 def eval_targets(exp: Experiment, r: Run, profile: Profile) -> list[tuple[str, Any, Any | None]]:
     """``(test, test world, trainer acting on it or None)`` per test setting of the profile; None where the
     learner's parameter shapes depend on the slots and the test world has other slots than the training one."""
     out, trainers = [], {r.env.n_max: r.trainer}
-    slots = exp.slots_key
     for name in profile.tests:
-        kwargs = dict(exp.test(name).world)
-        if slots in kwargs:
-            kwargs[slots] = max(int(kwargs[slots]), int(r.env.n_max))
-        env = world(exp, profile, kwargs)
+        env = test_world(exp, r, profile, name)
         if env.n_max not in trainers and not r.trainer.info.slot_dependent:
             trainers[env.n_max] = make_train(r.config, env)
         out.append((name, env, trainers.get(env.n_max)))
@@ -339,8 +343,7 @@ def add_variants(exp: Experiment, r: Run, profile: Profile, episodes: int, store
         cfg = v.config(r.config)
         if cfg is None or v.test not in profile.tests or any(x["test"] == v.name for x in r.results):
             continue
-        kwargs = dict(exp.test(v.test).world)
-        env = world(exp, profile, {**kwargs, exp.slots_key: max(kwargs.get(exp.slots_key, 0), r.env.n_max)})
+        env = test_world(exp, r, profile, v.test)
         with console.status(f"evaluating {r.label} on test {v.name} ..."):
             ret, _ = evaluate(make_train(cfg, env), _params(r, store), env, episodes, exp.test(v.test).seed,
                               profile.fast_compile)
@@ -531,7 +534,7 @@ def estimate(exp: Experiment, runs: list[Run], profile: Profile, episodes: int, 
 # ----------------------------------------------------------------------------------------------- the run
 
 
-def _progress_printer(console: Console, r: Run, tag: str, status: Any) -> Any:
+def _progress_printer(r: Run, tag: str, status: Any) -> Any:
     """``show(done, total)``: the status line of a training run (updates, env-steps/s, ETA)."""
     t0 = time.perf_counter()
     seeds = r.seeds - r.base_seed
@@ -634,7 +637,7 @@ def _gif(exp: Experiment, con: Console, runs: list[Run], results: list[dict], pr
     seed_returns = [x["return"] for x in results if (x["algo"], x["train"], x["test"]) == (algo, train, test)]
     seed = int(np.argmax(seed_returns))
     t0 = time.perf_counter()
-    env = next(env for name, env, _ in eval_targets(exp, r, profile) if name == test)
+    env = test_world(exp, r, profile, test)
     from envs_jax.render import frame, save_gif
 
     with con.status(f"rendering {r.label} (seed {seed}) ..."):
@@ -724,7 +727,7 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
             continue
         with con.status(f"{tag} training {r.label}: {_seed_range(r)} in one call ...") as status:
             try:
-                show = _progress_printer(con, r, tag, status) if progress is not None else None
+                show = _progress_printer(r, tag, status) if progress is not None else None
                 params, metrics, timing = run_training(compiled.pop(i), keys[i], r.trainer, progress, show)
                 if r.base_seed:
                     extend_run(r, params, metrics, timing, store)

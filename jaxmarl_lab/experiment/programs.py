@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
+from jaxmarl_lab.learners.common import run_updates
 from jaxmarl_lab.runner import check_metrics, seed_jit, seed_mesh, shard_seeds
 from jaxmarl_lab.sweep import seed_keys
 
@@ -110,20 +111,12 @@ def train_program(trainer: Any, seeds: int, base_seed: int = 0,
                   progress: Progress | None = None) -> tuple[Any, jax.Array]:
     """``(jitted fn, seed keys)``: seeds ``base_seed ..`` of the whole run in ONE call -> ``(params, metrics)``."""
     mesh = mesh_for(seeds)
-    n = int(trainer.num_updates)
-    every = max(1, n // 100)
 
     def one(key: jax.Array) -> tuple[Any, dict]:
         if progress is None:
             state, metrics = trainer.train(key)
-            return state.params, metrics
-
-        def body(s: Any, i: jax.Array) -> tuple[Any, dict]:
-            s, m = trainer.update(s)
-            jax.lax.cond((i + 1) % every == 0, lambda: jax.debug.callback(progress, i), lambda: None)
-            return s, m
-
-        state, metrics = jax.lax.scan(body, trainer.init(key), jnp.arange(n))
+        else:
+            state, metrics = run_updates(trainer, trainer.init(key), int(trainer.num_updates), progress)
         return state.params, metrics
 
     return seed_jit(one, mesh), shard_seeds(seed_keys(seeds, base_seed), mesh)

@@ -13,7 +13,8 @@ import optax
 from envs_jax.core import Env
 from jaxmarl_lab.learners import evaluate
 
-__all__ = ["TrainerBase", "check_hp", "clipped_optimizer", "finished_return", "global_state", "set_hyperparam"]
+__all__ = ["TrainerBase", "check_hp", "clipped_optimizer", "finished_return", "global_state", "run_updates",
+           "set_hyperparam"]
 
 
 def clipped_optimizer(name: str, lr: float, max_grad_norm: float, *, rmsprop_decay: float,
@@ -54,6 +55,24 @@ def check_hp(hp: dict | None, allowed: Iterable[str]) -> None:
         raise ValueError(f"hyperparameter(s) {unknown} cannot be swept (traced): only {names} can")
 
 
+def run_updates(trainer: Any, state: Any, length: int, report: Any = None) -> tuple[Any, dict]:
+    """``length`` updates of one seed as one ``lax.scan``: ``(state, metrics [length])``.
+
+    ``report(i)`` (a host callback) gets the 0-based index of every 1% of the updates once it is done;
+    it reads only the (unbatched) update counter, so the numbers are those without it.
+    """
+    if report is None:
+        return jax.lax.scan(lambda s, _: trainer.update(s), state, None, length)
+    every = max(1, length // 100)
+
+    def body(s: Any, i: jax.Array) -> tuple[Any, dict]:
+        s, m = trainer.update(s)
+        jax.lax.cond((i + 1) % every == 0, lambda: jax.debug.callback(report, i), lambda: None)
+        return s, m
+
+    return jax.lax.scan(body, state, jnp.arange(length))
+
+
 class TrainerBase:
     """The members of the learner protocol (:class:`~jaxmarl_lab.learners.protocol.Trainer`) that every
     trainer shares: ``train`` on ``init``/``update`` and ``greedy_returns`` on ``act``/``initial_carry``.
@@ -64,7 +83,7 @@ class TrainerBase:
 
     def train(self, key: jax.Array, hp: dict | None = None) -> tuple[Any, dict]:
         """The whole run of one seed as one scan: ``(final state, metrics [num_updates])``."""
-        return jax.lax.scan(lambda s, _: self.update(s), self.init(key, hp), None, self.num_updates)
+        return run_updates(self, self.init(key, hp), self.num_updates)
 
     def greedy_returns(self, params: Any, key: jax.Array, episodes: int, env: Env | None = None) -> jax.Array:
         """Mean per-agent return ``[episodes]`` of greedy episodes (on ``env`` or the training world),

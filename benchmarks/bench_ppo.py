@@ -44,33 +44,36 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
-import resource  # noqa: E402
-import time  # noqa: E402
-import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
-from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.bench_train import GREEDY_EPISODES, LAST, MPE  # noqa: E402
 from benchmarks.common import (  # noqa: E402
+    GREEDY_EPISODES,
+    LAST,
+    MPE,
     add_part_args,
-    jaxmarl_version,
+    bench_main,
+    compare,
+    jaxmarl_missing,
+    memory_note,
+    part_b_out,
+    pursuit_table,
     run_child,
     run_jaxmarl_script,
-    serve_child,
-    start,
+    run_on_mpe,
+    time_all,
+    time_trainer,
+    usable_repo,
+    vs_table,
     write_json,
 )
 from jaxmarl_lab.config import learner_config  # noqa: E402
-from jaxmarl_lab.learners.common import run_updates  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
-from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
-from jaxmarl_lab.sweep import seed_keys  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "ppo.json"
 TORSOS = ("mlp", "cnn")
@@ -86,40 +89,12 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
     env = envs_jax.make("pursuit", n_wolves=20)
     cfg = learner_config("pursuit", "ippo", dict(num_envs=num_envs, rollout_len=rollout_len, torso=torso,
                                                  total_steps=num_envs * rollout_len * chunk * (repeats + 1)))
-    trainer = make_train(cfg, env)
-    mesh = seed_mesh(seeds)
-    keys = shard_seeds(seed_keys(seeds), mesh)
-    state = jax.block_until_ready(seed_jit(trainer.init, mesh)(keys))
-
-    def run_chunk(s):
-        return run_updates(trainer, s, chunk)
-
-    t0 = time.perf_counter()
-    compiled = seed_jit(run_chunk, mesh, donate_argnums=0).lower(state).compile()
-    compile_s = time.perf_counter() - t0
-    mem = compiled.memory_analysis()
-    t0 = time.perf_counter()
-    state, metrics = jax.block_until_ready(compiled(state))
-    first_s = time.perf_counter() - t0
-    c0, t0 = time.process_time(), time.perf_counter()
-    for _ in range(repeats):
-        state, metrics = compiled(state)
-    jax.block_until_ready(metrics)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    figures, metrics = time_trainer(make_train(cfg, env), seeds, chunk, repeats)
     for k in ("loss", "entropy"):
         if not np.isfinite(np.asarray(metrics[k])).all():
             raise FloatingPointError(f"ippo/{torso}: non-finite {k} in the timed updates")
-    active = float(np.asarray(state.ts.active).sum(-1).mean())
-    updates = repeats * chunk
-    env_steps = updates * trainer.steps_per_update * seeds
-    return {"learner": f"ippo-{torso}", "config": cfg.to_dict(), "seeds": seeds, "devices": jax.device_count(),
-            "sharded": mesh is not None, "timed_updates_per_seed": updates,
-            "grad_steps_per_update": cfg.epochs * cfg.minibatches, "compile_s": compile_s, "first_chunk_s": first_s,
-            "seconds": wall, "cpu_over_wall": cpu / wall, "active_wolves": active,
-            "env_steps_per_s": env_steps / wall, "agent_steps_per_s": env_steps * active / wall,
-            "agent_steps_per_cpu_s": env_steps * active / cpu, "updates_per_s": updates / wall,
-            "xla_argument_mb": mem.argument_size_in_bytes / 2**20, "xla_temp_mb": mem.temp_size_in_bytes / 2**20,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {"learner": f"ippo-{torso}", "config": cfg.to_dict(), **figures,
+            "grad_steps_per_update": cfg.epochs * cfg.minibatches}
 
 
 def time_ippo_in_child(torso: str, **kw: Any) -> dict:
@@ -279,39 +254,7 @@ def run_jaxmarl(repo: Path, total: int, seeds: int, extra: tuple[str, ...] = (),
 def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1) -> dict:
     """Our IPPO on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart; the
     fastest of ``repeats`` runs (same keys, the same result each time)."""
-    from envs_jax.adapters import JaxMARLEnv
-
-    env = JaxMARLEnv(MPE)
-    trainer = make_train(cfg, env)
-    with warnings.catch_warnings():  # an odd seed count on two devices runs unsharded, as JaxMARL's does
-        warnings.simplefilter("ignore")
-        mesh = seed_mesh(seeds)
-    keys = shard_seeds(seed_keys(seeds), mesh)
-    t0 = time.perf_counter()
-    compiled = seed_jit(trainer.train, mesh).lower(keys).compile()
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        c0, t0 = time.process_time(), time.perf_counter()
-        state, metrics = jax.block_until_ready(compiled(keys))
-        times.append((time.perf_counter() - t0, time.process_time() - c0))
-    run_s, cpu_s = min(times)
-    if not np.isfinite(np.asarray(metrics["loss"])).all():
-        raise FloatingPointError("our IPPO produced a non-finite loss")
-    ret, eps = np.asarray(metrics["return"]), np.asarray(metrics["episodes"])  # [S, U]; per-agent mean return
-    last = max(1, int(round(LAST * trainer.num_updates)))
-    train_ret = env.n_max * (ret[:, -last:] * eps[:, -last:]).sum(1) / np.maximum(eps[:, -last:].sum(1), 1)
-    greedy = jax.jit(jax.vmap(lambda p, k: trainer.greedy_returns(p, k, GREEDY_EPISODES)))(
-        state.params, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
-    greedy = env.n_max * np.asarray(greedy).mean(-1)
-    steps = trainer.num_updates * trainer.steps_per_update * seeds
-    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": mesh is not None, "compile_s": compile_s,
-            "run_s": run_s, "runs": times, "cpu_s": cpu_s, "cpu_over_wall": cpu_s / run_s,
-            "num_updates": trainer.num_updates, "steps_per_update": trainer.steps_per_update, "last_updates": last,
-            "env_steps": steps,
-            "env_steps_per_s": steps / run_s, "env_steps_per_cpu_s": steps / cpu_s,
-            "final_train_return": train_ret.tolist(), "final_greedy_return": greedy.tolist(),
-            "train_return": float(train_ret.mean()), "greedy_return": float(greedy.mean())}
+    return run_on_mpe(make_train, cfg, seeds, repeats, "IPPO")
 
 
 def profile_epochs(con: Console, repo: Path | None, cfg: PPOConfig, total: int, epochs: tuple[int, int] = (1, 4),
@@ -348,51 +291,26 @@ def profile_epochs(con: Console, repo: Path | None, cfg: PPOConfig, total: int, 
 
 def part_b(con: Console, repo: Path | None, total: int, seeds: int, profile: int = 0, repeats: int = 2) -> dict:
     """Ours vs JaxMARL's ippo_ff_mpe.py on MPE simple spread; a dict with a 'skipped' reason where it cannot run."""
-    try:
-        import jaxmarl  # noqa: F401
-    except ImportError as e:
-        msg = f"part b skipped: jaxmarl is not importable ({e}); install the bench extra: pip install -e \".[bench]\""
-        con.print(f"[yellow]{msg}[/]")
-        return {"skipped": msg}
-    if repo is None:
-        con.print("[yellow]part b: no --jaxmarl-repo given (a checkout of FLAIROx/JaxMARL): JaxMARL's script is "
-                  "skipped, ours runs with ippo_ff_mpe.yaml's published values[/]")
-    elif not (repo / "baselines" / "IPPO" / "ippo_ff_mpe.py").exists():
-        con.print(f"[yellow]part b: {repo} has no baselines/IPPO/ippo_ff_mpe.py: JaxMARL's script is skipped[/]")
-        repo = None
-    elif importlib.util.find_spec("distrax") is None:
+    skipped = jaxmarl_missing(con)
+    if skipped is not None:
+        return skipped
+    repo = usable_repo(con, repo, "IPPO/ippo_ff_mpe.py", "ippo_ff_mpe.yaml")
+    if repo is not None and importlib.util.find_spec("distrax") is None:
         con.print("[yellow]part b: ippo_ff_mpe.py imports distrax, which is not installed (pip install -e "
                   "\".[bench]\"): JaxMARL's script is skipped[/]")
         repo = None
     jm = PUBLISHED if repo is None else jaxmarl_ippo_config(repo)
     cfg, gaps = mapped_config(jm, total)
-    out: dict[str, Any] = {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": jaxmarl_version(),
-                           "jaxmarl_repo": None if repo is None else str(repo), "jaxmarl_config": jm,
-                           "not_mapped": gaps,
+    out: dict[str, Any] = {**part_b_out(repo, total, seeds), "jaxmarl_config": jm, "not_mapped": gaps,
                            "metric": "team return (sum over agents of episode returns = the agent mean of JaxMARL "
                                      "MPELogWrapper's returned_episode_returns): mean over the training episodes "
                                      f"that end in the last {LAST:.0%} of updates, and over {GREEDY_EPISODES} "
                                      "greedy (argmax) episodes at the end"}
-    if repo is not None:
-        con.print(f"  JaxMARL ippo_ff_mpe.py, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s) ...")
-        try:
-            out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds, repeats=repeats)
-        except RuntimeError as err:  # a hung or failed peer must not cost our side's figures
-            out["jaxmarl_error"] = str(err)
-            con.print(f"[red]    {str(err).splitlines()[0]}[/]")
-        else:
-            con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
-                      f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
-    con.print(f"  ours IPPO on JaxMARLEnv({MPE}), same budget ...")
-    out["ours"] = ours = run_ours(cfg, seeds, repeats)
-    con.print(f"    {ours['env_steps_per_s']:,.0f} env-steps/s, run {ours['run_s']:.1f}s "
-              f"(compile {ours['compile_s']:.1f}s), return {ours['train_return']:.2f}")
+    theirs = None if repo is None else (f"ippo_ff_mpe.py, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s)",
+                                        lambda: run_jaxmarl(repo, total, seeds, repeats=repeats))
+    compare(con, out, theirs, (f"IPPO on JaxMARLEnv({MPE})", lambda: run_ours(cfg, seeds, repeats)))
     if "jaxmarl" in out:
-        theirs = out["jaxmarl"]
-        out["speed_ratio"] = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
-        out["speed_ratio_per_cpu_s"] = ours["env_steps_per_cpu_s"] / theirs["env_steps_per_cpu_s"]
-        out["wall_ratio_incl_compile"] = (theirs["run_s"] + theirs["compile_s"]) / (ours["run_s"] + ours["compile_s"])
-        out["return_diff"] = ours["train_return"] - theirs["train_return"]
+        out["return_diff"] = out["ours"]["train_return"] - out["jaxmarl"]["train_return"]
     if profile:
         con.print(f"  profile: 1 seed, {profile:,} env-steps, 1 and 4 epochs, each side ...")
         out["profile"] = profile_epochs(con, repo, cfg, profile, repeats=repeats)
@@ -409,16 +327,12 @@ def _write(results: dict) -> None:
 def main(argv: list[str] | None = None) -> dict:
     """Run parts a and b, print the tables and ratios, write the JSON results."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
-    p.add_argument("--jaxmarl-repo", type=Path, default=None, help="a checkout of github.com/FLAIROx/JaxMARL")
-    p.add_argument("--quick", action="store_true", help="fewer timed updates and a short JaxMARL comparison")
     p.add_argument("--torsos", default="mlp", help="comma-separated part-a torsos (mlp, cnn; cnn takes ~10 min "
                                                     "and ~10 GB)")
     p.add_argument("--rollout", type=int, default=8, help="part a: rollout length per update (default 8)")
     p.add_argument("--repeats", type=int, default=None, help="part a: timed updates (default 2, quick 1)")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="part b: env-steps of each seed (default 2,000,000, quick 409,600)")
-    p.add_argument("--seeds", type=int, default=2, help="part b: seeds of each run (JaxMARL vmaps them on one "
-                                                         "device, ours shards them over the host devices)")
     p.add_argument("--runs", type=int, default=None, help="part b: timed runs of each compiled training, the "
                                                            "fastest reported (default 2, quick 1)")
     p.add_argument("--profile", type=int, default=0, metavar="STEPS",
@@ -426,64 +340,33 @@ def main(argv: list[str] | None = None) -> dict:
                         "of STEPS env-steps with 1 and 4 epochs (e.g. 409600; default off)")
     add_part_args(p)
     args, _ = p.parse_known_args(argv)  # make bench-train passes bench_train's BENCH_ARGS to both modules
-    child = serve_child(args, time_ippo)
-    if child is not None:
-        return child
+    return bench_main(args, time_ippo, "bench-train (PPO)", memory_note("torso", "timed chunk"), RESULTS, _parts)
 
-    note = ("peak_rss_mb: ru_maxrss of a child process running only that torso (jax's memory_stats() is None on "
-            "CPU); xla_*_mb: compiled.memory_analysis() of the timed chunk")
-    con, results = start("bench-train (PPO)", note, RESULTS, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
+
+def _parts(con: Console, results: dict, args: Any) -> None:
+    """Parts a and b into ``results``, their tables printed."""
     repeats = args.repeats or (1 if args.quick else 2)
     total = args.total_timesteps or (409_600 if args.quick else 2_000_000)
     torsos = [] if args.skip_a else [t for t in args.torsos.split(",") if t]
-    rows = []
-    for torso in torsos:
-        if torso not in TORSOS:
-            raise SystemExit(f"unknown torso {torso!r}; known: {', '.join(TORSOS)}")
-        con.print(f"  pursuit, ippo-{torso} ...")
-        r = time_ippo_in_child(torso, rollout_len=args.rollout, repeats=repeats)
-        r["load_average"] = os.getloadavg()
-        rows.append(r)
-        con.print(f"    {r['agent_steps_per_s']:,.0f} agent-steps/s, {r['updates_per_s']:.3f} updates/s, "
-                  f"compile {r['compile_s']:.1f}s, peak RSS {r['peak_rss_mb']:,.0f} MB")
+    rows = time_all(con, torsos, TORSOS, "torso", lambda torso: {
+        **time_ippo_in_child(torso, rollout_len=args.rollout, repeats=repeats), "load_average": os.getloadavg()},
+        3, prefix="ippo-")
     if rows:
         results["pursuit"] = rows
         _write(results)
         c = rows[0]["config"]
-        t = Table(title=f"IPPO on pursuit, 20 wolves, {c['num_envs']} envs x {rows[0]['seeds']} seeds (one per "
-                        f"device), rollout {c['rollout_len']}, {c['epochs']} epochs x {c['minibatches']} minibatches")
-        for col in ("learner", "agent-steps/s", "per CPU-s", "env-steps/s", "updates/s per seed", "compile s",
-                    "XLA args+temp MB", "peak RSS MB"):
-            t.add_column(col, justify="right")
-        for r in rows:
-            t.add_row(r["learner"], f"{r['agent_steps_per_s']:,.0f}", f"{r['agent_steps_per_cpu_s']:,.0f}",
-                      f"{r['env_steps_per_s']:,.0f}", f"{r['updates_per_s']:.3f}", f"{r['compile_s']:.1f}",
-                      f"{r['xla_argument_mb'] + r['xla_temp_mb']:,.0f}", f"{r['peak_rss_mb']:,.0f}")
-        con.print(t)
+        con.print(pursuit_table(f"IPPO on pursuit, 20 wolves, {c['num_envs']} envs x {rows[0]['seeds']} seeds (one "
+                                f"per device), rollout {c['rollout_len']}, {c['epochs']} epochs x {c['minibatches']} "
+                                "minibatches", rows, 3))
 
     if not args.skip_b:
         runs = args.runs or (1 if args.quick else 2)
         b = results["vs_jaxmarl"] = part_b(con, args.jaxmarl_repo, total, args.seeds, args.profile, runs)
         b["load_average_end"] = os.getloadavg()
         if "ours" in b:
-            t = Table(title=f"IPPO on {MPE}, {total:,} env-steps x {args.seeds} seed(s), same hyperparameters")
-            for col in ("", "run s", "compile s", "env-steps/s", "per CPU-s", "final train return", "greedy return"):
-                t.add_column(col, justify="right")
-            for label, r in (("JaxMARL", b.get("jaxmarl")), ("ours", b["ours"])):
-                if r is not None:
-                    t.add_row(label, f"{r['run_s']:.1f}", f"{r['compile_s']:.1f}", f"{r['env_steps_per_s']:,.0f}",
-                              f"{r['env_steps_per_cpu_s']:,.0f}", f"{r['train_return']:.2f}",
-                              f"{r['greedy_return']:.2f}")
-            if "speed_ratio" in b:
-                t.add_row("ratio", "", "", f"{b['speed_ratio']:.2f}x (target 2x)", f"{b['speed_ratio_per_cpu_s']:.2f}x",
-                          f"{b['return_diff']:+.2f}",
-                          f"{b['ours']['greedy_return'] - b['jaxmarl']['greedy_return']:+.2f}")
-            con.print(t)
+            con.print(vs_table(f"IPPO on {MPE}, {total:,} env-steps x {args.seeds} seed(s), same hyperparameters", b,
+                               greedy_diff=True))
             con.print("not mapped onto PPOConfig: " + "; ".join(b["not_mapped"]))
-    results["load_average_end"] = os.getloadavg()
-    _write(results)
-    con.print(f"wrote {RESULTS}")
-    return results
 
 
 if __name__ == "__main__":

@@ -38,32 +38,36 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
-import resource  # noqa: E402
-import time  # noqa: E402
-import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
-from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks.common import (  # noqa: E402
+    GREEDY_EPISODES,
+    LAST,
+    MPE,
     add_part_args,
-    jaxmarl_version,
+    bench_main,
+    compare,
+    jaxmarl_missing,
+    memory_note,
+    part_b_out,
+    pursuit_table,
     run_child,
     run_jaxmarl_script,
-    serve_child,
-    start,
+    run_on_mpe,
+    time_all,
+    time_trainer,
+    usable_repo,
+    vs_table,
     write_json,
 )
 from jaxmarl_lab.config import learner_config  # noqa: E402
-from jaxmarl_lab.learners.common import run_updates  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
-from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds  # noqa: E402
-from jaxmarl_lab.sweep import seed_keys  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "train.json"
 LEARNERS: dict[str, dict[str, Any]] = {
@@ -73,9 +77,6 @@ LEARNERS: dict[str, dict[str, Any]] = {
     "manager": {"algo": "manager"},
     "qmix-gru": {"algo": "qmix", "recurrent": "gru"},
 }
-MPE = "MPE_simple_spread_v3"
-LAST = 0.05  # the final return averages the episodes of the last 5% of updates
-GREEDY_EPISODES = 512  # JaxMARL's TEST_NUM_ENVS
 
 # ------------------------------------------------------------------------------------------ part a: pursuit
 
@@ -90,39 +91,12 @@ def time_learner(name: str, num_envs: int = 256, rollout_len: int = 4, chunk: in
     cfg = learner_config("pursuit", algo, dict(num_envs=num_envs, rollout_len=rollout_len, torso="cnn",
                                                total_steps=num_envs * rollout_len * chunk * (repeats + 1),
                                                learning_starts=0, **extra))
-    trainer = make_train(cfg, env)
-    mesh = seed_mesh(seeds)
-    keys = shard_seeds(seed_keys(seeds), mesh)
-    state = jax.block_until_ready(seed_jit(trainer.init, mesh)(keys))
-
-    def run_chunk(s):
-        return run_updates(trainer, s, chunk)
-
-    t0 = time.perf_counter()
-    compiled = seed_jit(run_chunk, mesh, donate_argnums=0).lower(state).compile()
-    compile_s = time.perf_counter() - t0
-    mem = compiled.memory_analysis()
-    t0 = time.perf_counter()
-    state, metrics = jax.block_until_ready(compiled(state))  # the first chunk fills the buffer past batch_size
-    first_s = time.perf_counter() - t0
-    c0, t0 = time.process_time(), time.perf_counter()
-    for _ in range(repeats):
-        state, metrics = compiled(state)
-    jax.block_until_ready(metrics)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    figures, metrics = time_trainer(make_train(cfg, env), seeds, chunk, repeats)
     loss = np.asarray(metrics["loss"])
     if not np.isfinite(loss).all() or not (loss > 0).all():
         raise RuntimeError(f"{name}: the timed updates did not all learn (loss {loss})")
-    active = float(np.asarray(state.ts.active).sum(-1).mean())
-    updates = repeats * chunk
-    env_steps = updates * trainer.steps_per_update * seeds
-    return {"learner": name, "config": cfg.to_dict(), "seeds": seeds, "devices": jax.device_count(),
-            "timed_updates_per_seed": updates, "compile_s": compile_s, "first_chunk_s": first_s, "seconds": wall,
-            "cpu_over_wall": cpu / wall, "active_wolves": active, "env_steps_per_s": env_steps / wall,
-            "agent_steps_per_s": env_steps * active / wall, "agent_steps_per_cpu_s": env_steps * active / cpu,
-            "updates_per_s": updates / wall,
-            "xla_argument_mb": mem.argument_size_in_bytes / 2**20, "xla_temp_mb": mem.temp_size_in_bytes / 2**20,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    del figures["sharded"]  # train.json's rows have never carried it
+    return {"learner": name, "config": cfg.to_dict(), **figures}
 
 
 def time_learner_in_child(name: str, **kw: Any) -> dict:
@@ -260,36 +234,17 @@ def run_jaxmarl(repo: Path, total: int, seeds: int) -> dict:
 
 def run_ours(cfg: ValueConfig, seeds: int) -> dict:
     """Our QMIX-GRU on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart."""
-    from envs_jax.adapters import JaxMARLEnv
+    r = run_on_mpe(make_train, cfg, seeds, 1, "QMIX")
+    del r["runs"]  # one run: train.json has never carried the list
+    return r
 
-    env = JaxMARLEnv(MPE)
-    trainer = make_train(cfg, env)
-    with warnings.catch_warnings():  # one seed on two devices runs unsharded, as JaxMARL's does
-        warnings.simplefilter("ignore")
-        mesh = seed_mesh(seeds)
-    keys = shard_seeds(seed_keys(seeds), mesh)
-    t0 = time.perf_counter()
-    compiled = seed_jit(trainer.train, mesh).lower(keys).compile()
-    compile_s = time.perf_counter() - t0
-    c0, t0 = time.process_time(), time.perf_counter()
-    state, metrics = jax.block_until_ready(compiled(keys))
-    run_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    ret, eps = np.asarray(metrics["return"]), np.asarray(metrics["episodes"])  # [S, U]; per-agent mean return
-    last = max(1, int(round(LAST * trainer.num_updates)))
-    train_ret = env.n_max * (ret[:, -last:] * eps[:, -last:]).sum(1) / np.maximum(eps[:, -last:].sum(1), 1)
-    if not np.isfinite(np.asarray(metrics["loss"])).all():
-        raise FloatingPointError("our QMIX produced a non-finite loss")
-    greedy = jax.jit(jax.vmap(lambda p, k: trainer.greedy_returns(p, k, GREEDY_EPISODES)))(
-        state.params, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
-    greedy = env.n_max * np.asarray(greedy).mean(-1)
-    steps = trainer.num_updates * trainer.steps_per_update * seeds
-    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": mesh is not None, "compile_s": compile_s,
-            "run_s": run_s, "cpu_s": cpu_s, "cpu_over_wall": cpu_s / run_s, "num_updates": trainer.num_updates,
-            "steps_per_update": trainer.steps_per_update, "last_updates": last, "env_steps": steps,
-            "env_steps_per_s": steps / run_s, "env_steps_per_cpu_s": steps / cpu_s,
-            "final_train_return": train_ret.tolist(),
-            "final_greedy_return": greedy.tolist(), "train_return": float(train_ret.mean()),
-            "greedy_return": float(greedy.mean())}
+
+def with_load(run: Any) -> dict:
+    """``run()`` with the load average before and after it."""
+    load0 = os.getloadavg()
+    r = run()
+    r["load_average_before"], r["load_average_after"] = load0, os.getloadavg()
+    return r
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -301,131 +256,61 @@ def _write(results: dict) -> None:
 
 def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
     """Ours vs JaxMARL's qmix_rnn.py on MPE simple spread; a dict with a 'skipped' reason where it cannot run."""
-    try:
-        import jaxmarl  # noqa: F401
-    except ImportError as e:
-        msg = f"part b skipped: jaxmarl is not importable ({e}); install the bench extra: pip install -e \".[bench]\""
-        con.print(f"[yellow]{msg}[/]")
-        return {"skipped": msg}
-    jm = None
-    if repo is None:
-        con.print("[yellow]part b: no --jaxmarl-repo given (a checkout of FLAIROx/JaxMARL): JaxMARL's script is "
-                  "skipped, ours runs with ql_rnn_mpe's published values[/]")
-    elif not (repo / "baselines" / "QLearning" / "qmix_rnn.py").exists():
-        con.print(f"[yellow]part b: {repo} has no baselines/QLearning/qmix_rnn.py: JaxMARL's script is skipped[/]")
-        repo = None
-    if repo is not None:
-        jm = jaxmarl_alg_config(repo)
+    skipped = jaxmarl_missing(con)
+    if skipped is not None:
+        return skipped
+    repo = usable_repo(con, repo, "QLearning/qmix_rnn.py", "ql_rnn_mpe")
+    jm = None if repo is None else jaxmarl_alg_config(repo)
     alg = jm or dict(NUM_ENVS=8, NUM_STEPS=26, BUFFER_SIZE=5000, BUFFER_BATCH_SIZE=32, HIDDEN_SIZE=64,
                      MIXER_EMBEDDING_DIM=32, MIXER_HYPERNET_HIDDEN_DIM=128, MIXER_INIT_SCALE=0.001, EPS_START=1.0,
                      EPS_FINISH=0.05, EPS_DECAY=0.1, MAX_GRAD_NORM=25, TARGET_UPDATE_INTERVAL=200, TAU=1.0,
                      NUM_EPOCHS=1, LR=0.005, LEARNING_STARTS=10000, LR_LINEAR_DECAY=True, GAMMA=0.9)
     cfg, gaps = mapped_config(alg, total)
-    out: dict[str, Any] = {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": jaxmarl_version(),
-                           "jaxmarl_repo": None if repo is None else str(repo),
-                           "jaxmarl_alg_config": alg, "not_mapped": gaps,
+    out: dict[str, Any] = {**part_b_out(repo, total, seeds), "jaxmarl_alg_config": alg, "not_mapped": gaps,
                            "metric": "team return (sum over agents of episode returns = JaxMARL MPELogWrapper's "
                                      f"returned_episode_returns): training episodes of the last {LAST:.0%} of "
                                      f"updates, and {GREEDY_EPISODES} greedy episodes at the end"}
-    if repo is not None:
-        con.print(f"  JaxMARL qmix_rnn.py, ql_rnn_mpe, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s) ...")
-        load0 = os.getloadavg()
-        try:
-            out["jaxmarl"] = theirs = run_jaxmarl(repo, total, seeds)
-        except RuntimeError as err:  # a hung or failed peer must not cost our side's figures
-            out["jaxmarl_error"] = str(err)
-            con.print(f"[red]    {str(err).splitlines()[0]}[/]")
-        else:
-            theirs["load_average_before"], theirs["load_average_after"] = load0, os.getloadavg()
-            con.print(f"    {theirs['env_steps_per_s']:,.0f} env-steps/s, run {theirs['run_s']:.1f}s "
-                      f"(compile {theirs['compile_s']:.1f}s), return {theirs['train_return']:.2f}")
-    con.print(f"  ours QMIX-GRU on JaxMARLEnv({MPE}), same budget ...")
-    load0 = os.getloadavg()
-    out["ours"] = ours = run_ours(cfg, seeds)
-    ours["load_average_before"], ours["load_average_after"] = load0, os.getloadavg()
-    con.print(f"    {ours['env_steps_per_s']:,.0f} env-steps/s, run {ours['run_s']:.1f}s "
-              f"(compile {ours['compile_s']:.1f}s), return {ours['train_return']:.2f}")
-    if "jaxmarl" in out:
-        out["speed_ratio"] = ours["env_steps_per_s"] / out["jaxmarl"]["env_steps_per_s"]
-        out["speed_ratio_per_cpu_s"] = ours["env_steps_per_cpu_s"] / out["jaxmarl"]["env_steps_per_cpu_s"]
-        out["wall_ratio_incl_compile"] = ((out["jaxmarl"]["run_s"] + out["jaxmarl"]["compile_s"]) /
-                                          (ours["run_s"] + ours["compile_s"]))
+    theirs = None if repo is None else (f"qmix_rnn.py, ql_rnn_mpe, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s)",
+                                        lambda: with_load(lambda: run_jaxmarl(repo, total, seeds)))
+    compare(con, out, theirs, (f"QMIX-GRU on JaxMARLEnv({MPE})", lambda: with_load(lambda: run_ours(cfg, seeds))))
     return out
 
 
 def main(argv: list[str] | None = None) -> dict:
     """Run parts a and b, print the tables and ratios, write the JSON results."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--jaxmarl-repo", type=Path, default=None, help="a checkout of github.com/FLAIROx/JaxMARL")
-    p.add_argument("--quick", action="store_true", help="fewer timed updates and a short JaxMARL comparison")
     p.add_argument("--learners", default=",".join(LEARNERS), help="comma-separated part-a learners")
     p.add_argument("--chunk", type=int, default=None, help="part a: updates per compiled chunk (default 3, quick 2)")
     p.add_argument("--repeats", type=int, default=None, help="part a: timed chunks (default 2, quick 1)")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="part b: env-steps of each run (default 1,000,000, quick 208,000)")
-    p.add_argument("--seeds", type=int, default=2, help="part b: seeds of each run (JaxMARL vmaps them on one "
-                                                         "device, ours shards them over the host devices)")
     add_part_args(p)
     args = p.parse_args(argv)
-    child = serve_child(args, time_learner)
-    if child is not None:
-        return child
+    return bench_main(args, time_learner, "bench-train", memory_note("learner", "chunk"), RESULTS, _parts)
 
-    note = ("peak_rss_mb: ru_maxrss of a child process running only that learner (jax's memory_stats() is None on "
-            "CPU); xla_*_mb: compiled.memory_analysis() of the chunk")
-    con, results = start("bench-train", note, RESULTS, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
+
+def _parts(con: Console, results: dict, args: Any) -> None:
+    """Parts a and b into ``results``, their tables printed."""
     chunk = args.chunk or (2 if args.quick else 3)
     repeats = args.repeats or (1 if args.quick else 2)
     total = args.total_timesteps or (208_000 if args.quick else 1_000_000)
     learners = [] if args.skip_a else [n for n in args.learners.split(",") if n]
-    rows = []
-    for name in learners:
-        if name not in LEARNERS:
-            raise SystemExit(f"unknown learner {name!r}; known: {', '.join(LEARNERS)}")
-        con.print(f"  pursuit, {name} ...")
-        r = time_learner_in_child(name, chunk=chunk, repeats=repeats)
-        rows.append(r)
-        con.print(f"    {r['agent_steps_per_s']:,.0f} agent-steps/s, {r['updates_per_s']:.2f} updates/s, "
-                  f"compile {r['compile_s']:.1f}s, peak RSS {r['peak_rss_mb']:,.0f} MB")
+    rows = time_all(con, learners, LEARNERS, "learner",
+                    lambda name: time_learner_in_child(name, chunk=chunk, repeats=repeats), 2)
     if not args.skip_a:
         results["pursuit"] = rows
     if rows:
         _write(results)
-        t = Table(title=f"training on pursuit, 20 wolves, {rows[0]['config']['num_envs']} envs x "
-                        f"{rows[0]['seeds']} seeds (one per device), rollout {rows[0]['config']['rollout_len']}, "
-                        "CNN torso")
-        for col in ("learner", "agent-steps/s", "per CPU-s", "env-steps/s", "updates/s per seed", "compile s",
-                    "XLA args+temp MB", "peak RSS MB"):
-            t.add_column(col, justify="right")
-        for r in rows:
-            t.add_row(r["learner"], f"{r['agent_steps_per_s']:,.0f}", f"{r['agent_steps_per_cpu_s']:,.0f}",
-                      f"{r['env_steps_per_s']:,.0f}",
-                      f"{r['updates_per_s']:.2f}", f"{r['compile_s']:.1f}",
-                      f"{r['xla_argument_mb'] + r['xla_temp_mb']:,.0f}", f"{r['peak_rss_mb']:,.0f}")
-        con.print(t)
+        con.print(pursuit_table(f"training on pursuit, 20 wolves, {rows[0]['config']['num_envs']} envs x "
+                                f"{rows[0]['seeds']} seeds (one per device), rollout "
+                                f"{rows[0]['config']['rollout_len']}, CNN torso", rows, 2))
 
     if not args.skip_b:
         b = results["vs_jaxmarl"] = part_b(con, args.jaxmarl_repo, total, args.seeds)
         if "ours" in b:
-            t = Table(title=f"QMIX-GRU on {MPE}, {total:,} env-steps x {args.seeds} seed(s), same hyperparameters")
-            for col in ("", "run s", "compile s", "env-steps/s", "per CPU-s", "final train return", "greedy return"):
-                t.add_column(col, justify="right")
-            for label, r in (("JaxMARL", b.get("jaxmarl")), ("ours", b["ours"])):
-                if r is None:
-                    continue
-                g = "-" if r["greedy_return"] is None else f"{r['greedy_return']:.2f}"
-                t.add_row(label, f"{r['run_s']:.1f}", f"{r['compile_s']:.1f}", f"{r['env_steps_per_s']:,.0f}",
-                          f"{r['env_steps_per_cpu_s']:,.0f}", f"{r['train_return']:.2f}", g)
-            if "speed_ratio" in b:
-                t.add_row("ratio", "", "", f"{b['speed_ratio']:.2f}x (target 2x)",
-                          f"{b['speed_ratio_per_cpu_s']:.2f}x",
-                          f"{b['ours']['train_return'] - b['jaxmarl']['train_return']:+.2f}", "")
-            con.print(t)
+            con.print(vs_table(f"QMIX-GRU on {MPE}, {total:,} env-steps x {args.seeds} seed(s), same hyperparameters",
+                               b, greedy_diff=False))
             con.print("not mapped onto ValueConfig: " + "; ".join(b["not_mapped"]))
-    results["load_average_end"] = os.getloadavg()
-    _write(results)
-    con.print(f"wrote {RESULTS}")
-    return results
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""Pieces every benchmark script shares: atomic JSON results, timing in a child process, and JaxMARL's
-baseline scripts run as subprocesses under a watchdog."""
+"""Pieces every benchmark script shares: atomic JSON results, timing in a child process, JaxMARL's
+baseline scripts run as subprocesses under a watchdog, and what the two training benchmarks
+(:mod:`benchmarks.bench_train`, :mod:`benchmarks.bench_ppo`) time, run and print alike."""
 
 from __future__ import annotations
 
@@ -9,8 +10,19 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from rich.console import Console
+    from rich.table import Table
+
+MPE = "MPE_simple_spread_v3"  # part b's environment in both training benchmarks
+LAST = 0.05  # the final return averages the episodes of the last 5% of updates
+GREEDY_EPISODES = 512  # JaxMARL's TEST_NUM_ENVS
 
 
 def write_json(path: Path, results: dict) -> None:
@@ -116,9 +128,14 @@ def jaxmarl_version() -> str | None:
 
 
 def add_part_args(p: Any) -> None:
-    """The options every training benchmark has: ``--skip-a``/``--skip-b`` and the hidden child-process ones."""
+    """The options every training benchmark has: ``--jaxmarl-repo``, ``--quick``, ``--seeds``,
+    ``--skip-a``/``--skip-b`` and the hidden child-process ones."""
     import argparse
 
+    p.add_argument("--jaxmarl-repo", type=Path, default=None, help="a checkout of github.com/FLAIROx/JaxMARL")
+    p.add_argument("--quick", action="store_true", help="fewer timed updates and a short JaxMARL comparison")
+    p.add_argument("--seeds", type=int, default=2, help="part b: seeds of each run (JaxMARL vmaps them on one "
+                                                         "device, ours shards them over the host devices)")
     p.add_argument("--skip-a", action="store_true", help="part b only")
     p.add_argument("--skip-b", action="store_true", help="part a only")
     p.add_argument("--child", help=argparse.SUPPRESS)
@@ -133,3 +150,217 @@ def serve_child(args: Any, fn: Any) -> dict | None:
     r = fn(args.child, **json.loads(args.child_kw))
     Path(args.child_out).write_text(json.dumps(r))
     return r
+
+
+def memory_note(one: str, chunk: str) -> str:
+    """The results' ``memory_note``: peak RSS of a child running only ``one``, XLA's analysis of ``chunk``."""
+    return (f"peak_rss_mb: ru_maxrss of a child process running only that {one} (jax's memory_stats() is None on "
+            f"CPU); xla_*_mb: compiled.memory_analysis() of the {chunk}")
+
+
+def bench_main(args: Any, child: Callable[..., dict], title: str, note: str, path: Path,
+               parts: Callable[[Console, dict, Any], None]) -> dict:
+    """A training benchmark's run: ``child`` in a child process, else ``parts(con, results, args)``, then written."""
+    r = serve_child(args, child)
+    if r is not None:
+        return r
+    con, results = start(title, note, path, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
+    parts(con, results, args)
+    results["load_average_end"] = os.getloadavg()
+    write_json(path, results)
+    con.print(f"wrote {path}")
+    return results
+
+
+# ------------------------------------------------------------------------------------------ the training benchmarks
+
+
+def time_trainer(trainer: Any, seeds: int, chunk: int, repeats: int) -> tuple[dict[str, Any], dict]:
+    """``trainer``'s throughput, ``seeds`` seeds on a seed mesh: ``(figures, metrics of the last chunk)``."""
+    import resource
+
+    import jax
+    import numpy as np
+
+    from jaxmarl_lab.learners.common import run_updates
+    from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds
+    from jaxmarl_lab.sweep import seed_keys
+
+    mesh = seed_mesh(seeds)
+    keys = shard_seeds(seed_keys(seeds), mesh)
+    state = jax.block_until_ready(seed_jit(trainer.init, mesh)(keys))
+
+    def run_chunk(s: Any) -> tuple[Any, dict]:
+        return run_updates(trainer, s, chunk)
+
+    t0 = time.perf_counter()
+    compiled = seed_jit(run_chunk, mesh, donate_argnums=0).lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    t0 = time.perf_counter()
+    state, metrics = jax.block_until_ready(compiled(state))  # untimed (a replay buffer fills past batch_size)
+    first_s = time.perf_counter() - t0
+    c0, t0 = time.process_time(), time.perf_counter()
+    for _ in range(repeats):
+        state, metrics = compiled(state)
+    jax.block_until_ready(metrics)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    active = float(np.asarray(state.ts.active).sum(-1).mean())
+    updates = repeats * chunk
+    env_steps = updates * trainer.steps_per_update * seeds
+    figures = {"seeds": seeds, "devices": jax.device_count(), "sharded": mesh is not None,
+               "timed_updates_per_seed": updates, "compile_s": compile_s, "first_chunk_s": first_s,
+               "seconds": wall, "cpu_over_wall": cpu / wall, "active_wolves": active,
+               "env_steps_per_s": env_steps / wall, "agent_steps_per_s": env_steps * active / wall,
+               "agent_steps_per_cpu_s": env_steps * active / cpu, "updates_per_s": updates / wall,
+               "xla_argument_mb": mem.argument_size_in_bytes / 2**20, "xla_temp_mb": mem.temp_size_in_bytes / 2**20,
+               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return figures, metrics
+
+
+def run_on_mpe(make_train: Callable[[Any, Any], Any], cfg: Any, seeds: int, repeats: int, what: str) -> dict:
+    """``make_train(cfg, JaxMARLEnv(MPE))``'s whole run of every seed in one jitted call, the fastest of ``repeats``."""
+    import jax
+    import numpy as np
+
+    from envs_jax.adapters import JaxMARLEnv
+    from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds
+    from jaxmarl_lab.sweep import seed_keys
+
+    env = JaxMARLEnv(MPE)
+    trainer = make_train(cfg, env)
+    with warnings.catch_warnings():  # a seed count that does not divide runs unsharded, as JaxMARL's does
+        warnings.simplefilter("ignore")
+        mesh = seed_mesh(seeds)
+    keys = shard_seeds(seed_keys(seeds), mesh)
+    t0 = time.perf_counter()
+    compiled = seed_jit(trainer.train, mesh).lower(keys).compile()
+    compile_s = time.perf_counter() - t0
+    times = []  # (wall, cpu) of each run, same keys (the same result each time)
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        state, metrics = jax.block_until_ready(compiled(keys))
+        times.append((time.perf_counter() - t0, time.process_time() - c0))
+    run_s, cpu_s = min(times)
+    if not np.isfinite(np.asarray(metrics["loss"])).all():
+        raise FloatingPointError(f"our {what} produced a non-finite loss")
+    ret, eps = np.asarray(metrics["return"]), np.asarray(metrics["episodes"])  # [S, U]; per-agent mean return
+    last = max(1, int(round(LAST * trainer.num_updates)))
+    train_ret = env.n_max * (ret[:, -last:] * eps[:, -last:]).sum(1) / np.maximum(eps[:, -last:].sum(1), 1)
+    greedy = jax.jit(jax.vmap(lambda p, k: trainer.greedy_returns(p, k, GREEDY_EPISODES)))(
+        state.params, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+    greedy = env.n_max * np.asarray(greedy).mean(-1)
+    steps = trainer.num_updates * trainer.steps_per_update * seeds
+    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": mesh is not None, "compile_s": compile_s,
+            "run_s": run_s, "runs": times, "cpu_s": cpu_s, "cpu_over_wall": cpu_s / run_s,
+            "num_updates": trainer.num_updates, "steps_per_update": trainer.steps_per_update, "last_updates": last,
+            "env_steps": steps, "env_steps_per_s": steps / run_s, "env_steps_per_cpu_s": steps / cpu_s,
+            "final_train_return": train_ret.tolist(), "final_greedy_return": greedy.tolist(),
+            "train_return": float(train_ret.mean()), "greedy_return": float(greedy.mean())}
+
+
+def jaxmarl_missing(con: Console) -> dict | None:
+    """Part b's ``{"skipped": why}`` where jaxmarl is not importable (printed); None where it is."""
+    try:
+        import jaxmarl  # noqa: F401
+    except ImportError as e:
+        msg = f"part b skipped: jaxmarl is not importable ({e}); install the bench extra: pip install -e \".[bench]\""
+        con.print(f"[yellow]{msg}[/]")
+        return {"skipped": msg}
+    return None
+
+
+def usable_repo(con: Console, repo: Path | None, script: str, published: str) -> Path | None:
+    """``repo``, or None (said why) where none is given or it lacks ``baselines/<script>``."""
+    if repo is None:
+        con.print("[yellow]part b: no --jaxmarl-repo given (a checkout of FLAIROx/JaxMARL): JaxMARL's script is "
+                  f"skipped, ours runs with {published}'s published values[/]")
+    elif not (repo / "baselines" / script).exists():
+        con.print(f"[yellow]part b: {repo} has no baselines/{script}: JaxMARL's script is skipped[/]")
+        return None
+    return repo
+
+
+def part_b_out(repo: Path | None, total: int, seeds: int) -> dict[str, Any]:
+    """The keys every part b's results begin with."""
+    return {"env": MPE, "total_timesteps": total, "seeds": seeds, "jaxmarl_version": jaxmarl_version(),
+            "jaxmarl_repo": None if repo is None else str(repo)}
+
+
+def summary(r: dict) -> str:
+    """The line printed for one side of part b."""
+    return (f"    {r['env_steps_per_s']:,.0f} env-steps/s, run {r['run_s']:.1f}s (compile {r['compile_s']:.1f}s), "
+            f"return {r['train_return']:.2f}")
+
+
+def compare(con: Console, out: dict, theirs: tuple[str, Callable[[], dict]] | None,
+            ours: tuple[str, Callable[[], dict]]) -> None:
+    """Part b's ``(label, run)`` sides into ``out``: ``jaxmarl`` (or ``jaxmarl_error``), ``ours``, the ratios."""
+    if theirs is not None:
+        con.print(f"  JaxMARL {theirs[0]} ...")
+        try:
+            out["jaxmarl"] = r = theirs[1]()
+        except RuntimeError as err:  # a hung or failed peer must not cost our side's figures
+            out["jaxmarl_error"] = str(err)
+            con.print(f"[red]    {str(err).splitlines()[0]}[/]")
+        else:
+            con.print(summary(r))
+    con.print(f"  ours {ours[0]}, same budget ...")
+    out["ours"] = r = ours[1]()
+    con.print(summary(r))
+    if "jaxmarl" in out:
+        theirs_r = out["jaxmarl"]
+        out["speed_ratio"] = r["env_steps_per_s"] / theirs_r["env_steps_per_s"]
+        out["speed_ratio_per_cpu_s"] = r["env_steps_per_cpu_s"] / theirs_r["env_steps_per_cpu_s"]
+        out["wall_ratio_incl_compile"] = ((theirs_r["run_s"] + theirs_r["compile_s"]) /
+                                          (r["run_s"] + r["compile_s"]))
+
+
+def time_all(con: Console, names: list[str], known: Any, kind: str, run: Callable[[str], dict], digits: int,
+             prefix: str = "") -> list[dict]:
+    """Part a: ``run(name)`` for each name (``SystemExit`` for one not in ``known``), printed as each ends."""
+    rows = []
+    for name in names:
+        if name not in known:
+            raise SystemExit(f"unknown {kind} {name!r}; known: {', '.join(known)}")
+        con.print(f"  pursuit, {prefix}{name} ...")
+        r = run(name)
+        rows.append(r)
+        con.print(f"    {r['agent_steps_per_s']:,.0f} agent-steps/s, {r['updates_per_s']:.{digits}f} updates/s, "
+                  f"compile {r['compile_s']:.1f}s, peak RSS {r['peak_rss_mb']:,.0f} MB")
+    return rows
+
+
+def pursuit_table(title: str, rows: list[dict], digits: int) -> Table:
+    """Part a's table, one row a learner (updates/s with ``digits`` decimals)."""
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in ("learner", "agent-steps/s", "per CPU-s", "env-steps/s", "updates/s per seed", "compile s",
+                "XLA args+temp MB", "peak RSS MB"):
+        t.add_column(col, justify="right")
+    for r in rows:
+        t.add_row(r["learner"], f"{r['agent_steps_per_s']:,.0f}", f"{r['agent_steps_per_cpu_s']:,.0f}",
+                  f"{r['env_steps_per_s']:,.0f}", f"{r['updates_per_s']:.{digits}f}", f"{r['compile_s']:.1f}",
+                  f"{r['xla_argument_mb'] + r['xla_temp_mb']:,.0f}", f"{r['peak_rss_mb']:,.0f}")
+    return t
+
+
+def vs_table(title: str, b: dict, greedy_diff: bool) -> Table:
+    """Part b's table: JaxMARL's side, ours, and (with both) the ratios and return differences."""
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in ("", "run s", "compile s", "env-steps/s", "per CPU-s", "final train return", "greedy return"):
+        t.add_column(col, justify="right")
+    for label, r in (("JaxMARL", b.get("jaxmarl")), ("ours", b["ours"])):
+        if r is not None:
+            g = "-" if r["greedy_return"] is None else f"{r['greedy_return']:.2f}"
+            t.add_row(label, f"{r['run_s']:.1f}", f"{r['compile_s']:.1f}", f"{r['env_steps_per_s']:,.0f}",
+                      f"{r['env_steps_per_cpu_s']:,.0f}", f"{r['train_return']:.2f}", g)
+    if "speed_ratio" in b:
+        ours, theirs = b["ours"], b["jaxmarl"]
+        g = f"{ours['greedy_return'] - theirs['greedy_return']:+.2f}" if greedy_diff else ""
+        t.add_row("ratio", "", "", f"{b['speed_ratio']:.2f}x (target 2x)", f"{b['speed_ratio_per_cpu_s']:.2f}x",
+                  f"{ours['train_return'] - theirs['train_return']:+.2f}", g)
+    return t

@@ -48,3 +48,50 @@ def test_a_skipped_part_keeps_its_last_results_and_their_machine(tmp_path):
     again = {"machine": {}}
     keep_skipped(again, path, {"pursuit": True})
     assert again["kept_from_previous_run"]["pursuit"]["load_average_end"] == [6.0]
+
+
+def test_time_trainer_gives_every_shared_figure_of_a_tiny_trainer():
+    import jax
+    import numpy as np
+
+    import envs_jax
+    from benchmarks.common import time_trainer
+    from jaxmarl_lab.config import learner_config
+    from jaxmarl_lab.learners.ppo import make_train
+
+    cfg = learner_config("pursuit", "ippo", dict(num_envs=2, rollout_len=2, torso="mlp", total_steps=2 * 2 * 3))
+    seeds = jax.device_count()
+    figures, metrics = time_trainer(make_train(cfg, envs_jax.make("pursuit", n_wolves=2)), seeds, chunk=1, repeats=2)
+    assert set(figures) == {"seeds", "devices", "sharded", "timed_updates_per_seed", "compile_s", "first_chunk_s",
+                            "seconds", "cpu_over_wall", "active_wolves", "env_steps_per_s", "agent_steps_per_s",
+                            "agent_steps_per_cpu_s", "updates_per_s", "xla_argument_mb", "xla_temp_mb",
+                            "peak_rss_mb"}
+    assert figures["seeds"] == seeds and figures["sharded"] and figures["timed_updates_per_seed"] == 2
+    assert figures["active_wolves"] == 2.0
+    assert figures["agent_steps_per_s"] == 2.0 * figures["env_steps_per_s"]
+    for k in ("compile_s", "first_chunk_s", "seconds", "env_steps_per_s", "agent_steps_per_cpu_s", "updates_per_s",
+              "xla_argument_mb", "peak_rss_mb"):
+        assert figures[k] > 0, k
+    assert np.isfinite(np.asarray(metrics["loss"])).all()
+
+
+def test_compare_keeps_our_side_when_jaxmarls_fails_and_gives_the_ratios_when_both_run():
+    from rich.console import Console
+
+    from benchmarks.common import compare
+
+    con = Console(quiet=True)
+    ours = {"env_steps_per_s": 200.0, "env_steps_per_cpu_s": 100.0, "run_s": 1.0, "compile_s": 1.0,
+            "train_return": -5.0}
+
+    def hung() -> dict:
+        raise RuntimeError("JaxMARL's script did not finish\nits stderr")
+
+    out: dict = {}
+    compare(con, out, ("script", hung), ("ours", lambda: dict(ours)))
+    assert out["jaxmarl_error"].startswith("JaxMARL's script did not finish") and out["ours"] == ours
+    assert "speed_ratio" not in out
+    theirs = {**ours, "env_steps_per_s": 100.0, "env_steps_per_cpu_s": 50.0, "run_s": 3.0}
+    out = {}
+    compare(con, out, ("script", lambda: theirs), ("ours", lambda: dict(ours)))
+    assert (out["speed_ratio"], out["speed_ratio_per_cpu_s"], out["wall_ratio_incl_compile"]) == (2.0, 2.0, 2.0)

@@ -13,7 +13,8 @@ import pytest
 
 import envs_jax
 from envs_jax.core import View
-from jaxmarl_lab.learners.coma import COMAConfig, actor_loss, counterfactual_advantage, make_train, policy_logp
+from jaxmarl_lab.learners.coma import COMAConfig, make_train, policy_logp
+from jaxmarl_lab.learners.losses import coma_actor_loss, counterfactual_advantage
 from jaxmarl_lab.learners.onpolicy import td_lambda_targets
 from jaxmarl_lab.sweep import seed_keys
 
@@ -90,7 +91,7 @@ def test_actor_gradient_is_minus_advantage_times_score_and_stops_at_the_critic()
     action, active = jnp.asarray([1, 0]), jnp.asarray([True, True])
 
     def loss(lg, q):
-        return actor_loss(policy_logp(lg, mask), q, action, active, 0.0)[0]
+        return coma_actor_loss(policy_logp(lg, mask), q, action, active, 0.0)[0]
 
     g_logits, g_q = jax.jit(jax.grad(loss, argnums=(0, 1)))(logits, q)
     pi = np.asarray(jnp.exp(policy_logp(logits, mask)))
@@ -241,7 +242,7 @@ def test_padding_with_inactive_slots_leaves_the_actor_loss_unchanged():
 
     @jax.jit
     def loss(lg, m, qq, u, act):
-        return actor_loss(policy_logp(lg, m, 0.1), qq, u, act, 0.05)
+        return coma_actor_loss(policy_logp(lg, m, 0.1), qq, u, act, 0.05)
 
     base, aux = loss(logits, mask, q, action, active)
     cat = [jnp.concatenate([x, j], 1) for x, j in zip((logits, mask, q, action), junk, strict=True)]

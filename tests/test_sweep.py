@@ -15,6 +15,7 @@ import pytest
 
 import envs_jax
 from jaxmarl_lab.config import learner_config
+from jaxmarl_lab.learners.common import get_hyperparam
 from jaxmarl_lab.learners.value import make_train
 from jaxmarl_lab.sweep import seed_keys, sweep
 
@@ -77,7 +78,7 @@ def test_grid_points_are_crossed_in_order(trainer, grid):
     assert grid.metrics["loss"].shape == (4, 1, trainer.num_updates)
     np.testing.assert_allclose(np.asarray(grid.state.hp["lr"]), np.repeat(LRS, 2), rtol=1e-7)
     np.testing.assert_allclose(np.asarray(grid.state.hp["gamma"]), [0.5, gamma] * 2, rtol=1e-7)
-    np.testing.assert_allclose(np.asarray(grid.state.opt[1].hyperparams["learning_rate"]), np.repeat(LRS, 2),
+    np.testing.assert_allclose(np.asarray(get_hyperparam(grid.state.opt, "learning_rate")), np.repeat(LRS, 2),
                                rtol=1e-7)
     # every point is a different run
     for i in range(4):

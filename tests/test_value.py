@@ -21,6 +21,7 @@ import pytest
 import envs_jax
 from jaxmarl_lab import checkpoint
 from jaxmarl_lab.config import learner_config
+from jaxmarl_lab.learners.common import get_hyperparam
 from jaxmarl_lab.learners.value import Sequence, Transition, ValueConfig, ValueTrainer, make_train
 from jaxmarl_lab.networks import QMixer
 from jaxmarl_lab.runner import run, train_in_one_call
@@ -581,11 +582,11 @@ def test_radam_and_annealed_lr_decay_linearly_to_zero_from_the_swept_lr():
     state, metrics = jax.jit(tr.train)(jax.random.key(0), {"lr": 2e-3})
     assert np.isfinite(np.asarray(metrics["loss"])).all()
     # the lr the last update stepped with: 2e-3 * (1 - 7 / 8); the state's swept lr itself is kept
-    np.testing.assert_allclose(float(state.opt[1].hyperparams["learning_rate"]), 2e-3 / 8, rtol=1e-5)
+    np.testing.assert_allclose(float(get_hyperparam(state.opt, "learning_rate")), 2e-3 / 8, rtol=1e-5)
     np.testing.assert_allclose(float(state.hp["lr"]), 2e-3, rtol=1e-6)
     plain = make_train(dataclasses.replace(cfg, anneal_lr=False), envs_jax.make("two_step"))
-    np.testing.assert_allclose(float(jax.jit(plain.train)(jax.random.key(0), {"lr": 2e-3})[0]
-                                     .opt[1].hyperparams["learning_rate"]), 2e-3, rtol=1e-6)
+    plain_opt = jax.jit(plain.train)(jax.random.key(0), {"lr": 2e-3})[0].opt
+    np.testing.assert_allclose(float(get_hyperparam(plain_opt, "learning_rate")), 2e-3, rtol=1e-6)
 
 
 def test_agent_ids_in_the_observation_and_orthogonal_agent_kernels():

@@ -43,16 +43,9 @@ import optax
 from flax import struct
 
 from envs_jax.core import Discrete, Env
-from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners.common import (
-    TrainerBase,
-    check_hp,
-    clipped_optimizer,
-    finished_return,
-    global_state,
-    set_hyperparam,
-)
-from jaxmarl_lab.learners.onpolicy import masked_mean, mix_rewards, td_lambda_targets
+from jaxmarl_lab.learners.common import LoopState, TrainerBase, clipped_optimizer, global_state, set_hyperparam
+from jaxmarl_lab.learners.losses import coma_actor_loss, taken
+from jaxmarl_lab.learners.onpolicy import agent_ends, masked_mean, mix_rewards, td_lambda_targets
 from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.networks.policy import Actor, QCritic
 
@@ -113,17 +106,10 @@ class COMAConfig:
 
 
 @struct.dataclass
-class COMAState:
-    params: Any  # {"actor", "critic"}
-    target: Any  # target critic parameters
-    opt: Any  # {"actor", "critic"} optimiser states
-    env_state: Any
-    ts: Any
-    key: jax.Array
-    update: jax.Array
-    steps: jax.Array
-    last_return: jax.Array
-    hp: dict
+class COMAState(LoopState):
+    """The loop state (``params`` and ``opt`` of ``{"actor", "critic"}``; no carry) with the target critic."""
+
+    target: Any
 
 
 # ----------------------------------------------------------------------------- losses
@@ -141,30 +127,6 @@ def policy_logp(logits: jax.Array, mask: jax.Array, eps: jax.Array | float = 0.0
     return jnp.where(mask, mixed, NEG)
 
 
-def counterfactual_advantage(pi: jax.Array, q: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """COMA's ``(A, b)``: ``b = sum_a pi(a) Q(a)`` and ``A = Q(u) - b`` (``[..., n]``, stop-gradient)."""
-    pi, q = jax.lax.stop_gradient(pi), jax.lax.stop_gradient(q)
-    baseline = (pi * q).sum(-1)
-    q_taken = jnp.take_along_axis(q, action[..., None], -1)[..., 0]
-    return q_taken - baseline, baseline
-
-
-def actor_loss(logp_all: jax.Array, q: jax.Array, action: jax.Array, active: jax.Array,
-               ent_coef: float) -> tuple[jax.Array, dict]:
-    """COMA's actor loss over the active slots: ``-mean(A log pi(u)) - ent_coef * mean(entropy)``.
-
-    ``logp_all [..., n, A]`` are the policy's log-probabilities, ``q [..., n, A]`` the
-    critic's ``Q_i(s, u^{-i}, .)``, ``action`` and ``active`` ``[..., n]``.
-    """
-    pi = jnp.exp(logp_all)
-    adv, _ = counterfactual_advantage(pi, q, action)
-    logp = jnp.take_along_axis(logp_all, action[..., None], -1)[..., 0]
-    pg = masked_mean(-adv * logp, active)
-    ent = masked_mean(-(pi * logp_all).sum(-1), active)
-    return pg - ent_coef * ent, {"policy_loss": pg, "entropy": ent,
-                                 "advantage": masked_mean(jnp.abs(adv), active)}
-
-
 class COMATrainer(TrainerBase):
     """COMA bound to one world; see the module docstring."""
 
@@ -174,13 +136,9 @@ class COMATrainer(TrainerBase):
     def __init__(self, config: COMAConfig, env: Env):
         if not isinstance(env.action_spec, Discrete):
             raise ValueError(f"{config.algo} needs discrete actions; this world's action spec is {env.action_spec!r}")
-        self.config = cfg = config
-        self.base = env
-        self.env = EpisodeStats(AutoReset(env, final=True))
-        self.n = env.n_max
+        self.setup(config, env)
+        cfg = config
         self.num_actions = env.num_actions
-        self.steps_per_update = cfg.num_envs * cfg.rollout_len
-        self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
         obs_shape = tuple(env.obs_shape)
         self.actor = Actor(env.num_actions, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
         self.obs_dim = int(np.prod(obs_shape))
@@ -195,9 +153,6 @@ class COMATrainer(TrainerBase):
         self.tx_actor, self.tx_critic = make_tx(cfg.lr), make_tx(cfg.critic_lr)
 
     # ----- networks -------------------------------------------------------------------
-    def _prep(self, obs):
-        return obs.astype(jnp.float32) * self.base.obs_scale
-
     def _critic_parts(self, obs, state, active):
         """The critic's observation blocks: ``state [..., S]`` (or the masked mean of the observations)
         and the flat own observations ``[..., n, F]``."""
@@ -246,67 +201,49 @@ class COMATrainer(TrainerBase):
     def init(self, key: jax.Array, hp: dict | None = None, params: Any = None) -> COMAState:
         """Runner state of one seed; ``hp`` overrides ``lr``/``critic_lr``/``gamma`` (traced); ``params`` continues."""
         cfg = self.config
-        check_hp(hp, ("lr", "critic_lr", "gamma"))
-        hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "critic_lr": jnp.asarray(cfg.critic_lr, jnp.float32),
-              **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
-        k_a, k_c, k_env, key = jax.random.split(key, 4)
-        env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        hp, k_a, k_c, key, env_state, ts = self.begin(key, hp, {"lr": cfg.lr, "critic_lr": cfg.critic_lr}, ("gamma",))
         if params is None:
             params = {"actor": self.actor.init(k_a, self._prep(ts.obs[0])),
                       "critic": self.critic.init(k_c, jnp.zeros((self.n, self.critic_dim), jnp.float32))}
         opt = {"actor": set_hyperparam(self.tx_actor.init(params["actor"]), learning_rate=hp["lr"]),
                "critic": set_hyperparam(self.tx_critic.init(params["critic"]), learning_rate=hp["critic_lr"])}
-        zero = jnp.zeros((), jnp.int32)
-        return COMAState(params=params, target=params["critic"], opt=opt, env_state=env_state, ts=ts, key=key,
-                         update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp)
+        return self.start_state(COMAState, params=params, target=params["critic"], opt=opt, env_state=env_state,
+                                ts=ts, key=key, hp=hp, hidden=None, first=None)
 
     def _rollout(self, s: COMAState):
         """Roll the behaviour policy out; returns the new state, the trajectory dict, the mean return, episodes."""
-        cfg = self.config
         eps = self.epsilon(s.steps)
 
-        def step(carry, key):
-            env_state, ts = carry
-            k_act, k_env = jax.random.split(key)
+        def act(ts, key, carry, first):
             logp = self.policy(s.params, ts.obs, ts.action_mask, eps)
-            action = jax.random.categorical(k_act, logp).astype(jnp.int32)
-            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
-            ep = nxt.info["episode"]
-            out = dict(obs=ts.obs, state=ts.state, action=action, mask=ts.action_mask, active=ts.active,
-                       reward=nxt.reward, final=nxt.info["final"], terminated=nxt.terminated, done=nxt.done,
-                       ep_done=ep["done"], ep_ret=ep["mean_return"])
-            return (env_state, nxt), out
+            return jax.random.categorical(key, logp).astype(jnp.int32), carry, None
 
         key, k_roll, k_final = jax.random.split(s.key, 3)
-        (env_state, ts), tr = jax.lax.scan(step, (s.env_state, s.ts), jax.random.split(k_roll, cfg.rollout_len))
+        s, tr, mean_ret, n_done = self.collect(s, k_roll, act)
         tr["final_action"] = jax.random.categorical(
             k_final, self.policy(s.params, tr["final"].obs, tr["final"].action_mask, eps)).astype(jnp.int32)
-        mean_ret, n_done = finished_return(tr["ep_done"], tr["ep_ret"], s.last_return)
-        return s.replace(env_state=env_state, ts=ts, key=key), tr, mean_ret, n_done
+        return s.replace(key=key), tr, mean_ret, n_done
 
     def targets(self, params, target, tr: dict, gamma, eps=0.0) -> jax.Array:
         """TD(lambda) critic targets ``[T, E, n]`` of a rollout from the target critic (behaviour ``eps``)."""
         cfg = self.config
         final, active = tr["final"], tr["active"]
         q_t = self.q_values(target, tr["obs"], tr["state"], tr["action"], active)
-        q_taken = jnp.take_along_axis(q_t, tr["action"][..., None], -1)[..., 0]  # [T, E, n]
+        q_taken = taken(q_t, tr["action"])  # [T, E, n]
         # the true next step's value where the rollout has none: expected over own action, others sampled
         q_fin = self.q_values(target, final.obs, final.state, tr["final_action"], final.active)
         pi_fin = jnp.exp(self.policy(params, final.obs, final.action_mask, eps))
         v_fin = (pi_fin * q_fin).sum(-1)
         done = tr["done"][..., None]
         next_value = jnp.where(done, v_fin, jnp.concatenate([q_taken[1:], v_fin[-1:]], 0))
-        left = active & ~final.active  # the agent's part of the episode ended this step
-        terminal = tr["terminated"][..., None] | left
-        cut = done | left
+        terminal, cut = agent_ends(active, final.active, tr["terminated"], tr["done"])
         reward = mix_rewards(tr["reward"], active, cfg.reward_alpha)
         return jax.lax.stop_gradient(td_lambda_targets(reward, next_value, terminal, cut, gamma, cfg.td_lambda))
 
     def critic_loss(self, critic_params, tr: dict, targets) -> jax.Array:
         """Masked mean squared TD(lambda) error of the taken actions."""
         q = self.q_values(critic_params, tr["obs"], tr["state"], tr["action"], tr["active"])
-        q_taken = jnp.take_along_axis(q, tr["action"][..., None], -1)[..., 0]
-        return masked_mean((q_taken - targets) ** 2, tr["active"])
+        return masked_mean((taken(q, tr["action"]) - targets) ** 2, tr["active"])
 
     def update(self, s: COMAState) -> tuple[COMAState, dict]:
         """One update: rollout, TD(lambda) targets, one actor step, ``critic_steps`` critic steps, target copy.
@@ -326,7 +263,7 @@ class COMATrainer(TrainerBase):
 
         def a_loss(actor_params):
             logp_all = self.policy({"actor": actor_params}, tr["obs"], tr["mask"], eps)
-            return actor_loss(logp_all, q, tr["action"], tr["active"], cfg.ent_coef)
+            return coma_actor_loss(logp_all, q, tr["action"], tr["active"], cfg.ent_coef)
 
         (a_l, aux), grads = jax.value_and_grad(a_loss, has_aux=True)(s.params["actor"])
         updates, opt_a = self.tx_actor.update(grads, s.opt["actor"], s.params["actor"])
@@ -342,16 +279,12 @@ class COMATrainer(TrainerBase):
             (critic, opt_c), c_l = c_step((s.params["critic"], s.opt["critic"]), None)
         else:
             (critic, opt_c), c_l = jax.lax.scan(c_step, (s.params["critic"], s.opt["critic"]), None, cfg.critic_steps)
-        update = s.update + 1
-        copy = update % cfg.target_update == 0
+        copy = (s.update + 1) % cfg.target_update == 0
         target = jax.tree.map(lambda t, p: jnp.where(copy, p, t), s.target, critic)
-        steps = s.steps + self.steps_per_update
-        s = s.replace(params={"actor": actor, "critic": critic}, target=target,
-                      opt={"actor": opt_a, "critic": opt_c}, update=update, steps=steps, last_return=mean_ret)
-        q_taken = jnp.take_along_axis(q, tr["action"][..., None], -1)[..., 0]
+        s, common = self.advance(s, mean_ret, n_done, params={"actor": actor, "critic": critic}, target=target,
+                                 opt={"actor": opt_a, "critic": opt_c})
         metrics = {"loss": a_l + c_l.mean(), "actor_loss": a_l, "critic_loss": c_l.mean(), **aux,
-                   "q": masked_mean(q_taken, tr["active"]), "epsilon": eps, "return": mean_ret,
-                   "episodes": n_done.astype(jnp.float32)}
+                   "q": masked_mean(taken(q, tr["action"]), tr["active"]), "epsilon": eps, **common}
         return s, {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
 
     def initial_carry(self, lead: tuple[int, ...]) -> None:

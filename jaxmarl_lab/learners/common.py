@@ -1,20 +1,28 @@
-"""Pieces shared by the learner families: the clipped, sweepable optimiser, setting its hyperparameters,
-the check of swept hyperparameters, and the protocol members written once (:class:`TrainerBase`)."""
+"""The learner core shared by the families: the loop state every trainer carries (:class:`LoopState`), the
+setup, start, rollout collection, learning-rate annealing and ``train`` written once (:class:`TrainerBase`),
+the clipped, sweepable optimiser, setting its hyperparameters by name, the check of swept hyperparameters,
+the global-state fallback and the finished-episode return.
+
+A family subclasses :class:`TrainerBase` and :class:`LoopState` and writes its acting (``act`` for
+:meth:`TrainerBase.collect`), what a step of a rollout keeps, and its learning step on the losses of
+:mod:`jaxmarl_lab.learners.losses`."""
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from envs_jax.core import Env
+from envs_jax.wrappers import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import evaluate
 
-__all__ = ["TrainerBase", "check_hp", "clipped_optimizer", "finished_return", "global_state", "run_updates",
-           "set_hyperparam"]
+__all__ = ["LoopState", "TrainerBase", "check_hp", "clipped_optimizer", "finished_return", "get_hyperparam",
+           "global_state", "run_updates", "set_hyperparam"]
 
 
 def clipped_optimizer(name: str, lr: float, max_grad_norm: float, *, rmsprop_decay: float,
@@ -46,6 +54,14 @@ def set_hyperparam(opt_state: Any, **values: Any) -> Any:
                          "(not built with optax.inject_hyperparams?)") from None
 
 
+def get_hyperparam(opt_state: Any, name: str) -> Any:
+    """The injected hyperparameter ``name`` of ``opt_state``, wherever it is in the optimiser chain."""
+    value = optax.tree_utils.tree_get(opt_state, name)
+    if value is None:
+        raise ValueError(f"the optimiser state has no hyperparameter {name!r}")
+    return value
+
+
 def check_hp(hp: dict | None, allowed: Iterable[str]) -> None:
     """Refuse (``ValueError``) swept hyperparameters a trainer does not trace."""
     allowed = tuple(allowed)
@@ -73,13 +89,124 @@ def run_updates(trainer: Any, state: Any, length: int, report: Any = None) -> tu
     return jax.lax.scan(body, state, jnp.arange(length))
 
 
-class TrainerBase:
-    """The members of the learner protocol (:class:`~jaxmarl_lab.learners.protocol.Trainer`) that every
-    trainer shares: ``train`` on ``init``/``update`` and ``greedy_returns`` on ``act``/``initial_carry``.
-    A subclass sets ``num_updates`` and ``base`` (the world it was built for)."""
+@struct.dataclass
+class LoopState:
+    """What every trainer carries from update to update (a family's state adds its own fields)."""
 
+    params: Any
+    opt: Any
+    env_state: Any  # [E] the parallel envs (auto-resetting, with episode statistics)
+    ts: Any  # [E] their current time steps
+    key: jax.Array
+    update: jax.Array  # updates done
+    steps: jax.Array  # env-steps done (summed over the envs)
+    last_return: jax.Array  # the mean return of the last rollout in which episodes ended
+    hp: dict  # the traced (sweepable) hyperparameters
+    hidden: Any  # [E, n, ...] the agents' acting carry (None for feed-forward learners)
+    first: Any  # [E] the current observations start an episode (None where the learner does not need it)
+
+
+class TrainerBase:
+    """The learner core: the setup, start, rollout collection, annealing and the protocol members
+    (:class:`~jaxmarl_lab.learners.protocol.Trainer`) written once. A family calls :meth:`setup` in its
+    ``__init__`` and builds on :meth:`begin`, :meth:`start_state`, :meth:`collect` and :meth:`advance`."""
+
+    config: Any
     num_updates: int
     base: Env
+
+    def setup(self, config: Any, env: Env) -> None:
+        """Bind ``config`` and the world: ``base`` (as given), ``env`` (auto-resetting with the true last
+        time step in ``info["final"]`` and episode statistics), ``n`` slots, the update counts."""
+        self.config = config
+        self.base = env
+        self.env = EpisodeStats(AutoReset(env, final=True))
+        self.n = env.n_max
+        self.steps_per_update = config.num_envs * config.rollout_len
+        self.num_updates = max(1, config.total_steps // self.steps_per_update)
+        self.update_offset = 0  # where this trainer's updates start in a longer run (a curriculum stage)
+
+    def _prep(self, obs: jax.Array) -> jax.Array:
+        """Observations as the networks' float input (scaled by the world's ``obs_scale``)."""
+        return obs.astype(jnp.float32) * self.base.obs_scale
+
+    def begin(self, key: jax.Array, hp: dict | None, defaults: Mapping[str, float], also: tuple[str, ...] = ()
+              ) -> tuple[dict, jax.Array, jax.Array, jax.Array, Any, Any]:
+        """The start of ``init``: ``(hp, k1, k2, key, env_state, ts)``.
+
+        ``hp`` may set the names of ``defaults`` and ``also`` (others raise ``ValueError``); the returned
+        ``hp`` holds every name of ``defaults`` (from the config unless given) and the given ones, as float32.
+        ``k1``, ``k2`` are for the networks, ``key`` the state's; the envs are reset."""
+        check_hp(hp, (*defaults, *also))
+        hp = {**{k: jnp.asarray(v, jnp.float32) for k, v in defaults.items()},
+              **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
+        k1, k2, k_env, key = jax.random.split(key, 4)
+        env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, self.config.num_envs))
+        return hp, k1, k2, key, env_state, ts
+
+    @staticmethod
+    def start_state(cls: type, **fields: Any) -> Any:
+        """A fresh ``cls`` (a :class:`LoopState`) with no updates, steps or returns yet."""
+        zero = jnp.zeros((), jnp.int32)
+        return cls(update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), **fields)
+
+    def env_action(self, action: Any) -> Any:
+        """What the world is given for the learner's ``action`` (the identity; PPO clips Box actions)."""
+        return action
+
+    def collect(self, s: LoopState, key: jax.Array, act: Callable, keep: Callable | None = None
+                ) -> tuple[LoopState, Any, jax.Array, jax.Array]:
+        """A rollout of ``rollout_len`` steps of the ``num_envs`` envs from ``s``, as one scan.
+
+        ``act(ts, key, carry, first) -> (action, carry, aux)`` acts at each step from the acting carry
+        (``s.hidden``); ``keep(ts, action, aux, nxt, carry, first)`` is what the step stores (``nxt``: the
+        next time step, whose ``info["final"]`` is the true last one at an episode end; ``carry``: after
+        acting; ``first``: whether ``ts`` started an episode), by default :meth:`record` and the entries of
+        ``aux`` (a dict or None). Returns ``(s with the envs, carry and
+        first moved on, the kept steps [T, E, ...], the mean return of the episodes that ended, how many)``.
+        """
+        cfg = self.config
+        if keep is None:
+            keep = lambda ts, action, aux, nxt, carry, first: {**self.record(ts, action, nxt), **(aux or {})}  # noqa: E731
+
+        def step(carry, k):
+            env_state, ts, hidden, first = carry
+            k_act, k_env = jax.random.split(k)
+            action, hidden, aux = act(ts, k_act, hidden, first)
+            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state,
+                                                     self.env_action(action))
+            ep = nxt.info["episode"]
+            out = (keep(ts, action, aux, nxt, hidden, first), ep["done"], ep["mean_return"])
+            return (env_state, nxt, hidden, None if first is None else nxt.done), out
+
+        init = (s.env_state, s.ts, s.hidden, s.first)
+        (env_state, ts, hidden, first), (kept, done, ret) = jax.lax.scan(step, init,
+                                                                         jax.random.split(key, cfg.rollout_len))
+        mean_ret, n_done = finished_return(done, ret, s.last_return)
+        return s.replace(env_state=env_state, ts=ts, hidden=hidden, first=first), kept, mean_ret, n_done
+
+    @staticmethod
+    def record(ts: Any, action: Any, nxt: Any) -> dict:
+        """What an on-policy step keeps of itself for :meth:`collect`: the observations, global state, action,
+        action mask and active slots of ``ts``, the reward, true last time step (``final``), termination
+        and episode end of ``nxt``."""
+        return dict(obs=ts.obs, state=ts.state, action=action, mask=ts.action_mask, active=ts.active,
+                    reward=nxt.reward, final=nxt.info["final"], terminated=nxt.terminated, done=nxt.done)
+
+    def anneal(self, s: LoopState) -> LoopState:
+        """With ``config.anneal_lr``: the learning rate set to the state's (maybe swept) ``lr`` decayed
+        linearly to 0 over this trainer's updates (from ``update_offset``)."""
+        if not self.config.anneal_lr:
+            return s
+        frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
+        return s.replace(opt=set_hyperparam(s.opt, learning_rate=s.hp["lr"] * frac))
+
+    def advance(self, s: LoopState, mean_ret: jax.Array, n_done: jax.Array, **fields: Any
+                ) -> tuple[LoopState, dict]:
+        """The end of an update: ``s`` one update and ``steps_per_update`` env-steps on, with ``fields`` set
+        and ``mean_ret`` as its last return; and the metrics every learner reports (``return``, ``episodes``)."""
+        s = s.replace(update=s.update + 1, steps=s.steps + self.steps_per_update, last_return=mean_ret, **fields)
+        return s, {"return": mean_ret, "episodes": n_done.astype(jnp.float32)}
 
     def train(self, key: jax.Array, hp: dict | None = None) -> tuple[Any, dict]:
         """The whole run of one seed as one scan: ``(final state, metrics [num_updates])``."""

@@ -38,6 +38,14 @@ def gae(reward, value, next_value, terminal, cut, gamma: float, lam: float):
     return adv, adv + value
 
 
+def agent_ends(active, final_active, terminated, done):
+    """``(terminal, cut)`` ``[..., n]`` of a rollout's steps: an agent's bootstrapping stops where the episode
+    terminated or its part of it ended (active, then not); its recursion is cut at any episode end
+    (truncation included) or where it left. ``terminated`` and ``done`` are per env ``[...]``."""
+    left = active & ~final_active
+    return terminated[..., None] | left, done[..., None] | left
+
+
 def mix_rewards(reward, active, alpha: float):
     """Each agent's reward as ``alpha * own + (1 - alpha) * mean over active agents`` (``[..., n]``)."""
     a = active.astype(jnp.float32)

@@ -56,14 +56,13 @@ import optax
 from flax import struct
 
 from envs_jax.core import Discrete, Env, mask_size
-from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners.common import TrainerBase, check_hp, finished_return, global_state, set_hyperparam
+from jaxmarl_lab.learners.common import LoopState, TrainerBase, global_state, set_hyperparam
+from jaxmarl_lab.learners.losses import ppo_loss
 from jaxmarl_lab.learners.onpolicy import (
     RunningStats,
+    agent_ends,
     denormalise,
     gae,
-    masked_mean,
-    masked_normalise,
     mix_rewards,
     normalise,
     running_stats,
@@ -165,18 +164,9 @@ class Rollout:
 
 
 @struct.dataclass
-class PPOState:
-    params: Any
-    opt: Any
-    env_state: Any
-    ts: Any
-    key: jax.Array
-    update: jax.Array
-    steps: jax.Array
-    last_return: jax.Array
-    hp: dict
-    hidden: Any = None  # {"actor", "critic"}: [E, n, H] carries of the recurrent networks (None otherwise)
-    first: Any = None  # [E] the current obs starts an episode (recurrent only)
+class PPOState(LoopState):
+    """The loop state; ``hidden`` holds ``{"actor", "critic"}`` carries ``[E, n, H]`` and ``first`` the
+    episode starts of recurrent networks (both None otherwise)."""
 
 
 def masked_logits(logits, mask):
@@ -187,13 +177,8 @@ class PPOTrainer(TrainerBase):
     """IPPO/MAPPO bound to one world; see the module docstring."""
 
     def __init__(self, config: PPOConfig, env: Env):
-        self.config = cfg = config
-        self.base = env
-        self.env = EpisodeStats(AutoReset(env, final=True))
-        self.n = env.n_max
-        self.steps_per_update = cfg.num_envs * cfg.rollout_len
-        self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
-        self.update_offset = 0
+        self.setup(config, env)
+        cfg = config
         self.recurrent = cfg.recurrent != "none"
         obs_shape = tuple(env.obs_shape)
         self.spec = env.action_spec
@@ -240,9 +225,6 @@ class PPOTrainer(TrainerBase):
                            uses_state=mappo, action_specs=frozenset({"discrete", "box", "mixed"}))
 
     # ----- networks -------------------------------------------------------------------
-    def _prep(self, obs):
-        return obs.astype(jnp.float32) * self.base.obs_scale
-
     def critic_input(self, obs, state, active):
         """Per-agent critic inputs: the observation (IPPO) or ``[state | own obs]`` (MAPPO), before
         normalisation."""
@@ -331,11 +313,7 @@ class PPOTrainer(TrainerBase):
         """Runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced); ``params`` continues from given
         weights."""
         cfg = self.config
-        check_hp(hp, ("lr", "gamma"))
-        hp = {"lr": jnp.asarray(cfg.lr, jnp.float32),
-              **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
-        k_a, k_c, k_env, key = jax.random.split(key, 4)
-        env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        hp, k_a, k_c, key, env_state, ts = self.begin(key, hp, {"lr": cfg.lr}, ("gamma",))
         if params is None:
             obs1 = self._prep(ts.obs[0])
             state1 = None if ts.state is None else ts.state[0]
@@ -349,11 +327,10 @@ class PPOTrainer(TrainerBase):
         if (cfg.norm_obs or cfg.norm_value) and "norm" not in params:
             params = {**params, "norm": self.init_norm(ts)}
         opt = set_hyperparam(self.tx.init(self.trained(params)), learning_rate=hp["lr"])
-        zero = jnp.zeros((), jnp.int32)
         hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
         first = jnp.ones(cfg.num_envs, bool) if self.recurrent else None
-        return PPOState(params=params, opt=opt, env_state=env_state, ts=ts, key=key, update=zero, steps=zero,
-                        last_return=jnp.zeros((), jnp.float32), hp=hp, hidden=hidden, first=first)
+        return self.start_state(PPOState, params=params, opt=opt, env_state=env_state, ts=ts, key=key, hp=hp,
+                                hidden=hidden, first=first)
 
     def init_norm(self, ts) -> dict:
         """Normalisation statistics: those of the inputs from the active slots of the time steps ``ts``
@@ -369,12 +346,16 @@ class PPOTrainer(TrainerBase):
             norm["ret"] = running_stats(())
         return norm
 
+    def env_action(self, action: Any) -> Any:
+        """The sampled actions with their Box leaves clipped to the spec's bounds."""
+        return clip_to_spec(self.spec, action)
+
     def _rollout(self, s: PPOState):
+        """Sampled actions of the behaviour policy with their log-probabilities and values, then the
+        GAE advantages and returns; ``(state, Rollout [T, E, ...], mean return of ended episodes, how many)``."""
         cfg = self.config
 
-        def step(carry, key):
-            env_state, ts, hidden, first = carry
-            k_act, k_env = jax.random.split(key)
+        def act(ts, key, hidden, first):
             if self.recurrent:
                 h_a, dist = self.policy_step(s.params, hidden["actor"], ts.obs, ts.action_mask, first)
                 h_c, value = self.value_step(s.params, hidden["critic"], ts.obs, ts.state, ts.active, first)
@@ -382,42 +363,35 @@ class PPOTrainer(TrainerBase):
             else:
                 dist = self.policy(s.params, ts.obs, ts.action_mask)
                 value = self.value(s.params, ts.obs, ts.state, ts.active)
-            action = sample(dist, k_act)
-            logp = log_prob(dist, action)
-            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state,
-                                                     clip_to_spec(self.spec, action))
-            final = nxt.info["final"]
-            ep = nxt.info["episode"]
-            out = dict(obs=ts.obs, state=ts.state, action=action, mask=ts.action_mask, logp=logp, value=value,
-                       reward=nxt.reward, active=ts.active, final=final, terminated=nxt.terminated,
-                       done=nxt.done, ep_done=ep["done"], ep_ret=ep["mean_return"])
+            action = sample(dist, key)
+            return action, hidden, {"logp": log_prob(dist, action), "value": value}
+
+        def keep(ts, action, aux, nxt, hidden, first):
+            out = {**self.record(ts, action, nxt), **aux}
+            final = out["final"]
             if self.recurrent:  # the value of this step's own next (true last) observation, same episode
                 out["next_value"] = self.value_step(s.params, hidden["critic"], final.obs, final.state, final.active,
                                                     jnp.zeros_like(first))[1]
                 out["first"] = first
-                first = nxt.done
-            return (env_state, nxt, hidden, first), out
+            return out
 
         key, sub = jax.random.split(s.key)
-        init = (s.env_state, s.ts, s.hidden, s.first)
-        (env_state, ts, hidden, first), tr = jax.lax.scan(step, init, jax.random.split(sub, cfg.rollout_len))
+        h0 = s.hidden
+        s, tr, mean_ret, n_done = self.collect(s, sub, act, keep)
         final = tr["final"]
         if self.recurrent:
             next_value = tr["next_value"]
         else:
             next_value = self.value(s.params, final.obs, final.state, final.active)
         active = tr["active"]
-        left = active & ~final.active  # the agent's part of the episode ended this step
-        terminal = (tr["terminated"][..., None] | left).astype(jnp.float32)
-        cut = (tr["done"][..., None] | left).astype(jnp.float32)
+        terminal, cut = (x.astype(jnp.float32) for x in agent_ends(active, final.active, tr["terminated"], tr["done"]))
         reward = mix_rewards(tr["reward"], active, cfg.reward_alpha)
         adv, ret = gae(reward, tr["value"], next_value, terminal, cut, s.hp.get("gamma", cfg.gamma),
                        cfg.gae_lambda)
         batch = Rollout(obs=tr["obs"], state=tr["state"], action=tr["action"], mask=tr["mask"], logp=tr["logp"],
                         value=tr["value"], reward=reward, active=active, adv=adv, ret=ret,
-                        first=tr.get("first"), h0=s.hidden)
-        mean_ret, n_done = finished_return(tr["ep_done"], tr["ep_ret"], s.last_return)
-        return s.replace(env_state=env_state, ts=ts, key=key, hidden=hidden, first=first), batch, mean_ret, n_done
+                        first=tr.get("first"), h0=h0)
+        return s.replace(key=key), batch, mean_ret, n_done
 
     def _unroll(self, params, mb: Rollout):
         """Log-probabilities of the taken actions, entropies and raw values ``[T, B, n]`` of a recurrent
@@ -439,21 +413,12 @@ class PPOTrainer(TrainerBase):
             dist = self.policy(params, mb.obs, mb.mask)
             logp, ent = log_prob(dist, mb.action), entropy(dist)
             v = self._critic_out(params, self.critic_in(params, mb.obs, mb.state, mb.active))
-        act = mb.active
-        adv = masked_normalise(mb.adv, act)
-        ratio = jnp.exp(logp - mb.logp)
-        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv)
         ret, old = mb.ret, mb.value  # the critic's space: normalised returns and old values when norm_value
         if cfg.norm_value:
             st = params["norm"]["ret"]
             ret, old = normalise(st, ret, clip=None), normalise(st, old, clip=None)
-        v_loss = (v - ret) ** 2
-        if cfg.clip_value:
-            v_clip = old + jnp.clip(v - old, -cfg.clip, cfg.clip)
-            v_loss = jnp.maximum(v_loss, (v_clip - ret) ** 2)
-        pg_l, v_l, ent_l = masked_mean(pg, act), 0.5 * masked_mean(v_loss, act), masked_mean(ent, act)
-        total = pg_l + cfg.vf_coef * v_l - cfg.ent_coef * ent_l
-        return total, {"policy_loss": pg_l, "value_loss": v_l, "entropy": ent_l}
+        return ppo_loss(logp, ent, v, mb.logp, old, mb.adv, ret, mb.active, clip=cfg.clip, clip_value=cfg.clip_value,
+                        vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
 
     def _minibatches(self, batch: Rollout, key: jax.Array) -> Rollout:
         """One epoch's minibatches ``[M, ...]``: time steps and envs shuffled together (feed-forward,
@@ -507,19 +472,13 @@ class PPOTrainer(TrainerBase):
         return params, opt, info
 
     def update(self, s: PPOState) -> tuple[PPOState, dict]:
-        cfg = self.config
-        s, batch, mean_ret, n_done = self._rollout(s)
-        if cfg.anneal_lr:
-            # update_offset: where this trainer's updates start in a longer run (a curriculum stage)
-            frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
-            s = s.replace(opt=set_hyperparam(s.opt, learning_rate=s.hp["lr"] * frac))
+        """One update: rollout and GAE, ``epochs`` x ``minibatches`` gradient steps (the learning rate annealed
+        with ``anneal_lr``)."""
+        s, batch, mean_ret, n_done = self._rollout(self.anneal(s))
         key, sub = jax.random.split(s.key)
         params, opt, info = self.learn(s.params, s.opt, batch, sub)
-        steps = s.steps + self.steps_per_update
-        s = s.replace(params=params, opt=opt, key=key, update=s.update + 1, steps=steps, last_return=mean_ret)
-        metrics = {k: v.mean() for k, v in info.items()}
-        metrics.update({"return": mean_ret, "episodes": n_done.astype(jnp.float32)})
-        return s, metrics
+        s, common = self.advance(s, mean_ret, n_done, params=params, opt=opt, key=key)
+        return s, {**{k: v.mean() for k, v in info.items()}, **common}
 
     def act(self, params, ts, key: jax.Array, carry: Any = None, first: jax.Array | None = None, *,
             greedy: bool = False) -> tuple[Any, Any]:

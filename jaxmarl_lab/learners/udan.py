@@ -63,6 +63,7 @@ import jax.numpy as jnp
 import optax
 
 from envs_jax.core import Env
+from jaxmarl_lab.learners.losses import greedy_next, taken, td_loss
 from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.learners.value import ValueConfig, ValueTrainer, epsilon_greedy, shifted_ok
 from jaxmarl_lab.networks.udan import (
@@ -269,14 +270,11 @@ class UDANTrainer(ValueTrainer):
         reward = (tr.reward * act).sum(-1)
 
         def td(q, online_next, target_next):
-            q_a = jnp.take_along_axis(q, tr.action[..., None], -1)[..., 0]
-            chooser = online_next if cfg.double_q else target_next
-            best = jnp.argmax(jnp.where(tr.next_mask, chooser, -jnp.inf), -1)
-            q_next = jnp.take_along_axis(target_next, best[..., None], -1)[..., 0]
+            q_a = taken(q, tr.action)
+            q_next = greedy_next(target_next, online_next if cfg.double_q else None, tr.next_mask)
             q_tot = self.mixer.apply(params["mixer"], q_a, e, act)
             nxt = self.mixer.apply(target["mixer"], q_next, te_next, nxt_act)
-            y = jax.lax.stop_gradient(reward + cont * nxt)
-            return (((y - q_tot) * valid) ** 2).sum() / jnp.maximum(valid.sum(), 1.0), q_a
+            return td_loss(jax.lax.stop_gradient(reward + cont * nxt), q_tot, valid), q_a
 
         total, q_a = td(q_c, on_c, tg_c)
         if cfg.td_alone_coef:  # a zero weight skips the term's work (known when tracing)

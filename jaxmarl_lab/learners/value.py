@@ -50,15 +50,8 @@ import optax
 from flax import struct
 
 from envs_jax.core import Discrete, Env
-from envs_jax.wrappers import AutoReset, EpisodeStats
-from jaxmarl_lab.learners.common import (
-    TrainerBase,
-    check_hp,
-    clipped_optimizer,
-    finished_return,
-    global_state,
-    set_hyperparam,
-)
+from jaxmarl_lab.learners.common import LoopState, TrainerBase, clipped_optimizer, global_state, set_hyperparam
+from jaxmarl_lab.learners.losses import greedy_next, taken, td_loss
 from jaxmarl_lab.learners.onpolicy import masked_mean
 from jaxmarl_lab.learners.protocol import LearnerInfo
 from jaxmarl_lab.networks import AgentQ, ManagerQ, PerAgentQ, QMixer, RecurrentQ, vdn_mix
@@ -185,20 +178,12 @@ class Sequence:
 
 
 @struct.dataclass
-class ValueState:
-    params: Any
+class ValueState(LoopState):
+    """The loop state (``hidden``: the recurrent agents' carry; ``first`` always kept) with the target
+    network's parameters and the replay buffer."""
+
     target: Any
-    opt: Any
     buffer: Any
-    env_state: Any
-    ts: Any
-    key: jax.Array
-    update: jax.Array
-    steps: jax.Array
-    last_return: jax.Array
-    hp: dict
-    hidden: Any  # [E, n, H] carry of recurrent agents (None otherwise)
-    first: jax.Array  # [E] the current obs starts an episode
 
 
 class ValueTrainer(TrainerBase):
@@ -207,13 +192,8 @@ class ValueTrainer(TrainerBase):
     def __init__(self, config: ValueConfig, env: Env):
         if not isinstance(env.action_spec, Discrete):
             raise ValueError(f"{config.algo} needs discrete actions; this world's action spec is {env.action_spec!r}")
-        self.config = cfg = config
-        self.env = EpisodeStats(AutoReset(env, final=True))
-        self.base = env
-        self.n = env.n_max
-        self.steps_per_update = cfg.num_envs * cfg.rollout_len
-        self.num_updates = max(1, cfg.total_steps // self.steps_per_update)
-        self.update_offset = 0  # where this trainer's updates start in a longer run (anneal_lr restarts per stage)
+        self.setup(config, env)
+        cfg = config
         obs_shape = tuple(env.obs_shape)
         self.recurrent = cfg.recurrent != "none"
         layers = cfg.mlp_layers
@@ -250,9 +230,6 @@ class ValueTrainer(TrainerBase):
                            action_specs=frozenset({"discrete"}))
 
     # ----- networks ---------------------------------------------------------------
-    def _prep(self, obs):
-        return obs.astype(jnp.float32) * self.base.obs_scale
-
     def q_values(self, params, obs, active):
         """Q-values ``[..., n, A]`` of every slot."""
         x = self._prep(obs)
@@ -279,11 +256,7 @@ class ValueTrainer(TrainerBase):
         """The whole runner state of one seed; ``hp`` overrides ``lr``/``gamma`` (traced, for sweeps);
         ``params`` continues from given weights (e.g. the previous stage of a curriculum)."""
         cfg = self.config
-        check_hp(hp, ("lr", "gamma"))
-        hp = {"lr": jnp.asarray(cfg.lr, jnp.float32), "gamma": jnp.asarray(cfg.gamma, jnp.float32),
-              **({} if hp is None else {k: jnp.asarray(v, jnp.float32) for k, v in hp.items()})}
-        k_net, k_mix, k_env, key = jax.random.split(key, 4)
-        env_state, ts = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        hp, k_net, k_mix, key, env_state, ts = self.begin(key, hp, {"lr": cfg.lr, "gamma": cfg.gamma})
         hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
         if params is None:
             params = self.init_params(k_net, k_mix, jax.tree.map(lambda x: x[0], ts))
@@ -294,11 +267,8 @@ class ValueTrainer(TrainerBase):
         if self.recurrent:
             example = Sequence(trans=jax.tree.map(lambda x: jnp.stack([x] * cfg.rollout_len), example),
                                h0=jax.tree.map(lambda x: x[0], hidden))
-        buffer = self.buffer.init(example)
-        zero = jnp.zeros((), jnp.int32)
-        return ValueState(params=params, target=params, opt=opt, buffer=buffer, env_state=env_state, ts=ts,
-                          key=key, update=zero, steps=zero, last_return=jnp.zeros((), jnp.float32), hp=hp,
-                          hidden=hidden, first=first)
+        return self.start_state(ValueState, params=params, target=params, opt=opt, buffer=self.buffer.init(example),
+                                env_state=env_state, ts=ts, key=key, hp=hp, hidden=hidden, first=first)
 
     def initial_carry(self, lead: tuple[int, ...]) -> Any:
         """The recurrent agents' zero carry for ``lead = (*batch, n)`` slots (None for feed-forward agents)."""
@@ -357,27 +327,24 @@ class ValueTrainer(TrainerBase):
         return None
 
     def _rollout(self, s: ValueState):
-        cfg = self.config
+        """Epsilon-greedy acting with the scheduled epsilon; the buffer's items (transitions, or one sequence
+        per env with the carry it started from), the mean return of the episodes that ended, how many."""
+        eps = self.epsilon(s.steps)
 
-        def step(carry, key):
-            env_state, ts, hidden, first = carry
-            k_act, k_env = jax.random.split(key)
-            action, hidden = self.explore(s.params, ts, k_act, self.epsilon(s.steps), hidden, first)
-            env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state, action)
-            ep = nxt.info["episode"]
-            out = (self._transition(ts, action, nxt, first, hidden), ep["done"], ep["mean_return"])
-            return (env_state, nxt, hidden, nxt.done), out
+        def act(ts, key, carry, first):
+            return *self.explore(s.params, ts, key, eps, carry, first), None
+
+        def keep(ts, action, aux, nxt, carry, first):
+            return self._transition(ts, action, nxt, first, carry)
 
         key, sub = jax.random.split(s.key)
-        init = (s.env_state, s.ts, s.hidden, s.first)
-        (env_state, ts, hidden, first), (trans, done, ret) = jax.lax.scan(step, init,
-                                                                          jax.random.split(sub, cfg.rollout_len))
-        mean_ret, n_done = finished_return(done, ret, s.last_return)
-        if self.recurrent:  # one stored sequence per env, with the carry it started from
-            items = Sequence(trans=jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trans), h0=s.hidden)
+        h0 = s.hidden
+        s, trans, mean_ret, n_done = self.collect(s, sub, act, keep)
+        if self.recurrent:
+            items = Sequence(trans=jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trans), h0=h0)
         else:
             items = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), trans)
-        return s.replace(env_state=env_state, ts=ts, key=key, hidden=hidden, first=first), items, mean_ret, n_done
+        return s.replace(key=key), items, mean_ret, n_done
 
     def _unroll(self, params, seq: Sequence, with_next: bool = True, shifted: bool = False):
         """Q of every step ``[B, T, n, A]`` and, without gradient, of every step's own next observation
@@ -419,22 +386,17 @@ class ValueTrainer(TrainerBase):
             q_next_online = self.q_values(params, batch.next_obs, batch.next_active) if cfg.double_q else None
         act = batch.active.astype(jnp.float32)
         nxt_act = batch.next_active.astype(jnp.float32)
-        q_a = jnp.take_along_axis(q, batch.action[..., None], -1)[..., 0]
-        chooser = q_next_online if cfg.double_q else q_next_t
-        best = jnp.argmax(jnp.where(batch.next_mask, chooser, -jnp.inf), -1)
-        q_next = jax.lax.stop_gradient(jnp.take_along_axis(q_next_t, best[..., None], -1)[..., 0])
+        q_a = taken(q, batch.action)
+        q_next = greedy_next(q_next_t, q_next_online, batch.next_mask)
         cont = gamma * (1.0 - batch.terminated.astype(jnp.float32))
         if cfg.algo == "dqn":
             y = batch.reward + cont[..., None] * nxt_act * q_next
-            w = act if ok is None else act * ok[..., None]
-            td = (y - q_a) * w
-            return (td**2).sum() / jnp.maximum(w.sum(), 1.0), q_a
+            return td_loss(y, q_a, act if ok is None else act * ok[..., None]), q_a
         q_tot = self.mix(params, q_a, batch.obs, batch.state, act)
         q_tot_next = jax.lax.stop_gradient(
             self.mix(target, q_next, batch.next_obs, batch.next_state, nxt_act))
         y = (batch.reward * act).sum(-1) + cont * q_tot_next
-        valid = act.max(-1) if ok is None else act.max(-1) * ok
-        return (((y - q_tot) * valid) ** 2).sum() / jnp.maximum(valid.sum(), 1.0), q_a
+        return td_loss(y, q_tot, act.max(-1) if ok is None else act.max(-1) * ok), q_a
 
     @staticmethod
     def q_metric(q_a, batch) -> jax.Array:
@@ -445,10 +407,7 @@ class ValueTrainer(TrainerBase):
     def update(self, s: ValueState) -> tuple[ValueState, dict]:
         """One update: rollout, store, ``grad_steps`` gradient steps, target update."""
         cfg = self.config
-        if cfg.anneal_lr:  # linear to 0 over this trainer's updates, from the state's (maybe swept) lr
-            frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
-            s = s.replace(opt=set_hyperparam(s.opt, learning_rate=s.hp["lr"] * frac))
-        s, trans, mean_ret, n_done = self._rollout(s)
+        s, trans, mean_ret, n_done = self._rollout(self.anneal(s))
         buffer = self.buffer.add(s.buffer, trans)
         steps = s.steps + self.steps_per_update
         ready = self.buffer.can_sample(buffer) & (steps >= cfg.learning_starts)
@@ -474,10 +433,8 @@ class ValueTrainer(TrainerBase):
         else:
             tau = jnp.where(ready, cfg.target_update, 0.0)
             target = optax.incremental_update(params, s.target, tau)
-        s = s.replace(params=params, target=target, opt=opt, buffer=buffer, key=key, update=update, steps=steps,
-                      last_return=mean_ret)
-        metrics = {"loss": jnp.where(ready, loss.mean(), 0.0), "q": jnp.where(ready, qmean.mean(), 0.0),
-                   "return": mean_ret, "episodes": n_done.astype(jnp.float32),
+        s, common = self.advance(s, mean_ret, n_done, params=params, target=target, opt=opt, buffer=buffer, key=key)
+        metrics = {"loss": jnp.where(ready, loss.mean(), 0.0), "q": jnp.where(ready, qmean.mean(), 0.0), **common,
                    "epsilon": self.epsilon(steps).astype(jnp.float32)}
         return s, metrics
 

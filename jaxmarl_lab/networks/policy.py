@@ -37,6 +37,17 @@ def _ortho(scale: float):
     return orthogonal(scale)
 
 
+def _features(module: nn.Module, x: Array, shape: tuple[int, ...], dense: bool = True) -> Array:
+    """``module``'s torso features of ``x [..., n, *shape]``, with a one-hot agent id joined when
+    ``module.agent_id`` (then a tanh dense layer, ``dense``). Call inside ``module``'s compact method."""
+    h = make_torso(module.torso, module.hidden, shape)(x)
+    if module.agent_id:
+        h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
+        if dense:
+            h = nn.tanh(nn.Dense(module.hidden, kernel_init=_ortho(np.sqrt(2)))(h))
+    return h
+
+
 class Actor(nn.Module):
     """Per-agent policy logits ``[..., n, A]`` from observations ``[..., n, *obs_shape]``."""
 
@@ -48,10 +59,7 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, obs):
-        h = make_torso(self.torso, self.hidden, self.obs_shape)(obs)
-        if self.agent_id:
-            h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
-            h = nn.tanh(nn.Dense(self.hidden, kernel_init=_ortho(np.sqrt(2)))(h))
+        h = _features(self, obs, self.obs_shape)
         return nn.Dense(self.num_actions, kernel_init=_ortho(0.01))(h)
 
 
@@ -65,10 +73,7 @@ class Critic(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        h = make_torso(self.torso, self.hidden, self.in_shape)(x)
-        if self.agent_id:
-            h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
-            h = nn.tanh(nn.Dense(self.hidden, kernel_init=_ortho(np.sqrt(2)))(h))
+        h = _features(self, x, self.in_shape)
         return nn.Dense(1, kernel_init=_ortho(1.0))(h)[..., 0]
 
 
@@ -251,10 +256,7 @@ class SpecActor(nn.Module):
 
     @nn.compact
     def __call__(self, obs):
-        h = make_torso(self.torso, self.hidden, self.obs_shape)(obs)
-        if self.agent_id:
-            h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
-            h = nn.tanh(nn.Dense(self.hidden, kernel_init=_ortho(np.sqrt(2)))(h))
+        h = _features(self, obs, self.obs_shape)
         return _spec_heads(self.spec, h, self.log_std_init)
 
 
@@ -301,9 +303,7 @@ class _GRUTorso(nn.Module):
 
     @nn.compact
     def __call__(self, carry, x, first):
-        h = make_torso(self.torso, self.hidden, self.in_shape)(x)
-        if self.agent_id:
-            h = jnp.concatenate([h, one_hot_ids(h.shape[-2], h.shape[:-2])], -1)
+        h = _features(self, x, self.in_shape, dense=False)
         scan = nn.scan(_ResetGRU, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0)
         return scan(self.hidden, name="gru")(carry, (h, first))
 

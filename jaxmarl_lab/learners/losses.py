@@ -1,0 +1,79 @@
+"""The learners' losses as pure functions of arrays (the trainers compute the networks' outputs and call
+these; brax's split of losses from orchestration). Every mean is over the active slots: a slot that did
+not act contributes nothing.
+
+* :func:`taken`, :func:`greedy_next`: the taken action's value, the (double-Q) bootstrap value;
+* :func:`td_loss`: the masked squared TD error of the value learners (per agent or of a mixed value);
+* :func:`ppo_loss`: the clipped surrogate, the (clipped) value loss and the entropy bonus;
+* :func:`counterfactual_advantage`, :func:`coma_actor_loss`: COMA's baseline and actor loss.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxmarl_lab.learners.onpolicy import masked_mean, masked_normalise
+
+__all__ = ["coma_actor_loss", "counterfactual_advantage", "greedy_next", "ppo_loss", "taken", "td_loss"]
+
+
+def taken(values: jax.Array, action: jax.Array) -> jax.Array:
+    """``values [..., A]`` at the integer ``action [...]``."""
+    return jnp.take_along_axis(values, action[..., None], -1)[..., 0]
+
+
+def greedy_next(target_next: jax.Array, online_next: jax.Array | None, next_mask: jax.Array) -> jax.Array:
+    """The target network's value ``[...]`` of the best legal next action, chosen by the online network
+    (double Q) or, when ``online_next`` is None, by the target network itself; no gradient."""
+    chooser = target_next if online_next is None else online_next
+    best = jnp.argmax(jnp.where(next_mask, chooser, -jnp.inf), -1)
+    return jax.lax.stop_gradient(taken(target_next, best))
+
+
+def td_loss(target: jax.Array, value: jax.Array, weight: jax.Array) -> jax.Array:
+    """``sum((target - value)^2 w^2) / max(sum w, 1)``: the weighted (0/1: masked) mean squared TD error."""
+    return (((target - value) * weight) ** 2).sum() / jnp.maximum(weight.sum(), 1.0)
+
+
+def ppo_loss(logp: jax.Array, ent: jax.Array, value: jax.Array, old_logp: jax.Array, old_value: jax.Array,
+             adv: jax.Array, ret: jax.Array, active: jax.Array, *, clip: float, clip_value: bool, vf_coef: float,
+             ent_coef: float) -> tuple[jax.Array, dict]:
+    """PPO's loss over the active slots: ``-min(r A, clip(r) A) + vf_coef / 2 (V - R)^2 - ent_coef H``.
+
+    ``logp``, ``ent`` and ``value`` are the current policy's and critic's, ``old_*`` the behaviour's;
+    the advantages are standardised over the active slots; with ``clip_value`` the value loss is the
+    larger of the plain and the clipped one (``old_value + clip(V - old_value)``).
+    """
+    adv = masked_normalise(adv, active)
+    ratio = jnp.exp(logp - old_logp)
+    pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - clip, 1 + clip) * adv)
+    v_loss = (value - ret) ** 2
+    if clip_value:
+        v_clip = old_value + jnp.clip(value - old_value, -clip, clip)
+        v_loss = jnp.maximum(v_loss, (v_clip - ret) ** 2)
+    pg_l, v_l, ent_l = masked_mean(pg, active), 0.5 * masked_mean(v_loss, active), masked_mean(ent, active)
+    total = pg_l + vf_coef * v_l - ent_coef * ent_l
+    return total, {"policy_loss": pg_l, "value_loss": v_l, "entropy": ent_l}
+
+
+def counterfactual_advantage(pi: jax.Array, q: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """COMA's ``(A, b)``: ``b = sum_a pi(a) Q(a)`` and ``A = Q(u) - b`` (``[..., n]``, stop-gradient)."""
+    pi, q = jax.lax.stop_gradient(pi), jax.lax.stop_gradient(q)
+    baseline = (pi * q).sum(-1)
+    return taken(q, action) - baseline, baseline
+
+
+def coma_actor_loss(logp_all: jax.Array, q: jax.Array, action: jax.Array, active: jax.Array,
+                    ent_coef: float) -> tuple[jax.Array, dict]:
+    """COMA's actor loss over the active slots: ``-mean(A log pi(u)) - ent_coef * mean(entropy)``.
+
+    ``logp_all [..., n, A]`` are the policy's log-probabilities, ``q [..., n, A]`` the
+    critic's ``Q_i(s, u^{-i}, .)``, ``action`` and ``active`` ``[..., n]``.
+    """
+    pi = jnp.exp(logp_all)
+    adv, _ = counterfactual_advantage(pi, q, action)
+    pg = masked_mean(-adv * taken(logp_all, action), active)
+    ent = masked_mean(-(pi * logp_all).sum(-1), active)
+    return pg - ent_coef * ent, {"policy_loss": pg, "entropy": ent,
+                                 "advantage": masked_mean(jnp.abs(adv), active)}

@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export XLA_FLAGS ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint bench bench-env bench-train gif exp-list exp-pursuit clean
+.PHONY: install test lint bench bench-env bench-train gif exp-list exp-pursuit exp-queue exp-tiger clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) (set PY=...)"; exit 1; }
@@ -37,14 +37,16 @@ bench-train: $(STAMP)
 gif: $(STAMP)
 	$(BIN)/python -m envs_jax.render pursuit --out pursuit.gif
 
-# Every paper table is a declared experiment (python -m jaxmarl_lab exp list); each target runs one.
-# Table II of the GCTDE-UDAN paper: full profile (under an hour on 2 cores); FAST=1 for a first look.
-# EXP_ARGS, e.g. "--algos qmix,udan --seeds 4 --out /tmp/pursuit" (python -m jaxmarl_lab exp run pursuit --help)
+# Every paper table is a declared experiment (python -m jaxmarl_lab exp list); make exp-NAME runs one at its
+# full profile, FAST=1 at its fast one: exp-pursuit (Table II of the GCTDE-UDAN paper), exp-queue (its
+# Fig. 5(b)), exp-tiger (Fig. 5(c)). EXP_ARGS, e.g. "--algos qmix,udan --seeds 4 --out /tmp/pursuit"
+# (python -m jaxmarl_lab exp run NAME --help)
 exp-list: $(STAMP)
 	$(BIN)/python -m jaxmarl_lab exp list
 
-exp-pursuit: $(STAMP)
-	$(BIN)/python -m jaxmarl_lab exp run pursuit $(if $(FAST),--profile fast,) $(EXP_ARGS)
+EXPERIMENTS := pursuit queue tiger
+$(addprefix exp-,$(EXPERIMENTS)): exp-%: $(STAMP)
+	$(BIN)/python -m jaxmarl_lab exp run $* $(if $(FAST),--profile fast,) $(EXP_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

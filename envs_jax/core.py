@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -246,6 +246,16 @@ class Env:
       ``d / pos_extent`` in ``pos``; ``None`` for a world without positions;
     * ``optimal_return(state)``: the best mean per-agent return of the episode from ``state``
       on, where the world knows it.
+
+    What the world contract test (``tests/test_contract.py``) reads of a world, so a new world
+    needs no entry there:
+
+    * ``small``: overrides giving a small, fast version of the world whose episodes start with
+      inactive slots where it has a variable agent count (tests and smoke runs use it);
+    * ``ends_early``: whether an episode can terminate before ``max_steps`` (False: only by
+      truncation);
+    * ``random_start``: whether the start state depends on the key (False: every episode starts
+      the same).
     """
 
     name: str = "env"
@@ -259,6 +269,9 @@ class Env:
     agent_range: tuple[int, int]
     obs_channels: tuple[str, ...] = ()
     pos_extent: float | None = None
+    small: ClassVar[dict[str, Any]] = {}
+    ends_early: ClassVar[bool] = True
+    random_start: ClassVar[bool] = True
 
     def channel(self, name: str) -> int:
         """Index of the observation entry ``name`` on the last axis (``obs_channels``)."""

@@ -73,6 +73,7 @@ class Goal(Env):
     """Every agent must reach its own goal cell; arrived agents leave the episode."""
 
     name = "goal"
+    small = {"n_agents": (1, 2), "n_max": 3}
     obs_dtype = jnp.float32
     obs_scale = 1.0
 

@@ -608,3 +608,25 @@ class Grid:
         k = len(self.groups)
         teams = ["own"] + (["other"] if k == 2 else [f"other{off}" for off in range(1, k)])
         return ("wall", *(f"{t}_{what}" for t in teams for what in ("presence", "hp")))
+
+    # ----- line detection ----------------------------------------------------------
+    def in_a_line(self, state: Bodies, gi: int) -> Array:
+        """Whether group ``gi``'s live bodies stand in one line, ``bool []`` (MAgent's ``in_a_line`` event).
+
+        A line is one column (every body at the same x, their rows contiguous) or one row
+        (the same y, contiguous columns): a single segment with no gap. Fewer than two live
+        bodies always form a line, as in MAgent. Dead and inactive slots are ignored.
+        Bodies never overlap, so a shared column whose top-left cells span ``(k - 1) * width``
+        rows holds ``k`` bodies edge to edge. Deviation: MAgent compares the top-left cells'
+        span with ``k - 1`` whatever the width, so wider bodies never line up there.
+        """
+        g = self.groups[gi]
+        pos = state.pos[g.start: g.stop]
+        alive = state.alive[g.start: g.stop]
+        big = jnp.iinfo(jnp.int32).max
+        span = jnp.where(alive[:, None], pos, -big).max(0) - jnp.where(alive[:, None], pos, big).min(0)
+        k = alive.sum()
+        full = (k - 1) * g.body.width
+        column = (span[0] == 0) & (span[1] == full)
+        row = (span[1] == 0) & (span[0] == full)
+        return (k < 2) | column | row

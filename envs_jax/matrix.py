@@ -71,6 +71,7 @@ class _Game(Env):
 
     obs_dtype = jnp.float32
     obs_scale = 1.0
+    random_start = False
     n_nodes: int
     obs_channels: tuple[str, ...]  # one name per game state of the one-hot code
     horizon: int  # steps until the game terminates

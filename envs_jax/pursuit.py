@@ -81,6 +81,8 @@ class Pursuit(TwoTeamEnv):
     """Cooperative Pursuit; the agents are the ``learner_team`` (wolves by default), the others follow ``opponent``."""
 
     name = "pursuit"
+    small = {"map_size": 20, "n_wolves": (2, 5), "n_max": 8}
+    ends_early = False  # a team with no body left never happens: sheep do not die
     scripted = {"flee": ("sheep", "flee")}
 
     def __init__(self, **overrides):

@@ -77,6 +77,8 @@ class Reach(Env):
     """Every agent steers to its own target; reward is minus the distance left."""
 
     name = "reach"
+    small = {"n_agents": (1, 2), "n_max": 3}
+    ends_early = False
     obs_dtype = jnp.float32
     obs_scale = 1.0
     obs_channels = ("x", "y", "target_x", "target_y")

@@ -8,8 +8,10 @@ from envs_jax.core import Env
 from envs_jax.goal import Goal
 from envs_jax.matrix import MatrixGame, TwoStepGame
 from envs_jax.pursuit import Pursuit
+from envs_jax.queue import Queue
 from envs_jax.reach import Reach
 from envs_jax.signal import Signal
+from envs_jax.tiger import Tiger
 
 _REGISTRY: dict[str, Callable[..., Env]] = {
     "pursuit": Pursuit,
@@ -18,6 +20,8 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "goal": Goal,
     "reach": Reach,
     "signal": Signal,
+    "tiger": Tiger,
+    "queue": Queue,
 }
 
 

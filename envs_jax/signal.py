@@ -52,6 +52,8 @@ class Signal(Env):
     """Only the speaker sees the bit; every agent is paid for naming it."""
 
     name = "signal"
+    small = {"n_agents": (1, 2), "n_max": 3}
+    ends_early = False
     obs_dtype = jnp.float32
     obs_scale = 1.0
     obs_channels = ("is_speaker", "bit", "one")

@@ -22,7 +22,7 @@ import dataclasses
 import sys
 from typing import Any
 
-from jaxmarl_lab.experiment import Algo, Experiment, Profile, TableSpec, Test, Variant
+from jaxmarl_lab.experiment import Algo, Experiment, Profile, TableSpec, Test, Variant, parse_count
 
 CHOICES = (
     "the budget is in env-steps: 420,000 per run, 1,400 episodes of 300 steps",
@@ -50,19 +50,12 @@ PAPER = {  # Table II: average per-wolf episode reward on 8-20 test wolves, by t
 def setting_world(algo: str, setting: str, slot_dependent: bool) -> dict | None:
     """Baselines train on a wolf count ``"10"``, GCTDE-UDAN on a range ``"8-20"`` (on 30 slots if its
     parameters depend on the slots, so that it can still be tested on 25 and 30 wolves)."""
-    lo, sep, hi = setting.partition("-")
-    if (algo == "udan") != bool(sep):
+    if (algo == "udan") != ("-" in setting):
         return None
-    try:
-        counts = [int(lo), int(hi)] if sep else [int(lo)]
-    except ValueError:
-        counts = []
-    if not counts or not all(1 <= c <= N_MAX for c in counts) or counts[0] > counts[-1]:
-        raise ValueError(f"bad wolf count {setting!r}: a count or range (lo-hi) of integers in 1..{N_MAX} "
-                         f"(the worlds' n_max)")
-    if not sep:
-        return {"n_wolves": counts[0], "n_max": N_MAX}
-    return {"n_wolves": (counts[0], counts[1]), "n_max": N_MAX_WIDE if slot_dependent else N_MAX}
+    lo, hi = parse_count(setting, N_MAX, "wolf")
+    if "-" not in setting:
+        return {"n_wolves": lo, "n_max": N_MAX}
+    return {"n_wolves": (lo, hi), "n_max": N_MAX_WIDE if slot_dependent else N_MAX}
 
 
 def silenced(config: Any) -> Any | None:

@@ -1,13 +1,12 @@
 """The environment protocol, checked on every registered world (``envs_jax.list_envs()``).
 
-A new world is picked up automatically with its default config plus ``max_steps=5``
-(every world is expected to accept ``max_steps``). ``VARIANTS`` adds further configurations
-of a world, checked like worlds of their own (the lookups below use the base world's name).
-``OVERRIDES`` shrinks a world to keep the suite fast and gives it inactive slots;
-``COUNT_RANGE`` is the agent-count range those overrides draw from; ``NEVER_TERMINATES``
-lists worlds whose episodes only end by truncation; ``FIXED_START`` lists worlds without
-randomness (every episode starts in the same state and the key changes nothing), where
-"another key, another episode" becomes "another key, the same episode".
+A new world is picked up automatically, with nothing to add here: it is built with its ``small``
+overrides (a small, fast version with inactive slots) plus ``max_steps=5`` (every world is expected
+to accept ``max_steps``); a world with a variable agent count must show it across a batch; a world
+that declares ``ends_early = False`` must end its episodes only by truncation; one that declares
+``random_start = False`` (every episode starts in the same state, the key changes nothing) turns
+"another key, another episode" into "another key, the same episode". ``VARIANTS`` adds further
+configurations of a world, checked like worlds of their own.
 
 The world metadata of :class:`envs_jax.core.Env` (``max_steps``, ``agent_range``,
 ``obs_channels``, ``pos_extent``, ``optimal_return``) is checked against episodes of the world.
@@ -33,17 +32,13 @@ from envs_jax.core import Box, Discrete, Env, action_shapes, mask_size, spec_lea
 MAX_STEPS = 5
 VARIANTS = {"reach-continuous": ("reach", dict(continuous_only=True)),
             "pursuit-sheep": ("pursuit", dict(learner_team="sheep"))}
-OVERRIDES = {"pursuit": dict(map_size=20, n_wolves=(2, 5), n_max=8), "goal": dict(n_agents=(1, 2), n_max=3),
-             "reach": dict(n_agents=(1, 2), n_max=3), "signal": dict(n_agents=(1, 2), n_max=3)}
-COUNT_RANGE = {"pursuit": (2, 5), "goal": (1, 2), "reach": (1, 2), "signal": (1, 2)}
-NEVER_TERMINATES = {"pursuit", "reach", "signal"}
-FIXED_START = {"matrix", "two_step"}
 BATCH = 64
 
 
 def build(name, **extra):
     base, variant = VARIANTS.get(name, (name, {}))
-    return envs_jax.make(base, **{**OVERRIDES.get(base, {}), **variant, "max_steps": MAX_STEPS, **extra})
+    small = type(envs_jax.make(base)).small
+    return envs_jax.make(base, **{**small, **variant, "max_steps": MAX_STEPS, **extra})
 
 
 def spec_sampler(env, sample_actions):
@@ -190,7 +185,7 @@ def test_autoreset_vmap_matches_single(world, tree_equal):
         for i in range(4):
             assert tree_equal(singles[i], jax.tree.map(lambda x, i=i: x[i], (states, ts))), (k, i)
         dones.append(np.asarray(ts.done).tolist())
-    if world.name in NEVER_TERMINATES:
+    if not world.env.ends_early:
         assert dones == [[k + i + 1 == MAX_STEPS for i in range(4)] for k in range(MAX_STEPS + 1)]
 
 
@@ -255,9 +250,9 @@ def check_inactive_actions_ignored(world, steps, never, noop, tree_equal):
 def test_agent_counts_vary_across_a_batch(world):
     _, ts = world.vreset(jax.random.split(jax.random.PRNGKey(5), BATCH))
     counts = np.asarray(ts.active).sum(1)
-    lo, hi = COUNT_RANGE.get(world.name, (1, world.env.n_max))
+    lo, hi = world.env.agent_range
     assert counts.min() >= lo and counts.max() <= hi
-    if world.name in COUNT_RANGE:
+    if lo < hi:
         assert len(set(counts.tolist())) > 1
         assert counts.min() < hi and counts.max() > lo
     # the active slots are the first ones of each team (no holes in the agent axis)
@@ -270,7 +265,7 @@ def test_same_key_same_episode(world, tree_equal):
     a = rollout(world.reset, world.act_step, jax.random.PRNGKey(21), 6)
     b = rollout(world.reset, world.act_step, jax.random.PRNGKey(21), 6)
     assert tree_equal(a, b)
-    if world.name in FIXED_START:  # the key changes nothing: same start, same step for the same actions
+    if not world.env.random_start:  # the key changes nothing: same start, same step for the same actions
         state, _ = a[0]
         assert tree_equal(a[0], world.reset(jax.random.PRNGKey(22)))
         acts = jnp.ones(world.env.n_max, jnp.int32)
@@ -287,7 +282,7 @@ def test_truncation_and_termination(world):
     steps = rollout(world.reset, world.act_step, jax.random.PRNGKey(31), MAX_STEPS + 2)
     for t, (_, ts) in enumerate(steps):
         assert not (bool(ts.terminated) and bool(ts.truncated))
-        if world.name in NEVER_TERMINATES:
+        if not world.env.ends_early:
             assert not bool(ts.terminated), t
             assert bool(ts.truncated) == (t >= MAX_STEPS), t
 
@@ -295,12 +290,12 @@ def test_truncation_and_termination(world):
 def test_autoreset_restarts_every_max_steps(world):
     steps = rollout(world.reset, world.auto_step, jax.random.PRNGKey(41), 3 * MAX_STEPS + 1)[1:]
     done = [bool(ts.done) for _, ts in steps]
-    if world.name in NEVER_TERMINATES:
+    if not world.env.ends_early:
         assert done == [(k + 1) % MAX_STEPS == 0 for k in range(len(steps))]
     t = [counter(state) for state, _ in steps]
     if t[0] is not None:  # the world's step counter starts again at every reset
         assert [tk == 0 for tk in t] == done
-        if world.name in NEVER_TERMINATES:
+        if not world.env.ends_early:
             assert t == [(k + 1) % MAX_STEPS for k in range(len(steps))]
     for _, ts in steps:
         final = np.asarray(ts.info["final"].obs)
@@ -314,7 +309,7 @@ def test_autoreset_draws_a_new_episode(world):
     steps = rollout(world.reset, world.auto_step, jax.random.PRNGKey(43), 2 * MAX_STEPS)
     starts = [np.asarray(ts.obs) for _, ts in steps[1:] if bool(ts.done)]
     assert starts
-    if world.name in FIXED_START:
+    if not world.env.random_start:
         np.testing.assert_array_equal(np.asarray(steps[0][1].obs), starts[0])
     else:
         assert not np.array_equal(np.asarray(steps[0][1].obs), starts[0])
@@ -343,7 +338,7 @@ def test_episode_stats(world):
             continue
         reports += 1
         assert ep["done"]
-        if world.name in NEVER_TERMINATES:
+        if not world.env.ends_early:
             assert int(ep["length"]) == MAX_STEPS
         np.testing.assert_allclose(ep["return"], returns, rtol=1e-5, atol=1e-5)
         assert int(ep["n_agents"]) == present.sum()
@@ -355,7 +350,7 @@ def test_episode_stats(world):
         returns[:] = 0
         present = np.asarray(ts.active).copy()
         metrics = dict.fromkeys(metrics, 0.0)
-    if world.name in NEVER_TERMINATES:
+    if not world.env.ends_early:
         assert reports == 2
 
 
@@ -416,7 +411,7 @@ def test_max_steps_is_the_truncation_step(world):
     assert end <= env.max_steps
     _, ts = steps[end - 1]
     assert bool(ts.truncated) == (end == env.max_steps and not bool(ts.terminated))
-    if world.name in NEVER_TERMINATES:
+    if not world.env.ends_early:
         assert end == env.max_steps and bool(ts.truncated)
 
 
@@ -424,7 +419,6 @@ def test_agent_range_bounds_the_active_count(world):
     env = world.env
     lo, hi = env.agent_range
     assert all(isinstance(v, int) for v in (lo, hi)) and 1 <= lo <= hi <= env.n_max
-    assert (lo, hi) == COUNT_RANGE.get(world.name, (lo, hi))
     _, ts = world.vreset(jax.random.split(jax.random.PRNGKey(63), BATCH))
     counts = np.asarray(ts.active).sum(1)
     assert counts.min() == lo and counts.max() == hi

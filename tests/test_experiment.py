@@ -34,6 +34,9 @@ SMOKE = EXP.profiles["smoke"]
 ALGOS = [a for a in ("qmix", "coma", "udan") if a in algorithms()]
 SEEDS = SMOKE.seeds
 NAMES = [f"{a}_{'8-20' if a == 'udan' else '10'}" for a in ALGOS]  # the runs' directories under <out>/runs
+# the runs whose programs compile fastest, for the tests that retrain or re-evaluate (GCTDE-UDAN's evaluation
+# programs alone compile for ~30 s; its re-evaluation is checked on its own)
+CHEAP = [a for a in ALGOS if a != "udan"]
 
 
 def _main(argv: list[str], console: Console) -> dict:
@@ -278,21 +281,23 @@ def test_other_settings_are_an_error_unless_fresh(smoke, tmp_path, monkeypatch):
 def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smoke, tmp_path, monkeypatch):
     out, first = smoke
     d = tmp_path / "retest"
-    _copy_runs(out, d, NAMES)
+    names = [n for n in NAMES if n.split("_")[0] in CHEAP]
+    _copy_runs(out, d, names)
     for name in ("train_program", "run_training"):
         monkeypatch.setattr(engine, name, _no_training)
-    summary, text = _run(d, "--algos", ",".join(ALGOS), "--episodes", "3", "--no-gif")
-    assert sorted(summary["reused"]) == sorted(NAMES) and text.count("evaluating again (eval_episodes") == len(ALGOS)
+    summary, text = _run(d, "--algos", ",".join(CHEAP), "--episodes", "3", "--no-gif")
+    assert sorted(summary["reused"]) == sorted(names) and text.count("evaluating again (eval_episodes") == len(CHEAP)
     rows = summary["results"]
     assert rows and all(r["episodes"] == 3 for r in rows)
-    assert {(r["algo"], r["test"]) for r in rows} == {(r["algo"], r["test"]) for r in first["results"]}
+    assert {(r["algo"], r["test"]) for r in rows} == {(r["algo"], r["test"]) for r in first["results"]
+                                                       if r["algo"] in CHEAP}
     # the 8-20 test (and with every code 0) of a run trained now: what the re-evaluation tool reproduces
     fresh = engine.reevaluate(EXP, d, "smoke", episodes=3, seed=EXP.test("8-20").seed,
                               console=Console(file=io.StringIO()))
     key = lambda r: (r["algo"], r["train"], int(r["seed"]), r["test"])  # noqa: E731
     assert {key(r): r["return"] for r in rows if r["test"] in ("8-20", SILENT)} == pytest.approx(
         {key(r): r["return"] for r in fresh}, abs=1e-5)
-    for name in NAMES:  # saved with the new test settings, the training and its timings kept
+    for name in names:  # saved with the new test settings, the training and its timings kept
         meta = json.loads((d / "runs" / name / "run.json").read_text())
         old = json.loads((out / "runs" / name / "run.json").read_text())
         assert meta["config"]["eval_episodes"] == 3
@@ -301,13 +306,14 @@ def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smok
         assert meta["timing"]["wall_s"] > meta["timing"]["train_s"]
     for name in ("eval_program", "run_eval", "evaluate"):  # the same command again evaluates nothing
         monkeypatch.setattr(engine, name, _no_training)
-    again, text = _run(d, "--algos", ",".join(ALGOS), "--episodes", "3", "--no-gif")
+    again, text = _run(d, "--algos", ",".join(CHEAP), "--episodes", "3", "--no-gif")
     assert "evaluating again" not in text and again["table"] == summary["table"]
 
 
 def test_more_seeds_train_only_the_missing_ones(smoke, tmp_path, monkeypatch):
     out, _ = smoke
-    name, algo = NAMES[0], ALGOS[0]
+    algo = CHEAP[-1]  # COMA's training program compiles fastest
+    name = NAMES[ALGOS.index(algo)]
     d = tmp_path / "more"
     _copy_runs(out, d, [name])
     calls = []

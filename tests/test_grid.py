@@ -611,3 +611,39 @@ def test_grid_that_cannot_hold_its_bodies_is_refused():
     Grid(12, 12, (Group(WOLF, 0, 25),))  # exactly full is allowed
     with pytest.raises(ValueError, match="max_rounds"):
         CROWD.place(jax.random.PRNGKey(0), jnp.asarray(CROWD.base_map()), jnp.ones(CROWD.n, bool), max_rounds=-1)
+
+
+# ------------------------------------------------------------------------------- lines
+def test_in_a_line(make_bodies):
+    """One gap-free row or column of a group's live bodies; other groups and inactive slots do not count."""
+    line = jax.jit(lambda b: DUEL.in_a_line(b, 0))
+    cases = [
+        ({0: (3, 5), 1: (4, 5), 2: (5, 5)}, True),  # a row, slots in any order
+        ({0: (5, 5), 1: (3, 5), 2: (4, 5)}, True),
+        ({0: (7, 2), 1: (7, 4), 2: (7, 3)}, True),  # a column
+        ({0: (3, 5), 1: (4, 5), 2: (6, 5)}, False),  # a gap breaks the row
+        ({0: (7, 2), 1: (7, 3), 2: (7, 5)}, False),  # and the column
+        ({0: (3, 5), 1: (4, 5), 2: (4, 6)}, False),  # an L
+        ({0: (3, 5), 1: (4, 6)}, False),  # a diagonal
+        ({1: (8, 8)}, True),  # a single body is a line (as in MAgent)
+        ({}, True),  # so is none
+        ({0: (3, 5), 2: (4, 5)}, True),  # slot 1 inactive: the other two are a row
+        ({0: (3, 5), 1: (4, 5), 3: (9, 9), 4: (3, 6)}, True),  # targets (group 1) do not count
+    ]
+    for pos, want in cases:
+        assert bool(line(make_bodies(DUEL, pos))) == want, pos
+    broken = make_bodies(DUEL, {0: (3, 5), 1: (4, 5), 2: (8, 8)})
+    assert not bool(line(broken))
+    assert bool(line(broken.replace(alive=broken.alive.at[2].set(False))))  # a dead body is ignored
+    assert bool(DUEL.in_a_line(make_bodies(DUEL, {3: (2, 2), 4: (2, 3)}), 1))  # the other group's own line
+    # 2x2 bodies line up edge to edge (top-left cells 2 apart)
+    wolves = jax.jit(lambda b: BIG.in_a_line(b, 0))
+    assert bool(wolves(make_bodies(BIG, {0: (2, 3), 1: (4, 3), 2: (6, 3)})))
+    assert bool(wolves(make_bodies(BIG, {0: (5, 2), 1: (5, 6), 2: (5, 4)})))
+    assert not bool(wolves(make_bodies(BIG, {0: (2, 3), 1: (4, 3), 2: (7, 3)})))
+    assert not bool(wolves(make_bodies(BIG, {0: (2, 3), 1: (4, 4)})))
+    # vmapped over a batch of layouts
+    batch = [make_bodies(DUEL, pos) for pos, _ in cases[:6]]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *batch)
+    got = np.asarray(jax.vmap(lambda b: DUEL.in_a_line(b, 0))(stacked))
+    assert got.tolist() == [want for _, want in cases[:6]]

@@ -28,6 +28,13 @@ __all__ = ["main", "run_parser"]
 DEFAULT_CACHE = Path("experiments/results/.jax_cache")
 
 
+def _directory(text: str) -> Path:
+    """A directory argument; an empty one (which would mean the working directory) is refused."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty directory (use --no-cache for no cache)")
+    return Path(text)
+
+
 def run_parser(prog: str = "python -m jaxmarl_lab exp run", name: bool = True) -> argparse.ArgumentParser:
     """The options of ``exp run``."""
     p = argparse.ArgumentParser(prog=prog, description="run a declared experiment (resumable)")
@@ -45,7 +52,7 @@ def run_parser(prog: str = "python -m jaxmarl_lab exp run", name: bool = True) -
     p.add_argument("--out", type=Path, help="output directory (default experiments/results/<name>)")
     p.add_argument("--no-gif", action="store_true")
     p.add_argument("--estimate", action="store_true", help="time short runs, print the profile's estimate, exit")
-    p.add_argument("--cache", type=Path, metavar="DIR",
+    p.add_argument("--cache", type=_directory, metavar="DIR",
                    help=f"JAX's persistent compilation cache (the command line's default: {DEFAULT_CACHE})")
     p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     p.add_argument("--no-progress", action="store_true",

@@ -82,14 +82,20 @@ def _rows(exp: Experiment, results: list[dict], cells) -> list[list[str]]:
     return rows
 
 
+def paper_text(paper: float | str) -> str:
+    """A cell of the paper's table: its number, or its words where the paper gives no number (a figure)."""
+    return paper if isinstance(paper, str) else f"{paper:g}"
+
+
 def table_rows(exp: Experiment, results: list[dict]) -> list[list[str]]:
     """The paper table's rows for markdown: ours (mean ± std over seeds) and the paper's, two cells per column."""
-    return _rows(exp, results, lambda ours, paper: ["", ""] if paper is None else [fmt(ours), f"{paper:g}"])
+    return _rows(exp, results, lambda ours, paper: ["", ""] if paper is None else [fmt(ours), paper_text(paper)])
 
 
 def console_rows(exp: Experiment, results: list[dict]) -> list[list[str]]:
     """The paper table for the terminal: one cell per training column, ours over the paper's number."""
-    return _rows(exp, results, lambda ours, paper: [""] if paper is None else [f"{fmt(ours)}\n[dim]paper {paper:g}[/]"])
+    return _rows(exp, results,
+                 lambda ours, paper: [""] if paper is None else [f"{fmt(ours)}\n[dim]paper {paper_text(paper)}[/]"])
 
 
 def table_head(exp: Experiment) -> list[str]:
@@ -142,6 +148,7 @@ def table_markdown(exp: Experiment, runs: list[Run], results: list[dict], profil
         f"Ours: mean ± std over {seeds_text(done, exp)} seed(s) of the greedy policy's {exp.metric} on {episodes} "
         f"test episodes of setting {exp.table.test} (profile `{profile.name}`). {exp.table.caption} — : not run.", "",
         markdown(table_head(exp), table_rows(exp, results)), "",
+        *([f"The paper's observations: {' '.join(exp.table.observations)}", ""] if exp.table.observations else []),
         "## Every test setting (same models)", "",
         "n/a: the model's parameter shapes depend on the number of agent slots, so it cannot act on that world.", "",
         markdown(generalisation_head(profile.tests), generalisation_rows(exp, runs, results, profile.tests)), "",

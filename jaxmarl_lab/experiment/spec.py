@@ -13,7 +13,32 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Algo", "Experiment", "Profile", "TableSpec", "Test", "Variant"]
+__all__ = ["Algo", "Experiment", "Profile", "TableSpec", "Test", "Variant", "count_settings", "parse_count"]
+
+
+def parse_count(setting: str, n_max: int, unit: str = "agent") -> tuple[int, int]:
+    """A training setting that is an agent count ``"10"`` or range ``"8-20"`` as ``(lo, hi)`` (``lo == hi``
+    for a count); ``ValueError`` unless ``1 <= lo <= hi <= n_max``."""
+    lo, sep, hi = setting.partition("-")
+    try:
+        counts = [int(lo), int(hi)] if sep else [int(lo)]
+    except ValueError:
+        counts = []
+    if not counts or not all(1 <= c <= n_max for c in counts) or counts[0] > counts[-1]:
+        raise ValueError(f"bad {unit} count {setting!r}: a count or range (lo-hi) of integers in 1..{n_max} "
+                         f"(the worlds' n_max)")
+    return counts[0], counts[-1]
+
+
+def count_settings(option: str, n_max: int, unit: str = "agent") -> Callable[[str, str, bool], dict]:
+    """A ``setting_world`` for experiments where every algorithm may train on any count or range of
+    :func:`parse_count`: the world option ``option`` (a range as a pair) on ``n_max`` slots."""
+
+    def setting_world(algo: str, setting: str, slot_dependent: bool) -> dict:
+        lo, hi = parse_count(setting, n_max, unit)
+        return {option: (lo, hi) if "-" in setting else lo, "n_max": n_max}
+
+    return setting_world
 
 
 @dataclass(frozen=True)
@@ -52,13 +77,17 @@ class Variant:
 
 @dataclass(frozen=True)
 class TableSpec:
-    """The paper's table: rows are algorithms, columns training settings, cells the return on one test."""
+    """The paper's table: rows are algorithms, columns training settings, cells the return on one test.
+
+    Where the paper shows a figure rather than a table, its cells are words (what the figure shows of
+    that algorithm) and ``observations`` say what the paper reads from the figure."""
 
     title: str
     test: str  # the test setting the cells report
     columns: tuple[str, ...]  # training settings, in the paper's order
-    paper: Mapping[str, Mapping[str, float]]  # algo -> column -> the paper's number
+    paper: Mapping[str, Mapping[str, float | str]]  # algo -> column -> the paper's number (or words)
     caption: str = ""  # what the numbers are (markdown)
+    observations: tuple[str, ...] = ()  # the paper's statements about the results, said under the table
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,45 @@
+"""Every declared experiment (``experiments/*.py``, ``python -m jaxmarl_lab exp list``) runs its smoke profile end
+to end with one algorithm: the results, the table with the paper's column (and its observations where the
+paper gives a figure), the curves and the config are written and the returns are finite. The framework
+itself is tested on the flagship declaration in ``tests/test_experiment.py``."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+
+import pytest
+from rich.console import Console
+
+from jaxmarl_lab.experiment import cli, registry
+
+
+def _cheapest(exp) -> str:
+    """COMA where declared (its training program compiles fastest), else the first algorithm."""
+    names = exp.algo_names
+    return "coma" if "coma" in names else names[0]
+
+
+@pytest.mark.parametrize("name", sorted(registry.experiments()))
+def test_smoke_profile_runs_end_to_end(name, tmp_path):
+    exp = registry.get(name)
+    algo = _cheapest(exp)
+    summary = cli.run(exp, ["--profile", "smoke", "--algos", algo, "--out", str(tmp_path), "--no-gif"],
+                      Console(file=io.StringIO(), width=120))
+    assert summary["runs"] and all(status == "done" for _, _, status in summary["runs"])
+    rows = list(csv.DictReader((tmp_path / "results.csv").open()))
+    smoke = exp.profiles["smoke"]
+    assert {r["test"] for r in rows} >= {smoke.tests[0]} and {r["algo"] for r in rows} == {algo}
+    assert all(math.isfinite(float(r["return"])) for r in rows)
+    table = (tmp_path / "table.md").read_text()
+    assert exp.table.title in table
+    for col, paper in exp.table.paper.get(algo, {}).items():
+        assert (paper if isinstance(paper, str) else f"{paper:g}") in table, (col, paper)
+    if exp.table.observations:
+        assert exp.table.observations[0] in table
+    curves = list(csv.reader((tmp_path / "curves.csv").open()))
+    assert len(curves) > 1
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["choices"] == list(exp.choices)

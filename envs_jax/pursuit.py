@@ -40,9 +40,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, View, agent_range, build_config, check_int, draw_count
-from envs_jax.grid import Bodies, BodyType, Grid, Group
-from envs_jax.teams import Opponent, Team, TeamStep, TwoTeamEnv
+from envs_jax.core import Array, View
+from envs_jax.grid import Bodies, BodyType, Outcome
+from envs_jax.teams import GridTeamsEnv, Opponent
 
 
 @dataclass(frozen=True)
@@ -77,112 +77,48 @@ class PursuitState:
     t: Array
 
 
-class Pursuit(TwoTeamEnv):
+class Pursuit(GridTeamsEnv):
     """Cooperative Pursuit; the agents are the ``learner_team`` (wolves by default), the others follow ``opponent``."""
 
     name = "pursuit"
     small = {"map_size": 20, "n_wolves": (2, 5), "n_max": 8}
     ends_early = False  # a team with no body left never happens: sheep do not die
     scripted = {"flee": ("sheep", "flee")}
+    config = PursuitConfig
+    state_type = PursuitState
+    team_names = ("wolves", "sheep")
+    int_options = (*GridTeamsEnv.int_options, ("wolf_width", 1))
 
-    def __init__(self, **overrides):
-        cfg = build_config(PursuitConfig, overrides, "pursuit")
-        for f, lo in (("map_size", 3), ("n_max", 1), ("max_steps", 1), ("wolf_width", 1)):
-            check_int(f, getattr(cfg, f), lo)
-        if cfg.n_max_sheep is not None:
-            check_int("n_max_sheep", cfg.n_max_sheep, 1)
-        n_sheep_max = cfg.n_max if cfg.n_max_sheep is None else cfg.n_max_sheep
-        wolf_range = agent_range("n_wolves", cfg.n_wolves, cfg.n_max)
-        sheep_range = wolf_range if cfg.n_sheep is None else agent_range("n_sheep", cfg.n_sheep, n_sheep_max)
-        if cfg.n_sheep is None and wolf_range[1] > n_sheep_max:
-            raise ValueError(f"n_wolves={cfg.n_wolves!r} needs as many sheep but n_max_sheep={n_sheep_max}")
-        if not 0 <= cfg.walls < 1:
-            raise ValueError(f"walls must be a fraction in [0, 1), got {cfg.walls}")
+    def body_types(self, cfg: PursuitConfig) -> tuple[BodyType, BodyType]:
         wolf = BodyType("wolf", width=cfg.wolf_width, view_range=cfg.wolf_view,
                         attack_range=cfg.wolf_attack, speed=cfg.wolf_speed)
-        sheep = BodyType("sheep", view_range=cfg.sheep_view, speed=cfg.sheep_speed)
-        interior = (cfg.map_size - 2) ** 2
-        need = cfg.n_max * cfg.wolf_width**2 + n_sheep_max + cfg.walls * cfg.map_size**2
-        if need > interior / 2:
-            raise ValueError(
-                f"map_size={cfg.map_size} too small: bodies and walls need {need:.0f} cells,"
-                f" more than half of the {interior} interior cells"
-            )
-        self.cfg = cfg
-        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(wolf, 0, cfg.n_max), Group(sheep, cfg.n_max, n_sheep_max)),
-                         can_attack=((False, True), (False, False)))
-        self.obs_scale = 1 / 255
-        self.max_steps = cfg.max_steps
-        self.pos_extent = float(cfg.map_size - 1)
-        self.n_walls = int(round(cfg.walls * cfg.map_size**2))
-        channels = self.grid.channel_names()
-        view = lambda b: (b.view_side, b.view_side, len(channels))
-        teams = (Team("wolves", cfg.n_max, view(wolf), wolf.num_actions, wolf_range, channels),
-                 Team("sheep", n_sheep_max, view(sheep), sheep.num_actions, sheep_range, channels))
-        self._set_teams(teams, cfg.learner_team, cfg.opponent)
+        return wolf, BodyType("sheep", view_range=cfg.sheep_view, speed=cfg.sheep_speed)
 
-    # ----- episode ----------------------------------------------------------------
-    def init_world(self, key: Array) -> PursuitState:
-        k_nw, k_ns, k_walls, k_spawn = jax.random.split(key, 4)
-        wolf_team, sheep_team = self.teams
-        n_w = draw_count(k_nw, *wolf_team.agent_range)
-        n_s = n_w if self.cfg.n_sheep is None else draw_count(k_ns, *sheep_team.agent_range)
-        g = self.grid
-        wolves, sheep = g.groups
-        slots = jnp.arange(g.n)
-        active = jnp.where(slots < wolves.stop, slots < n_w, slots - sheep.start < n_s)
-        m = g.add_walls(jnp.asarray(g.base_map()), g.random_walls(k_walls, self.n_walls))
-        m, pos, placed = g.place(k_spawn, m, active)  # a body that fits nowhere sits the episode out
-        hp = jnp.ones(g.n, jnp.float32)
-        return PursuitState(bodies=Bodies(map=m, pos=pos, hp=hp, alive=placed), n_wolves=n_w, n_sheep=n_s,
-                            t=jnp.zeros((), jnp.int32))
-
-    def transition_teams(self, key: Array, world: PursuitState, wolf_actions: Array,
-                         sheep_actions: Array) -> tuple[PursuitState, TeamStep]:
-        cfg, g = self.cfg, self.grid
-        wolves = g.groups[0]
-        acted = world.bodies.alive
-        bodies, out = g.step(world.bodies, jnp.concatenate([wolf_actions, sheep_actions]))
-        w, s = slice(0, wolves.stop), slice(wolves.stop, None)
+    # ----- rules ------------------------------------------------------------------
+    def team_rewards(self, world: PursuitState, out: Outcome) -> tuple[Array, Array, dict]:
+        cfg, (w, s) = self.cfg, self.team_slots
         landed = out.target[w] >= 0
-        reward = cfg.attack_penalty * out.attacked[w] + cfg.attack_reward * landed
-        wolf_reward = jnp.where(acted[w], reward, 0.0).astype(jnp.float32)
-        sheep_reward = jnp.where(acted[s], cfg.sheep_penalty * out.hits[s], 0.0).astype(jnp.float32)
-        t = world.t + 1
+        wolf_reward = cfg.attack_penalty * out.attacked[w] + cfg.attack_reward * landed
+        sheep_reward = cfg.sheep_penalty * out.hits[s]
         info = {
             "hits": landed.sum(),
             "misses": (out.attacked[w] & ~landed).sum(),
-            "sheep_reward": (cfg.sheep_penalty * out.hits[s]).sum() / jnp.maximum(world.n_sheep, 1),
+            "sheep_reward": sheep_reward.sum() / jnp.maximum(world.n_sheep, 1),
         }
-        no_team_left = ~bodies.alive[w].any() | ~bodies.alive[s].any()
-        step = TeamStep(rewards=(wolf_reward, sheep_reward), terminated=no_team_left,
-                        truncated=(t >= cfg.max_steps) & ~no_team_left, info=info)
-        return world.replace(bodies=bodies, t=t), step
+        return wolf_reward, sheep_reward, info
 
     def info_spec(self) -> dict:
         return {"hits": jnp.zeros((), jnp.int32), "misses": jnp.zeros((), jnp.int32),
                 "sheep_reward": jnp.zeros((), jnp.float32)}
 
     def observe_team(self, world: PursuitState, team: int, with_obs: bool = True) -> View:
-        g = self.grid
-        grp = g.groups[team]
-        active = world.bodies.alive[grp.start: grp.stop]
-        mask = jnp.zeros((grp.size, grp.body.num_actions), bool).at[:, grp.body.noop].set(True)
-        mask = mask | active[:, None]
-        obs = g.view(world.bodies, team) if with_obs else None
-        return View(obs=obs, active=active, action_mask=mask, pos=g.positions(world.bodies, team))
+        return self.team_view(world.bodies, team, with_obs)
 
     # ----- scripted sheep -----------------------------------------------------------
     def flee(self, key: Array, view: View, world: PursuitState) -> Array:
         """Move away from the centroid of the wolves in view (random when none is)."""
         sheep = self.grid.groups[1].body
-        obs = view.obs  # [n, V, V, C], the sheep's views: the other team is the wolves
-        side = obs.shape[1]
-        c = (side - 1) / 2
-        ys, xs = jnp.meshgrid(jnp.arange(side) - c, jnp.arange(side) - c, indexing="ij")
-        wolf = obs[..., self.channel("other_presence")] > 0
-        cnt = wolf.sum((1, 2))
-        away = -jnp.stack([(wolf * xs).sum((1, 2)), (wolf * ys).sum((1, 2))], -1) / jnp.maximum(cnt, 1)[:, None]
+        away, cnt = self.away_from_others(view.obs)  # the sheep's views: the other team is the wolves
         moves = jnp.asarray(sheep.moves, jnp.float32)
         score = moves @ away.T  # [M, n]
         noise = jax.random.uniform(key, score.shape) * 1e-3

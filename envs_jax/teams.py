@@ -26,6 +26,11 @@ Rules of the mechanism:
 * the state is a :class:`Match`: the world and the opponent's parameters, which survive
   automatic resets. :meth:`TwoTeamEnv.with_opponent_params` swaps them (self-play) and
   :meth:`TwoTeamEnv.opponent_params` reads them; the wrappers forward both.
+
+:class:`GridTeamsEnv` is the machinery of the hunting worlds on :mod:`envs_jax.grid`
+(pursuit, tiger): the first team attacks the second on a walled square map with random
+walls; a world names its config and teams, writes its bodies and rules and reuses the
+constructor, the spawn, the end of a step and the team views.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, Env, Step, View
+from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, draw_count
+from envs_jax.grid import Bodies, BodyType, Grid, Group, Outcome
 
 
 # ----------------------------------------------------------------------------- opponents
@@ -225,3 +231,128 @@ class TwoTeamEnv(Env):
         if want != got:
             raise ValueError(f"opponent params must have the structure {want}, got {got}")
         return state.replace(opponent=params)
+
+
+# ----------------------------------------------------------------------------- grid worlds
+class GridTeamsEnv(TwoTeamEnv):
+    """A two-team hunt on a walled square :class:`~envs_jax.grid.Grid`: the first team's bodies attack the second's.
+
+    A subclass sets ``config`` (its config dataclass), ``state_type``, ``team_names`` and
+    writes ``body_types(cfg)``, ``team_rewards(world, out)`` and ``observe_team`` (with
+    :meth:`team_view`), plus ``check_config(cfg)`` for its own checks. The config has
+    ``map_size``, ``walls`` (a fraction of the map), ``max_steps``, ``opponent``,
+    ``learner_team``, the first team's slots ``n_max`` and count ``n_<first>``, the second
+    team's slots ``n_max_<second>`` and count ``n_<second>`` (None: ``n_max`` slots and as
+    many as the first team). The state (``state_type``) has the fields ``bodies``,
+    ``n_<first>``, ``n_<second>`` (the episode's drawn counts) and ``t`` (steps so far).
+    """
+
+    config: type
+    state_type: type
+    team_names: tuple[str, str]
+    int_options: tuple[tuple[str, int], ...] = (("map_size", 3), ("n_max", 1), ("max_steps", 1))
+    grid: Grid
+    team_slots: tuple[slice, slice]  # each team's slots in the grid's
+    same_counts: bool  # the second team has as many agents as the first
+    n_walls: int
+
+    def __init__(self, **overrides: Any):
+        cfg = build_config(self.config, overrides, self.name)
+        first, second = self.team_names
+        for f, lo in self.int_options:
+            check_int(f, getattr(cfg, f), lo)
+        slots_name, count_0, count_1 = f"n_max_{second}", getattr(cfg, f"n_{first}"), getattr(cfg, f"n_{second}")
+        if getattr(cfg, slots_name) is not None:
+            check_int(slots_name, getattr(cfg, slots_name), 1)
+        n_second = cfg.n_max if getattr(cfg, slots_name) is None else getattr(cfg, slots_name)
+        range_0 = agent_range(f"n_{first}", count_0, cfg.n_max)
+        range_1 = range_0 if count_1 is None else agent_range(f"n_{second}", count_1, n_second)
+        if count_1 is None and range_0[1] > n_second:
+            raise ValueError(f"n_{first}={count_0!r} needs as many {second} but {slots_name}={n_second}")
+        if not 0 <= cfg.walls < 1:
+            raise ValueError(f"walls must be a fraction in [0, 1), got {cfg.walls}")
+        self.check_config(cfg)
+        body_0, body_1 = self.body_types(cfg)
+        interior = (cfg.map_size - 2) ** 2
+        need = cfg.n_max * body_0.width**2 + n_second * body_1.width**2 + cfg.walls * cfg.map_size**2
+        if need > interior / 2:
+            raise ValueError(
+                f"map_size={cfg.map_size} too small: bodies and walls need {need:.0f} cells,"
+                f" more than half of the {interior} interior cells"
+            )
+        self.cfg = cfg
+        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(body_0, 0, cfg.n_max), Group(body_1, cfg.n_max, n_second)),
+                         can_attack=((False, True), (False, False)))
+        self.team_slots = (slice(0, cfg.n_max), slice(cfg.n_max, None))
+        self.same_counts = count_1 is None
+        self.obs_scale = 1 / 255
+        self.max_steps = cfg.max_steps
+        self.pos_extent = float(cfg.map_size - 1)
+        self.n_walls = int(round(cfg.walls * cfg.map_size**2))
+        channels = self.grid.channel_names()
+        teams = tuple(Team(name, grp.size, (grp.body.view_side, grp.body.view_side, len(channels)),
+                           grp.body.num_actions, rng, channels)
+                      for name, grp, rng in zip(self.team_names, self.grid.groups, (range_0, range_1), strict=True))
+        self._set_teams(teams, cfg.learner_team, cfg.opponent)
+
+    # --- to implement -----------------------------------------------------------
+    def body_types(self, cfg: Any) -> tuple[BodyType, BodyType]:
+        """The two teams' body types (the hunters first)."""
+        raise NotImplementedError
+
+    def check_config(self, cfg: Any) -> None:
+        """The world's own checks of ``cfg`` (after the shared ones, before the bodies are made)."""
+
+    def team_rewards(self, world: Any, out: Outcome) -> tuple[Array, Array, dict]:
+        """Both teams' per-slot rewards and the step's ``info`` from the engine's outcome of a step from ``world``."""
+        raise NotImplementedError
+
+    # --- the shared rules ---------------------------------------------------------
+    def init_world(self, key: Array) -> Any:
+        """Draw both teams' counts, the random walls and the bodies (at full hp) of an episode."""
+        k_n0, k_n1, k_walls, k_spawn = jax.random.split(key, 4)
+        team_0, team_1 = self.teams
+        n_0 = draw_count(k_n0, *team_0.agent_range)
+        n_1 = n_0 if self.same_counts else draw_count(k_n1, *team_1.agent_range)
+        g = self.grid
+        group_0, group_1 = g.groups
+        slots = jnp.arange(g.n)
+        active = jnp.where(slots < group_0.stop, slots < n_0, slots - group_1.start < n_1)
+        m = g.add_walls(jnp.asarray(g.base_map()), g.random_walls(k_walls, self.n_walls))
+        m, pos, placed = g.place(k_spawn, m, active)  # a body that fits nowhere sits the episode out
+        bodies = Bodies(map=m, pos=pos, hp=jnp.asarray(g.tables["max_hp"]), alive=placed)
+        counts = {f"n_{team_0.name}": n_0, f"n_{team_1.name}": n_1}
+        return self.state_type(bodies=bodies, **counts, t=jnp.zeros((), jnp.int32))
+
+    def transition_teams(self, key: Array, world: Any, actions_0: Array, actions_1: Array) -> tuple[Any, TeamStep]:
+        """One engine step; rewards (from ``team_rewards``) are zeroed for slots that did not act."""
+        bodies, out = self.grid.step(world.bodies, jnp.concatenate([actions_0, actions_1]))
+        *rewards, info = self.team_rewards(world, out)
+        acted = world.bodies.alive
+        rewards = tuple(jnp.where(acted[s], r, 0.0).astype(jnp.float32)
+                        for s, r in zip(self.team_slots, rewards, strict=True))
+        t = world.t + 1
+        no_team_left = ~bodies.alive[self.team_slots[0]].any() | ~bodies.alive[self.team_slots[1]].any()
+        step = TeamStep(rewards=rewards, terminated=no_team_left, truncated=(t >= self.max_steps) & ~no_team_left,
+                        info=info)
+        return world.replace(bodies=bodies, t=t), step
+
+    def team_view(self, bodies: Bodies, team: int, with_obs: bool = True, state: Array | None = None) -> View:
+        """Team ``team``'s view: its live slots act, the others may only stay."""
+        g = self.grid
+        grp = g.groups[team]
+        active = bodies.alive[grp.start: grp.stop]
+        mask = jnp.zeros((grp.size, grp.body.num_actions), bool).at[:, grp.body.noop].set(True)
+        mask = mask | active[:, None]
+        obs = g.view(bodies, team) if with_obs else None
+        return View(obs=obs, active=active, action_mask=mask, state=state, pos=g.positions(bodies, team))
+
+    def away_from_others(self, obs: Array) -> tuple[Array, Array]:
+        """Views ``[n, V, V, C]`` -> the step ``[n, 2]`` away from the centroid of the other team in view, its count."""
+        side = obs.shape[1]
+        c = (side - 1) // 2
+        ys, xs = jnp.meshgrid(jnp.arange(side) - c, jnp.arange(side) - c, indexing="ij")
+        other = obs[..., self.channel("other_presence")] > 0
+        cnt = other.sum((1, 2))
+        away = -jnp.stack([(other * xs).sum((1, 2)), (other * ys).sum((1, 2))], -1) / jnp.maximum(cnt, 1)[:, None]
+        return away, cnt

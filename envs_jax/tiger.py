@@ -65,9 +65,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, View, agent_range, build_config, check_int, draw_count
-from envs_jax.grid import Bodies, BodyType, Grid, Group
-from envs_jax.teams import Opponent, Team, TeamStep, TwoTeamEnv, uniform_legal
+from envs_jax.core import Array, View
+from envs_jax.grid import Bodies, BodyType, Outcome
+from envs_jax.teams import GridTeamsEnv, Opponent, uniform_legal
 
 
 @dataclass(frozen=True)
@@ -110,80 +110,38 @@ class TigerState:
     t: Array
 
 
-class Tiger(TwoTeamEnv):
+class Tiger(GridTeamsEnv):
     """Cooperative Tiger; the agents are the ``learner_team`` (tigers by default), the others follow ``opponent``."""
 
     name = "tiger"
     small = {"map_size": 14, "n_tigers": (2, 4), "n_max": 5}
     ends_early = True  # every deer killed
     scripted = {"flee": ("deer", "flee")}
+    config = TigerConfig
+    state_type = TigerState
+    team_names = ("tigers", "deer")
 
     def __init__(self, **overrides):
-        cfg = build_config(TigerConfig, overrides, "tiger")
-        for f, lo in (("map_size", 3), ("n_max", 1), ("max_steps", 1)):
-            check_int(f, getattr(cfg, f), lo)
-        if cfg.n_max_deer is not None:
-            check_int("n_max_deer", cfg.n_max_deer, 1)
-        n_deer_max = cfg.n_max if cfg.n_max_deer is None else cfg.n_max_deer
-        tiger_range = agent_range("n_tigers", cfg.n_tigers, cfg.n_max)
-        deer_range = tiger_range if cfg.n_deer is None else agent_range("n_deer", cfg.n_deer, n_deer_max)
-        if cfg.n_deer is None and tiger_range[1] > n_deer_max:
-            raise ValueError(f"n_tigers={cfg.n_tigers!r} needs as many deer but n_max_deer={n_deer_max}")
-        if not 0 <= cfg.walls < 1:
-            raise ValueError(f"walls must be a fraction in [0, 1), got {cfg.walls}")
+        super().__init__(**overrides)
+        self.state_shape = (4 * self.grid.n,)
+
+    def check_config(self, cfg: TigerConfig) -> None:
         if cfg.tiger_attack <= 0 or cfg.tiger_damage <= 0:
             raise ValueError(f"tigers must be able to hurt deer: tiger_attack={cfg.tiger_attack},"
                              f" tiger_damage={cfg.tiger_damage} (both must be > 0)")
         if cfg.deer_recover < 0 or cfg.kill_supply < 0:
             raise ValueError(f"deer_recover and kill_supply must be >= 0, got {cfg.deer_recover}, {cfg.kill_supply}")
+
+    def body_types(self, cfg: TigerConfig) -> tuple[BodyType, BodyType]:
         tiger = BodyType("tiger", hp=cfg.tiger_hp, view_range=cfg.tiger_view, attack_range=cfg.tiger_attack,
                          speed=cfg.tiger_speed, damage=cfg.tiger_damage, step_recover=cfg.tiger_recover)
         deer = BodyType("deer", hp=cfg.deer_hp, view_range=cfg.deer_view, speed=cfg.deer_speed,
                         step_recover=cfg.deer_recover, kill_supply=cfg.kill_supply)
-        interior = (cfg.map_size - 2) ** 2
-        need = cfg.n_max + n_deer_max + cfg.walls * cfg.map_size**2
-        if need > interior / 2:
-            raise ValueError(
-                f"map_size={cfg.map_size} too small: bodies and walls need {need:.0f} cells,"
-                f" more than half of the {interior} interior cells"
-            )
-        self.cfg = cfg
-        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(tiger, 0, cfg.n_max), Group(deer, cfg.n_max, n_deer_max)),
-                         can_attack=((False, True), (False, False)))
-        self.obs_scale = 1 / 255
-        self.max_steps = cfg.max_steps
-        self.pos_extent = float(cfg.map_size - 1)
-        self.state_shape = (4 * self.grid.n,)
-        self.n_walls = int(round(cfg.walls * cfg.map_size**2))
-        channels = self.grid.channel_names()
-        view = lambda b: (b.view_side, b.view_side, len(channels))
-        teams = (Team("tigers", cfg.n_max, view(tiger), tiger.num_actions, tiger_range, channels),
-                 Team("deer", n_deer_max, view(deer), deer.num_actions, deer_range, channels))
-        self._set_teams(teams, cfg.learner_team, cfg.opponent)
+        return tiger, deer
 
-    # ----- episode ----------------------------------------------------------------
-    def init_world(self, key: Array) -> TigerState:
-        k_nt, k_nd, k_walls, k_spawn = jax.random.split(key, 4)
-        tiger_team, deer_team = self.teams
-        n_t = draw_count(k_nt, *tiger_team.agent_range)
-        n_d = n_t if self.cfg.n_deer is None else draw_count(k_nd, *deer_team.agent_range)
-        g = self.grid
-        tigers, deer = g.groups
-        slots = jnp.arange(g.n)
-        active = jnp.where(slots < tigers.stop, slots < n_t, slots - deer.start < n_d)
-        m = g.add_walls(jnp.asarray(g.base_map()), g.random_walls(k_walls, self.n_walls))
-        m, pos, placed = g.place(k_spawn, m, active)
-        hp = jnp.asarray(g.tables["max_hp"])
-        return TigerState(bodies=Bodies(map=m, pos=pos, hp=hp, alive=placed), n_tigers=n_t, n_deer=n_d,
-                          t=jnp.zeros((), jnp.int32))
-
-    def transition_teams(self, key: Array, world: TigerState, tiger_actions: Array,
-                         deer_actions: Array) -> tuple[TigerState, TeamStep]:
-        cfg, g = self.cfg, self.grid
-        n_t = g.groups[0].stop
-        acted = world.bodies.alive
-        bodies, out = g.step(world.bodies, jnp.concatenate([tiger_actions, deer_actions]))
-        ti, de = slice(0, n_t), slice(n_t, None)
+    # ----- rules ------------------------------------------------------------------
+    def team_rewards(self, world: TigerState, out: Outcome) -> tuple[Array, Array, dict]:
+        cfg, (ti, de) = self.cfg, self.team_slots
         # the pair rule: a tiger's hit counts as joint when its deer took another tiger's attack too
         target = out.target[ti]
         landed = target >= 0
@@ -192,11 +150,8 @@ class Tiger(TwoTeamEnv):
         joint = partners > 0
         paid = joint if cfg.reward_on_kill else joint & ~out.killed[victim]
         score = jnp.where(paid, partners if cfg.per_partner else 1, 0)
-        reward = cfg.pair_reward * score + cfg.attack_penalty * out.attacked[ti]
-        tiger_reward = jnp.where(acted[ti], reward, 0.0).astype(jnp.float32)
+        tiger_reward = cfg.pair_reward * score + cfg.attack_penalty * out.attacked[ti]
         deer_reward = cfg.deer_attacked * out.hits[de] + cfg.deer_dead * out.killed[de]
-        deer_reward = jnp.where(acted[de], deer_reward, 0.0).astype(jnp.float32)
-        t = world.t + 1
         info = {
             "joint_hits": joint.sum(),
             "lone_hits": (landed & ~joint).sum(),
@@ -204,28 +159,19 @@ class Tiger(TwoTeamEnv):
             "deer_killed": out.killed[de].sum(),
             "tigers_died": out.killed[ti].sum(),
         }
-        no_team_left = ~bodies.alive[ti].any() | ~bodies.alive[de].any()
-        step = TeamStep(rewards=(tiger_reward, deer_reward), terminated=no_team_left,
-                        truncated=(t >= cfg.max_steps) & ~no_team_left, info=info)
-        return world.replace(bodies=bodies, t=t), step
+        return tiger_reward, deer_reward, info
 
     def info_spec(self) -> dict:
         return {k: jnp.zeros((), jnp.int32) for k in ("joint_hits", "lone_hits", "misses", "deer_killed",
                                                        "tigers_died")}
 
     def observe_team(self, world: TigerState, team: int, with_obs: bool = True) -> View:
-        g = self.grid
-        grp = g.groups[team]
-        b = world.bodies
-        active = b.alive[grp.start: grp.stop]
-        mask = jnp.zeros((grp.size, grp.body.num_actions), bool).at[:, grp.body.noop].set(True)
-        mask = mask | active[:, None]
-        obs = g.view(b, team) if with_obs else None
+        g, b = self.grid, world.bodies
         scale = jnp.asarray([g.width - 1, g.height - 1], jnp.float32)
         hp = b.hp / jnp.asarray(g.tables["max_hp"])
         state = jnp.concatenate([jnp.ones((g.n, 1)), b.pos / scale, hp[:, None]], -1)
         state = jnp.where(b.alive[:, None], state, 0.0).astype(jnp.float32).reshape(-1)
-        return View(obs=obs, active=active, action_mask=mask, state=state, pos=g.positions(b, team))
+        return self.team_view(b, team, with_obs, state)
 
     # ----- scripted deer ------------------------------------------------------------
     def flee(self, key: Array, view: View, world: TigerState) -> Array:
@@ -233,12 +179,8 @@ class Tiger(TwoTeamEnv):
         (a random free move when no tiger is in view)."""
         deer = self.grid.groups[1].body
         obs = view.obs  # [n, V, V, C], the deer's views: the other team is the tigers
-        side = obs.shape[1]
-        c = (side - 1) // 2
-        ys, xs = jnp.meshgrid(jnp.arange(side) - c, jnp.arange(side) - c, indexing="ij")
-        tiger = obs[..., self.channel("other_presence")] > 0
-        cnt = tiger.sum((1, 2))
-        away = -jnp.stack([(tiger * xs).sum((1, 2)), (tiger * ys).sum((1, 2))], -1) / jnp.maximum(cnt, 1)[:, None]
+        away, cnt = self.away_from_others(obs)
+        c = (obs.shape[1] - 1) // 2
         taken = (obs[..., self.channel("wall")] | obs[..., self.channel("own_presence")]
                  | obs[..., self.channel("other_presence")]) > 0  # [n, V, V]
         free = []

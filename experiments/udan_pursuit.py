@@ -19,10 +19,10 @@ The choices where the paper is silent or the budget forced one are :data:`CHOICE
 from __future__ import annotations
 
 import dataclasses
-import sys
 from typing import Any
 
-from jaxmarl_lab.experiment import Algo, Experiment, Profile, TableSpec, Test, Variant, parse_count
+from experiments.udan_common import ALGOS, FAST_NOTE, SMOKE_LEARNERS, SMOKE_NOTE
+from jaxmarl_lab.experiment import Experiment, Profile, TableSpec, Test, Variant, parse_count
 
 CHOICES = (
     "the budget is in env-steps: 420,000 per run, 1,400 episodes of 300 steps",
@@ -70,8 +70,6 @@ _UDAN_FULL = dict(total_steps=420_000, torso="mlp", num_envs=8, rollout_len=30, 
                   learning_starts=5_000, eps_steps=150_000, buffer_size=20_000, grad_steps=8)
 _VALUE_FAST = dict(total_steps=48_000, num_envs=8, rollout_len=30, target_update=20, learning_starts=2_400,
                    eps_steps=18_000)
-_VALUE_SMOKE = dict(total_steps=800, num_envs=4, rollout_len=25, target_update=2, learning_starts=100,
-                    eps_steps=400, buffer_size=800, batch_size=16)
 
 
 def _on(counts: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
@@ -92,16 +90,12 @@ PROFILES = {
                  "coma": dict(total_steps=24_000, critic_hidden=64),
                  "udan": dict(_UDAN_FULL, grad_steps=4, total_steps=9_600, target_update=5, learning_starts=960,
                               eps_steps=4_800)},
-        note="a first look at a few hundred episodes, not the paper's budget",
+        note=FAST_NOTE,
     ),
     "smoke": Profile(
         name="smoke", seeds=2, settings=_on(("10",)), eval_episodes=2, budget_s=60, gif_steps=10,
         world=dict(map_size=40, max_steps=50), tests=("8-20", "30"), fast_compile=True,
-        learner={"dqn": _VALUE_SMOKE, "vdn": _VALUE_SMOKE, "qmix": _VALUE_SMOKE,
-                 "coma": dict(total_steps=200, num_envs=4, rollout_len=25, critic_hidden=16, hidden=16),
-                 "udan": dict(_VALUE_SMOKE, torso="mlp", total_steps=160, rollout_len=10, buffer_size=400,
-                              batch_size=4, hidden=16, group_size=2, max_groups=2)},
-        note="a tiny world and budget that check the pipeline; its numbers mean nothing",
+        learner=SMOKE_LEARNERS, note=SMOKE_NOTE,
     ),
 }
 
@@ -109,8 +103,7 @@ EXPERIMENT = Experiment(
     name="pursuit",
     title="Table II, GCTDE-UDAN on Cooperative Pursuit",
     world_name="pursuit",
-    algos=(Algo("dqn", "DQN", "tab:blue"), Algo("vdn", "VDN", "tab:orange"), Algo("qmix", "QMIX", "tab:green"),
-           Algo("coma", "COMA", "tab:purple"), Algo("udan", "GCTDE-UDAN", "tab:red", emphasis=True)),
+    algos=ALGOS,
     tests=(Test("8-20", {"n_wolves": (8, 20), "n_max": N_MAX}, seed=10_000),
            Test("25", {"n_wolves": 25, "n_max": N_MAX_WIDE}, seed=10_001),
            Test("30", {"n_wolves": 30, "n_max": N_MAX_WIDE}, seed=10_002)),
@@ -129,9 +122,3 @@ EXPERIMENT = Experiment(
     line_styles={"10": ":", "15": "--", "20": "-"},
     choices=CHOICES,
 )
-
-if __name__ == "__main__":
-    from jaxmarl_lab.experiment.cli import main, setup_xla
-
-    setup_xla()
-    main(["run", "pursuit", *sys.argv[1:]])

@@ -65,6 +65,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
+# the paper's other MAgent-style worlds (Fig. 5(b), 5(c)) start from pursuit's settings: MLP torsos, the same
+# update schedule; their experiments set the budgets
+PRESETS["queue"] = PRESETS["tiger"] = PRESETS["pursuit"]
 
 _CONSTANTS = {"true": True, "false": False, "none": None}
 

@@ -39,6 +39,16 @@ if _CACHE:
 
 from envs_jax.grid import Bodies, Grid  # noqa: E402
 
+# The files whose tests take longest (``--durations`` on 2 cores) are collected first: xdist's ``loadfile``
+# hands files out in collection order, so a long file that came last would leave the other worker idle.
+_LONGEST_FIRST = ("test_experiment.py", "test_udan.py", "test_cli.py", "test_curriculum.py", "test_value.py",
+                  "test_coma.py", "test_ppo.py", "test_action_heads.py", "test_contract.py", "test_learner_contract.py")
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
+
 
 @functools.cache
 def _jit_step(grid: Grid):

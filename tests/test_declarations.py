@@ -22,7 +22,8 @@ def _cheapest(exp) -> str:
     return "coma" if "coma" in names else names[0]
 
 
-@pytest.mark.parametrize("name", sorted(registry.experiments()))
+# the flagship runs its smoke profile in tests/test_experiment.py (with COMA among its algorithms)
+@pytest.mark.parametrize("name", sorted(set(registry.experiments()) - {"pursuit"}))
 def test_smoke_profile_runs_end_to_end(name, tmp_path):
     exp = registry.get(name)
     algo = _cheapest(exp)

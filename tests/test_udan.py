@@ -209,11 +209,12 @@ def test_shifted_targets_give_the_exact_loss_where_no_time_limit_cuts_a_sequence
                       for st in ("exact", "shifted"))
     s = exact.init(jax.random.key(0))
     buffer = s.buffer
+    rollout = jax.jit(exact._rollout)
     for _ in range(4):  # 24 steps: episodes end at the last step of a sequence (12) or inside one (9)
-        s, trans, _, _ = jax.jit(exact._rollout)(s)
+        s, trans, _, _ = rollout(s)
         buffer = exact.buffer.add(buffer, trans)
     batch = exact.buffer.sample(buffer, jax.random.key(1)).experience
-    loss = lambda tr: tr.loss(s.params, s.target, batch, 0.99)[0]  # noqa: E731
+    loss = lambda tr: jax.jit(lambda b: tr.loss(s.params, s.target, b, 0.99)[0])(batch)  # noqa: E731  (one program)
     cut = 1.0 - shifted_ok(batch.trans.first, batch.trans.terminated)
     if max_steps % 6 == 0:
         assert float(cut.sum()) == 0

@@ -8,6 +8,7 @@ Trained runs are shared through module-scoped fixtures; everything else uses tin
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import re
 import tomllib
@@ -477,30 +478,34 @@ def test_recurrent_shifted_targets_equal_exact_ones_without_truncations_inside(c
     terminated = np.zeros((b, t), bool)
     terminated[1, 2] = True  # ... by termination: no bootstrap needed
     seq = _recurrent_seq_batch(exact, first, terminated)
-    q_e, qn_e = exact._unroll(params, seq)
-    q_s, qn_s = shifted._unroll(params, seq, shifted=True)
+    # compiled once each (op by op, the unrolls and losses take most of this test's time)
+    unroll = {m: jax.jit(m._unroll, static_argnames=("with_next", "shifted")) for m in (exact, shifted)}
+    loss = {m: jax.jit(m.loss) for m in (exact, shifted)}
+    q_e, qn_e = unroll[exact](params, seq)
+    q_s, qn_s = unroll[shifted](params, seq, shifted=True)
     np.testing.assert_allclose(q_s, q_e, rtol=1e-6, atol=1e-6)
     keep = np.ones((b, t), bool)
     keep[1, 2] = False  # the shifted one bootstraps that step from the next episode's first step
     np.testing.assert_allclose(np.asarray(qn_s)[keep], np.asarray(qn_e)[keep], rtol=1e-5, atol=1e-6)
-    assert exact._unroll(params, seq, with_next=False)[1] is None
-    zero = jax.grad(lambda p: shifted._unroll(p, seq, shifted=True)[1].sum())(params)  # Q_next: no gradient
+    assert unroll[exact](params, seq, with_next=False)[1] is None
+    zero = jax.jit(jax.grad(lambda p: shifted._unroll(p, seq, shifted=True)[1].sum()))(params)  # Q_next: no gradient
     assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(zero))
     for model in (exact, shifted):
-        assert float(model.loss(params, target, seq, 0.9)[0]) > 0
-    (l_e, _), g_e = jax.value_and_grad(exact.loss, has_aux=True)(params, target, seq, 0.9)
-    (l_s, _), g_s = jax.value_and_grad(shifted.loss, has_aux=True)(params, target, seq, 0.9)
+        assert float(loss[model](params, target, seq, 0.9)[0]) > 0
+    (l_e, _), g_e = jax.jit(jax.value_and_grad(exact.loss, has_aux=True))(params, target, seq, 0.9)
+    (l_s, _), g_s = jax.jit(jax.value_and_grad(shifted.loss, has_aux=True))(params, target, seq, 0.9)
     np.testing.assert_allclose(l_s, l_e, rtol=1e-5)
     _assert_trees_close(g_s, g_e, rtol=1e-4, atol=1e-6)
 
     truncated = _recurrent_seq_batch(exact, first, np.zeros((b, t), bool))  # the same end, now a time limit
-    l_e = float(exact.loss(params, target, truncated, 0.9)[0])
-    l_s = float(shifted.loss(params, target, truncated, 0.9)[0])
+    l_e = float(loss[exact](params, target, truncated, 0.9)[0])
+    l_s = float(loss[shifted](params, target, truncated, 0.9)[0])
     assert not np.isclose(l_s, l_e, rtol=1e-4)
     # shifted drops that step: its loss is exact's loss over the other steps (the mean of b * t - 1 squared errors)
     ok = np.ones((b, t), np.float32)
     ok[1, 2] = 0.0
 
+    @functools.partial(jax.jit, static_argnums=0)
     def per_step(model):
         tr = truncated.trans
         q, q_next = model._unroll(params, truncated, shifted=model.config.seq_targets == "shifted")

@@ -72,6 +72,14 @@ def _table(title: str, returns: np.ndarray) -> Table:
     return t
 
 
+def _non_negative(text: str) -> int:
+    """An integer >= 0 for argparse."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 class UsageError(Exception):
     """A command line that cannot be carried out: ``main`` prints it as one line and exits with 2."""
 
@@ -104,11 +112,13 @@ def train(args: argparse.Namespace) -> dict:
     state, metrics = run(trainer, seed_keys(args.seeds, args.seed), chunk=chunk, out_dir=out,
                          checkpoint_every=args.checkpoint_every, resume=args.resume, progress=not args.no_progress,
                          config=meta)
-    returns = _evaluate(trainer, state, args.eval_episodes, env, args.seeds)
-    con.print(_table(f"{args.algo} on {args.env}: greedy evaluation ({args.eval_episodes} episodes per seed)",
-                     returns))
-    results = {**meta, "greedy_return": returns.tolist(), "greedy_return_mean": float(returns.mean()),
-               "final_train_return": np.asarray(metrics["return"])[:, -1].tolist()}
+    greedy: dict = {"greedy_return": None, "greedy_return_mean": None}  # --eval-episodes 0: no evaluation
+    if args.eval_episodes:
+        returns = _evaluate(trainer, state, args.eval_episodes, env, args.seeds)
+        con.print(_table(f"{args.algo} on {args.env}: greedy evaluation ({args.eval_episodes} episodes per seed)",
+                         returns))
+        greedy = {"greedy_return": returns.tolist(), "greedy_return_mean": float(returns.mean())}
+    results = {**meta, **greedy, "final_train_return": np.asarray(metrics["return"])[:, -1].tolist()}
     write_json(out / "results.json", results)
     (out / "run.json").write_text(json.dumps(meta, indent=2))
     return results
@@ -158,7 +168,8 @@ def main(argv: list[str] | None = None) -> dict:
     t.add_argument("--checkpoint-every", type=int, default=5, help="chunks between checkpoints")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--no-progress", action="store_true")
-    t.add_argument("--eval-episodes", type=int, default=32)
+    t.add_argument("--eval-episodes", type=_non_negative, default=32,
+                   help="greedy episodes per seed after training (0: none)")
     e = sub.add_parser("eval", help="evaluate the last checkpoint of a run")
     e.add_argument("--checkpoint", required=True, help="run directory written by train")
     e.add_argument("--episodes", type=int, default=32)

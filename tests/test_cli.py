@@ -133,8 +133,10 @@ GRU_WORLD = ["map_size=20", "n_max=3", "n_wolves=(2,3)", "max_steps=10"]
 
 def test_eval_renders_a_gif_of_a_recurrent_learner(tmp_path):
     out, gif = tmp_path / "qmix_gru", tmp_path / "gru.gif"
-    main(["train", "--env", "pursuit", "--algo", "qmix", "--out", str(out), "--no-progress", "--eval-episodes", "1",
-          *[a for w in GRU_WORLD for a in ("--env-set", w)], *[a for o in GRU_TINY for a in ("--set", o)]])
+    trained = main(["train", "--env", "pursuit", "--algo", "qmix", "--out", str(out), "--no-progress",
+                    "--eval-episodes", "0",  # no evaluation after training: the GIF's is the one under test
+                    *[a for w in GRU_WORLD for a in ("--env-set", w)], *[a for o in GRU_TINY for a in ("--set", o)]])
+    assert trained["greedy_return"] is None and trained["greedy_return_mean"] is None
     meta = json.loads((out / "run.json").read_text())
     assert meta["env_overrides"] == {"map_size": 20, "n_max": 3, "n_wolves": [2, 3], "max_steps": 10}
     ev = main(["eval", "--checkpoint", str(out), "--episodes", "1", "--gif", str(gif), "--steps", "6", "--cell", "2"])

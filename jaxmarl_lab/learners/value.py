@@ -267,7 +267,10 @@ class ValueTrainer(TrainerBase):
         if self.recurrent:
             example = Sequence(trans=jax.tree.map(lambda x: jnp.stack([x] * cfg.rollout_len), example),
                                h0=jax.tree.map(lambda x: x[0], hidden))
-        return self.start_state(ValueState, params=params, target=params, opt=opt, buffer=self.buffer.init(example),
+        # flashbax's buffer index is weakly typed; a state restored from a checkpoint is not, so a resumed run
+        # would compile its programs again: the state is strongly typed from the start
+        buffer = jax.tree.map(lambda x: jnp.asarray(x, x.dtype), self.buffer.init(example))
+        return self.start_state(ValueState, params=params, target=params, opt=opt, buffer=buffer,
                                 env_state=env_state, ts=ts, key=key, hp=hp, hidden=hidden, first=first)
 
     def initial_carry(self, lead: tuple[int, ...]) -> Any:

@@ -1,4 +1,4 @@
-"""``make bench-env``: our pursuit against MAgent2's C++ engine and PettingZoo SISL.
+"""``make bench-env``: our worlds against MAgent2's C++ engine (and pursuit against PettingZoo SISL).
 
 All in one run on this machine:
 
@@ -10,7 +10,11 @@ All in one run on this machine:
   both groups fetched every step);
 * PettingZoo SISL ``pursuit_v6`` (``pursuit_v5`` before PettingZoo 1.28; numpy), random actions.
 
-Agent-steps count every body that acts (wolves and sheep), as MAgent2's figure does.
+Then Cooperative Tiger (map 50, 20 tigers + 20 deer, 4% walls) the same way against MAgent2's
+tiger-deer game at the same settings (``peers.magent2_tiger``), and Cooperative Queue (map 30,
+3-5 agents on 5 slots), which has no MAgent2 game to compare with (no ratio).
+
+Agent-steps count every body that acts (both teams), as MAgent2's figure does.
 Also measured: cost per agent-step at 40, 400 and 4000 agents at constant density,
 and our figure with the sheep observing too (scripted "flee" sheep read their views).
 Results go to ``benchmarks/results/env.json``.
@@ -68,13 +72,39 @@ def _random_policy(env, key):
     return act
 
 
-def time_ours(batch: int, map_size: int = 100, n: int = 20, opponent: str = "random", steps: int = 100,
-              repeats: int = 3, policy: str = "linear", auto_reset: bool = True, observe: bool = True) -> dict:
-    """Agent-steps/s of our pursuit with a linear policy, ``batch`` envs over every host device.
+WORLDS = {  # world -> its make() overrides at the benchmark's settings (n sets the team sizes, see _world)
+    "pursuit": {"map_size": 100, "n": 20},  # 20 wolves + 20 sheep, 1% walls
+    "tiger": {"map_size": 50, "n": 20},  # 20 tigers + 20 deer, 4% walls (the world's default)
+    "queue": {"map_size": 30, "n": 5},  # 3-5 agents (the world's default) on 5 slots
+}
 
+
+def _world(world: str, map_size: int | None, n: int | None, opponent: str) -> envs_jax.Env:
+    """``world`` at the benchmark's settings: ``n`` slots per team, two-team worlds filled with ``n`` per team."""
+    map_size = WORLDS[world]["map_size"] if map_size is None else map_size
+    n = WORLDS[world]["n"] if n is None else n
+    if world == "queue":  # one group, its drawn count kept; no opponent
+        return envs_jax.make("queue", map_size=map_size, n_max=n)
+    first = {"pursuit": "n_wolves", "tiger": "n_tigers"}[world]
+    return envs_jax.make(world, map_size=map_size, n_max=n, opponent=opponent, **{first: n})
+
+
+def _acting(state) -> jax.Array:
+    """Bodies of every team that act on a step from ``state`` (a two-team match or a one-group world)."""
+    return getattr(state, "world", state).bodies.alive.sum()
+
+
+def time_ours(batch: int, map_size: int | None = None, n: int | None = None, opponent: str = "random",
+              steps: int = 100, repeats: int = 3, policy: str = "linear", auto_reset: bool = True,
+              observe: bool = True, world: str = "pursuit", min_seconds: float = 0.0) -> dict:
+    """Agent-steps/s of ``world`` (``WORLDS``) with a linear policy, ``batch`` envs over every host device.
+
+    ``map_size`` and ``n`` (slots per team) default to the world's benchmark settings. Agent-steps
+    count every body that acts (both teams), summed over the timed steps. The timed loop runs
+    ``repeats`` rollouts of ``steps`` steps, more until it has run ``min_seconds``.
     ``policy="random"``, ``auto_reset=False`` and ``observe=False`` switch parts off for the profile.
     """
-    env = envs_jax.make("pursuit", map_size=map_size, n_max=n, n_wolves=n, opponent=opponent)
+    env = base = _world(world, map_size, n, opponent)
     if auto_reset:
         env = AutoReset(env)
     act = (_linear_policy if policy == "linear" else _random_policy)(env, jax.random.key(42))
@@ -85,11 +115,12 @@ def time_ours(batch: int, map_size: int = 100, n: int = 20, opponent: str = "ran
         def body(carry, k):
             state, ts = carry
             k_act, k_env = jax.random.split(k)
+            acting = _acting(state)
             state, new = env.step(k_env, state, act(k_act, ts))
             ts = new if observe else new.replace(obs=ts.obs)  # observe=False lets XLA drop the views
-            return (state, ts), ts.reward.sum()
-        (state, ts), rew = jax.lax.scan(body, (state, ts), jax.random.split(key, steps))
-        return state, ts, rew.sum()
+            return (state, ts), (ts.reward.sum(), acting)
+        (state, ts), (rew, acting) = jax.lax.scan(body, (state, ts), jax.random.split(key, steps))
+        return state, ts, (rew.sum(), acting.sum())
 
     def sharded(f):
         return jax.jit(jax.shard_map(jax.vmap(f), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
@@ -103,16 +134,37 @@ def time_ours(batch: int, map_size: int = 100, n: int = 20, opponent: str = "ran
     jax.block_until_ready(r)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    for i in range(repeats):
-        state, ts, r = run(keys[i + 1], state, ts)
-    jax.block_until_ready(r)
+    acted = []
+    while len(acted) < repeats or time.perf_counter() - t0 < min_seconds:
+        state, ts, (_, acting) = run(keys[1 + len(acted) % repeats], state, ts)
+        acted.append(acting)
+        if min_seconds:
+            jax.block_until_ready(acting)
+    jax.block_until_ready(acted)
     wall = time.perf_counter() - t0
-    env_steps = repeats * steps * batch
-    bodies = 2 * n
-    return {"batch": batch, "map": map_size, "agents": bodies, "opponent": opponent,
-            "env_steps_per_s": env_steps / wall, "agent_steps_per_s": env_steps * bodies / wall,
-            "us_per_agent_step": wall / (env_steps * bodies) * 1e6, "compile_plus_first_s": compile_s,
-            "seconds": wall}
+    env_steps = len(acted) * steps * batch
+    agent_steps = float(sum(np.asarray(a, np.float64).sum() for a in acted))
+    return {"world": world, "batch": batch, "map": base.cfg.map_size, "agents": base.grid.n,
+            "opponent": None if world == "queue" else opponent,
+            "env_steps_per_s": env_steps / wall, "agent_steps_per_s": agent_steps / wall,
+            "us_per_agent_step": wall / agent_steps * 1e6, "acting_per_env_step": agent_steps / env_steps,
+            "compile_plus_first_s": compile_s, "seconds": wall}
+
+
+SETTINGS = {"pursuit": "map 100, 20v20, 1% walls", "tiger": "map 50, 20v20, 4% walls", "queue": "map 30, 3-5 of 5"}
+MAGENT2_NO_QUEUE = ("MAgent2 has no queue game (its builtin configs: battle, double_attack, forest, pursuit), "
+                    "so the queue has no MAgent2 figure and no ratio")
+
+
+def _sweep(con: Console, batches: list[int], world: str) -> tuple[list[dict], dict]:
+    """``time_ours`` on ``world`` at every batch size (at least 1 s timed each), printed; the runs and the fastest."""
+    runs = []
+    for b in batches:
+        r = time_ours(b, world=world, min_seconds=1.0)
+        runs.append(r)
+        con.print(f"  ours {world} batch {b:5d}: {r['agent_steps_per_s']:,.0f} agent-steps/s "
+                  f"({r['env_steps_per_s']:,.0f} env-steps/s; compile+first {r['compile_plus_first_s']:.1f}s)")
+    return runs, max(runs, key=lambda r: r["agent_steps_per_s"])
 
 
 def _write(results: dict) -> None:
@@ -122,29 +174,35 @@ def _write(results: dict) -> None:
 def main(argv: list[str] | None = None) -> dict:
     """Run every measurement, print the table and ratios, write the JSON results."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--batches", default="256,512,1024,2048", help="comma-separated env batch sizes to try")
+    p.add_argument("--batches", default=None, help="comma-separated env batch sizes to try (default 256,512,1024,2048;"
+                   " --quick: 256)")
     p.add_argument("--seconds", type=float, default=10.0, help="wall time per peer measurement")
     p.add_argument("--quick", action="store_true", help="one batch size, short peer runs, no scaling or profile")
     args = p.parse_args(argv)
     con = Console()
-    batches = [256] if args.quick else [int(b) for b in args.batches.split(",")]
+    batches = [int(b) for b in (args.batches or ("256" if args.quick else "256,512,1024,2048")).split(",")]
     secs = 2.0 if args.quick else args.seconds
 
     con.print(f"[bold]bench-env[/] on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
               f"jax {jax.__version__}, devices {jax.devices()}")
-    ours = []
-    for b in batches:
-        r = time_ours(b)
-        ours.append(r)
-        con.print(f"  ours batch {b:5d}: {r['agent_steps_per_s']:,.0f} agent-steps/s "
-                  f"({r['env_steps_per_s']:,.0f} env-steps/s; compile+first {r['compile_plus_first_s']:.1f}s)")
-    best = max(ours, key=lambda r: r["agent_steps_per_s"])
+    ours, best = _sweep(con, batches, "pursuit")
     flee = time_ours(best["batch"], opponent="flee")
     con.print(f"  ours, sheep observing too (flee): {flee['agent_steps_per_s']:,.0f} agent-steps/s")
     mag = peers.magent2_pursuit(seconds=secs)
     con.print(f"  MAgent2 raw engine: {mag['agent_steps_per_s']:,.0f} agent-steps/s")
     pz = peers.pettingzoo_sisl_pursuit(seconds=secs)
     con.print(f"  PettingZoo SISL {pz['version']}: {pz['agent_steps_per_s']:,.0f} agent-steps/s")
+    worlds = {}  # the other worlds, each against MAgent2's engine at the same settings where it has the game
+    for world, peer in (("tiger", peers.magent2_tiger), ("queue", None)):
+        runs, top = _sweep(con, batches, world)
+        w = worlds[world] = {"ours": runs, "best": top, "magent2": None, "ratio_magent2": None}
+        if peer is None:
+            w["magent2_note"] = MAGENT2_NO_QUEUE
+            con.print(f"  MAgent2 {world}: none ({MAGENT2_NO_QUEUE})")
+            continue
+        w["magent2"] = peer(seconds=secs)
+        w["ratio_magent2"] = top["agent_steps_per_s"] / w["magent2"]["agent_steps_per_s"]
+        con.print(f"  MAgent2 raw engine, {world}: {w['magent2']['agent_steps_per_s']:,.0f} agent-steps/s")
 
     scaling = []
     if not args.quick:
@@ -177,6 +235,15 @@ def main(argv: list[str] | None = None) -> dict:
     t.add_row(f"PettingZoo SISL {pz['version']}", f"{pz['agent_steps_per_s']:,.0f}", f"{pz['env_steps_per_s']:,.0f}",
               f"{best['agent_steps_per_s'] / pz['agent_steps_per_s']:,.0f}x (target 1000x)")
     con.print(t)
+    wt = Table(title="agent-steps/s, each world vs MAgent2's raw engine at its settings (target 10x)")
+    for col in ("world", "settings", "batch", "ours", "MAgent2", "ours / MAgent2"):
+        wt.add_column(col, justify="right")
+    for world, top, m, ratio in (("pursuit", best, mag, best["agent_steps_per_s"] / mag["agent_steps_per_s"]),
+                                 *((k, v["best"], v["magent2"], v["ratio_magent2"]) for k, v in worlds.items())):
+        wt.add_row(world, SETTINGS[world], str(top["batch"]), f"{top['agent_steps_per_s']:,.0f}",
+                   "no such game" if m is None else f"{m['agent_steps_per_s']:,.0f}",
+                   "n/a" if ratio is None else f"{ratio:.1f}x")
+    con.print(wt)
     if scaling:
         s = Table(title="cost per agent-step at constant density (us)")
         for col in ("agents", "map", "batch", "ours", "ours / ours@40", "MAgent2"):
@@ -202,7 +269,7 @@ def main(argv: list[str] | None = None) -> dict:
         "ours": ours, "best": best, "ours_sheep_observing": flee, "magent2": mag, "pettingzoo_sisl": pz,
         "ratio_magent2": best["agent_steps_per_s"] / mag["agent_steps_per_s"],
         "ratio_pettingzoo": best["agent_steps_per_s"] / pz["agent_steps_per_s"],
-        "scaling": scaling, "profile": profile,
+        "scaling": scaling, "profile": profile, "worlds": worlds,
     }
     _write(results)
     con.print(f"wrote {RESULTS}")

@@ -1,4 +1,4 @@
-"""Throughput of the peer simulators our pure-JAX pursuit environment is compared against.
+"""Throughput of the peer simulators our pure-JAX worlds are compared against.
 
 Both peers are driven with uniform random actions on the CPU of this machine, with
 observations materialised every step. Each benchmark returns a dict with the keys
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["magent2_pursuit", "main", "pettingzoo_sisl_pursuit"]
+__all__ = ["magent2_engine", "magent2_pursuit", "magent2_tiger", "main", "pettingzoo_sisl_pursuit"]
 
 # Constant-density MAgent2 configurations (map size, predators, prey): 40 agents per 10^4 cells.
 MAGENT2_SCALING: tuple[tuple[int, int, int], ...] = (
@@ -45,37 +45,42 @@ def _result(
     }
 
 
-def magent2_pursuit(
+def magent2_engine(
+    config: Any,
+    counts: tuple[int, ...],
     map_size: int = 100,
-    n_predators: int = 20,
-    n_prey: int = 20,
     walls_frac: float = 0.01,
     max_steps: int = 300,
     seconds: float = 10.0,
     seed: int = 0,
 ) -> dict:
-    """Time MAgent2's raw C++ GridWorld engine on its builtin ``pursuit`` config.
+    """Time MAgent2's raw C++ GridWorld engine on ``config`` with random actions.
+
+    ``config`` is a builtin config's name (``"pursuit"``, ``"double_attack"``, ...; built
+    with ``map_size``) or a ``magent2.gridworld.Config``; ``counts`` is the number of
+    agents of each group, in the engine's group order (``env.get_handles()``).
 
     Each step fetches every group's observations, sets uniform random int32 actions for
     every live agent, steps the engine, fetches rewards and clears the dead. The world is
-    reset (random walls covering ``walls_frac`` of the cells, then random predators and
-    prey) when the engine reports done or after ``max_steps`` steps; resets are inside the
-    timed loop. Agent-steps count the live agents that acted, summed over both groups.
+    reset (random walls covering ``walls_frac`` of the cells, then every group's agents
+    at random) when the engine reports done, after a step that began with a populated
+    group emptied (as our worlds end when a team is gone) or after ``max_steps`` steps;
+    resets are inside the timed loop. Agent-steps count the live agents that acted,
+    summed over every group.
     """
     try:
         import magent2
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError(
-            "magent2_pursuit needs the 'magent2' package (pip install magent2)"
+            "the MAgent2 peers need the 'magent2' package (pip install magent2)"
         ) from exc
 
     rng = np.random.default_rng(seed)
-    env = magent2.GridWorld("pursuit", map_size=map_size)
+    env = magent2.GridWorld(config, map_size=map_size)
     env.set_seed(seed)
     handles = env.get_handles()
-    counts = (n_predators, n_prey)
     if len(handles) != len(counts):
-        raise RuntimeError(f"expected 2 groups in MAgent2 pursuit, got {len(handles)}")
+        raise RuntimeError(f"expected {len(counts)} groups in MAgent2 {config}, got {len(handles)}")
     n_actions = [int(env.get_action_space(h)[0]) for h in handles]
     n_walls = int(map_size * map_size * walls_frac)
 
@@ -94,8 +99,10 @@ def magent2_pursuit(
     while time.perf_counter() - t0 < seconds:
         for handle in handles:
             env.get_observation(handle)
-        for handle, n_act in zip(handles, n_actions, strict=True):
+        gone = False
+        for handle, n_act, count in zip(handles, n_actions, counts, strict=True):
             n = env.get_num(handle)
+            gone |= count > 0 and n == 0
             agent_steps += n
             env.set_action(handle, rng.integers(n_act, size=n, dtype=np.int32))
         done = env.step()
@@ -104,12 +111,47 @@ def magent2_pursuit(
         env.clear_dead()
         env_steps += 1
         frame += 1
-        if done or frame >= max_steps:
+        if done or gone or frame >= max_steps:
             reset()
             frame = 0
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
     return _result(env_steps, agent_steps, wall, cpu)
+
+
+def magent2_pursuit(
+    map_size: int = 100,
+    n_predators: int = 20,
+    n_prey: int = 20,
+    walls_frac: float = 0.01,
+    max_steps: int = 300,
+    seconds: float = 10.0,
+    seed: int = 0,
+) -> dict:
+    """MAgent2's engine on its builtin ``pursuit`` config (:func:`magent2_engine`)."""
+    return magent2_engine("pursuit", (n_predators, n_prey), map_size=map_size, walls_frac=walls_frac,
+                          max_steps=max_steps, seconds=seconds, seed=seed)
+
+
+def magent2_tiger(map_size: int = 50, n_tigers: int = 20, n_deer: int = 20, walls_frac: float = 0.04,
+                  max_steps: int = 200, tiger_step_recover: float = 0.0, seconds: float = 10.0, seed: int = 0) -> dict:
+    """MAgent2's engine on its tiger-deer game (:func:`magent2_engine`).
+
+    MAgent2 has no builtin config named ``tiger_deer``: the game's config is the one its
+    ``tiger_deer_v4`` environment builds (``magent2.environments.tiger_deer.get_config``;
+    the same bodies as the builtin ``double_attack``: deer view 1, tigers view 4 and
+    attack range 1, pair-attack reward). ``tiger_step_recover`` defaults to 0 as our
+    Cooperative Tiger (no starvation; MAgent's default -0.1 starves random tigers). The
+    groups are deer then tigers, 4% random walls as ``tiger_deer_v4``; the episode length
+    is ours (200).
+    """
+    try:
+        from magent2.environments.tiger_deer.tiger_deer import get_config
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("magent2_tiger needs the 'magent2' package (pip install magent2)") from exc
+    config = get_config(map_size, False, seed, tiger_step_recover=tiger_step_recover, deer_attacked=-0.1)
+    return magent2_engine(config, (n_deer, n_tigers), map_size=map_size, walls_frac=walls_frac,
+                          max_steps=max_steps, seconds=seconds, seed=seed)
 
 
 def pettingzoo_sisl_pursuit(
@@ -222,6 +264,8 @@ def main(argv: list[str] | None = None) -> None:
             )
             name = f"magent2 pursuit map{map_size} {n_pred}v{n_prey}"
             rows.append({"name": name, **res})
+        res = magent2_tiger(seconds=args.seconds, seed=args.seed)
+        rows.append({"name": "magent2 tiger_deer map50 20v20", **res})
     if args.which in ("pettingzoo", "all"):
         res = pettingzoo_sisl_pursuit(seconds=args.seconds, seed=args.seed)
         rows.append({"name": f"pettingzoo sisl {res['version']} 16x16 20v20", **res})

@@ -95,3 +95,25 @@ def test_compare_keeps_our_side_when_jaxmarls_fails_and_gives_the_ratios_when_bo
     out = {}
     compare(con, out, ("script", lambda: theirs), ("ours", lambda: dict(ours)))
     assert (out["speed_ratio"], out["speed_ratio_per_cpu_s"], out["wall_ratio_incl_compile"]) == (2.0, 2.0, 2.0)
+
+
+def test_the_magent2_peer_runs_the_tiger_game_and_counts_both_groups():
+    pytest.importorskip("magent2")
+    from benchmarks import peers
+
+    r = peers.magent2_tiger(seconds=1.0)
+    assert r["env_steps"] > 0 and 0 < r["agent_steps"] <= 40 * r["env_steps"]
+    assert r["agent_steps_per_s"] > 0 and r["seconds"] >= 1.0
+
+
+@pytest.mark.parametrize("world", ["tiger", "queue"])
+def test_time_ours_times_every_benchmarked_world_on_a_tiny_batch(world):
+    import jax
+
+    from benchmarks.bench_env import WORLDS, time_ours
+
+    r = time_ours(2 * jax.device_count(), world=world, steps=2, repeats=1)
+    assert r["world"] == world and r["map"] == WORLDS[world]["map_size"]
+    assert r["agent_steps_per_s"] > 0 and r["env_steps_per_s"] > 0
+    lo, hi = (3, 5) if world == "queue" else (30, 40)  # queue draws 3-5 agents; tiger: 20 tigers + 20 deer (alive)
+    assert lo <= r["acting_per_env_step"] <= hi

@@ -26,10 +26,11 @@ FAST_NOTE = "a first look at a few hundred episodes, not the paper's budget"
 
 
 def figure_profiles(setting: str, episodes: int, steps: int, fast_episodes: int, rollout_len: int,
-                    smoke_world: Mapping) -> dict[str, Profile]:
-    """Full (``episodes`` of ``steps`` env-steps per run, 5 seeds), fast (``fast_episodes``, 2 seeds) and smoke
-    profiles where every algorithm trains on ``setting`` with the same budget (GCTDE-UDAN's fast run: half)."""
-    full, fast = episodes * steps, fast_episodes * steps
+                    smoke_world: Mapping, fast_world: Mapping, fast_note: str) -> dict[str, Profile]:
+    """Full (``episodes`` of ``steps`` env-steps per run, 5 seeds), fast (``fast_episodes`` on the world
+    changed by ``fast_world``, whose episodes last ``fast_world["max_steps"]``, 2 seeds) and smoke profiles
+    where every algorithm trains on ``setting`` with the same budget (GCTDE-UDAN's fast run: half)."""
+    full, fast = episodes * steps, fast_episodes * fast_world.get("max_steps", steps)
 
     def value(total: int, **kw) -> dict:
         return dict(total_steps=total, num_envs=8, rollout_len=rollout_len, **kw)
@@ -43,7 +44,7 @@ def figure_profiles(setting: str, episodes: int, steps: int, fast_episodes: int,
                         learner={**{a: value_full for a in VALUE}, "coma": dict(total_steps=full),
                                  "udan": dict(value_full, batch_size=8, grad_steps=8)}),
         "fast": Profile(name="fast", seeds=2, settings=every, eval_episodes=16, budget_s=300, gif_steps=100,
-                        tests=(setting,), note=FAST_NOTE,
+                        world=dict(fast_world), tests=(setting,), note=f"{FAST_NOTE}: {fast_note}",
                         learner={**{a: value_fast for a in VALUE}, "coma": dict(total_steps=fast),
                                  "udan": dict(value_fast, batch_size=8, grad_steps=4, total_steps=fast // 2)}),
         "smoke": Profile(name="smoke", seeds=2, settings=every, eval_episodes=2, budget_s=60, gif_steps=10,

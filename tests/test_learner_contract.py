@@ -40,15 +40,9 @@ TINY = dict(num_envs=2, rollout_len=4, total_steps=24, buffer_size=64, batch_siz
             hidden=8, critic_hidden=8, mixer_embed=8, hyper_embed=8, code=4, epochs=1, minibatches=2,
             target_update=2, eps_steps=16, eps_start=0.5, eps_end=0.1, torso="mlp", group_size=2, max_groups=2,
             group_interval=2)
-# these programs run once on tiny sizes, so compiling them is the test's cost: XLA:CPU compiles them without
-# LLVM's optimisations and without its fusion emitters (a third of the compile time)
-FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
-        "xla_cpu_use_fusion_emitters": False}
-
-
 def _compile(fn, *args):
-    """``jax.jit(fn)`` compiled for ``args`` (with :data:`FAST`)."""
-    return jax.jit(fn).lower(*args).compile(FAST)
+    """``jax.jit(fn)`` compiled for ``args`` (the suite compiles for compile speed: tests/conftest.py)."""
+    return jax.jit(fn).lower(*args).compile()
 
 
 def _tiny(algo: str, **extra) -> dict:

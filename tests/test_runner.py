@@ -125,7 +125,8 @@ def test_seed_of_sweep_equals_single_run():
     for i in range(4):
         _, m = single(keys[i])
         for k in sweep:
-            np.testing.assert_allclose(sweep[k][i], np.asarray(m[k]), rtol=1e-5)
+            # vmapped and single programs may sum in another order: float32 rounding, relative to the scale
+            np.testing.assert_allclose(sweep[k][i], np.asarray(m[k]), rtol=1e-5, atol=1e-6 * np.abs(m[k]).max())
     assert not np.allclose(sweep["loss"][0], sweep["loss"][1])  # seeds differ
 
 

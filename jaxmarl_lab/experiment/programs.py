@@ -46,15 +46,21 @@ def enable_cache(directory: Path) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# XLA:CPU compiler options for programs that run briefly (smoke profiles): LLVM at -O0 without its expensive
+# passes and without the fusion emitters, about a third of the default compile time, several times slower code
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
+                "xla_cpu_use_fusion_emitters": False}
+
+
 class Compiler:
     """Lowers jitted programs on the calling thread and compiles them on ``workers`` threads at once.
 
-    ``fast=True`` compiles with XLA's backend optimisation level 0 (about half the compile time,
-    several times slower code: for tiny runs).
+    ``fast=True`` compiles with :data:`FAST_COMPILE` (a third of the compile time, several times slower
+    code: for tiny runs).
     """
 
     def __init__(self, fast: bool = False, workers: int = 2) -> None:
-        self.options = {"xla_backend_optimization_level": 0} if fast else None
+        self.options = FAST_COMPILE if fast else None
         self.pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="xla-compile")
         self.compile_s = 0.0  # summed over programs (thread time)
         self._lock = threading.Lock()
@@ -223,7 +229,7 @@ def play(trainer: Any, params: Any, env: Any, key: jax.Array, steps: int, fast_c
     state, ts = jax.jit(env.reset)(k_reset)
     carry, states = trainer.initial_carry((1, env.n_max)), [state]
     keys = jax.random.split(key, steps)
-    options = {"xla_backend_optimization_level": 0} if fast_compile else None
+    options = FAST_COMPILE if fast_compile else None
     compiled, signature = None, None
     for i in range(steps):
         args = (keys[i], state, ts, carry, jnp.asarray(i == 0))

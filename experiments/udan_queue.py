@@ -26,8 +26,10 @@ CHOICES = (
 EXPERIMENT = figure_experiment(
     name="queue", figure="5(b)", world="queue", option="n_agents", setting=SETTING, n_max=5, unit="agent",
     seed=20_000,
-    profiles=figure_profiles(SETTING, episodes=5_000, steps=300, fast_episodes=200, rollout_len=30,
-                             smoke_world=dict(map_size=12, max_steps=25)),
+    profiles=figure_profiles(SETTING, episodes=5_000, steps=300, fast_episodes=2_000, rollout_len=30,
+                             smoke_world=dict(map_size=12, max_steps=25), fast_world=dict(map_size=7, max_steps=50),
+                             fast_note="a 7 x 7 map and 50-step episodes (on the paper's 30 x 30 map random agents "
+                                       "never stand in one line, so there is nothing to learn from in minutes)"),
     paper={"dqn": "poor", "vdn": "poor", "qmix": "poor", "coma": "good", "udan": "state of the art"},
     observations=("COMA achieves good results and DQN and the other baselines perform poorly (every agent must",
                   "cooperate); the curves fluctuate strongly (a strategy for three agents transfers badly to",

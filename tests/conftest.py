@@ -47,6 +47,7 @@ if _CACHE:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+import envs_jax  # noqa: E402
 from envs_jax.grid import Bodies, Grid  # noqa: E402
 
 # The files whose tests take longest (``--durations`` on 2 cores) are collected first: xdist's ``loadfile``
@@ -150,3 +151,22 @@ def sample_actions():
 @pytest.fixture(scope="session")
 def tree_equal():
     return _tree_equal
+
+
+# ----- a two-team world's rule tests: the module sets WORLD (a registered name) and SMALL (its overrides)
+@pytest.fixture(scope="module")
+def env(request):
+    """``make(WORLD, **SMALL)`` of the requesting module."""
+    return envs_jax.make(request.module.WORLD, **request.module.SMALL)
+
+
+@pytest.fixture(scope="module")
+def teams(env):
+    """The world's jitted ``transition_teams``."""
+    return jax.jit(env.transition_teams)
+
+
+@pytest.fixture(scope="module")
+def base(env):
+    """A reset state of the world, to paint hand-built scenarios on."""
+    return env.reset(jax.random.PRNGKey(0))[0]

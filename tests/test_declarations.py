@@ -13,7 +13,7 @@ import math
 import pytest
 from rich.console import Console
 
-from jaxmarl_lab.experiment import cli, registry
+from jaxmarl_lab.experiment import cli, engine, registry
 
 
 def _cheapest(exp) -> str:
@@ -44,3 +44,16 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
     assert len(curves) > 1
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["choices"] == list(exp.choices)
+
+
+@pytest.mark.parametrize("name", sorted(registry.experiments()))
+def test_every_profile_builds_its_worlds(name):
+    """Each profile's world overrides are options of the declared world, for every training setting and test
+    (a typo in a profile fails here, not an hour into a run), and the profile's overrides hold in them."""
+    exp = registry.get(name)
+    for profile in exp.profiles.values():
+        overrides = [exp.setting_world(a, s, True) for a, settings in profile.settings.items() for s in settings]
+        overrides += [exp.test(t).world for t in profile.tests]
+        for over in filter(None, overrides):
+            env = engine.world(exp, profile, over)
+            assert all(getattr(env.cfg, k) == v for k, v in profile.world.items()), (profile.name, over)

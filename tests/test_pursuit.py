@@ -16,24 +16,10 @@ import pytest
 
 from envs_jax import AutoReset, EpisodeStats, PolicyOpponent, make
 
+WORLD = "pursuit"  # conftest's env, teams and base fixtures build it with SMALL
 SMALL = dict(map_size=12, n_wolves=4, n_max=4, n_sheep=1, n_max_sheep=2, walls=0.0, max_steps=50)
 N_WOLF = 4
 WOLF_STAY = 2
-
-
-@pytest.fixture(scope="module")
-def env():
-    return make("pursuit", **SMALL)
-
-
-@pytest.fixture(scope="module")
-def teams(env):
-    return jax.jit(env.transition_teams)
-
-
-@pytest.fixture(scope="module")
-def base(env):
-    return env.reset(jax.random.PRNGKey(0))[0]
 
 
 def craft(env, base, wolves, sheep):

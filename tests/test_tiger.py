@@ -15,24 +15,10 @@ import pytest
 
 from envs_jax import make
 
+WORLD = "tiger"  # conftest's env, teams and base fixtures build it with SMALL
 SMALL = dict(map_size=12, n_tigers=3, n_max=4, n_deer=2, n_max_deer=3, walls=0.0, max_steps=50)
 STAY, UP, LEFT, RIGHT, DOWN = 2, 5, 6, 7, 8  # tiger actions (UP..DOWN attack that neighbour)
 D0, D1 = 4, 5  # the first deer slots
-
-
-@pytest.fixture(scope="module")
-def env():
-    return make("tiger", **SMALL)
-
-
-@pytest.fixture(scope="module")
-def teams(env):
-    return jax.jit(env.transition_teams)
-
-
-@pytest.fixture(scope="module")
-def base(env):
-    return env.reset(jax.random.PRNGKey(0))[0]
 
 
 def craft(env, base, make_bodies, pos, hp=None, walls=()):

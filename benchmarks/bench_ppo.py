@@ -52,26 +52,7 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.common import (  # noqa: E402
-    GREEDY_EPISODES,
-    LAST,
-    MPE,
-    add_part_args,
-    bench_main,
-    compare,
-    jaxmarl_missing,
-    memory_note,
-    part_b_out,
-    pursuit_table,
-    run_child,
-    run_jaxmarl_script,
-    run_on_mpe,
-    time_all,
-    time_trainer,
-    usable_repo,
-    vs_table,
-    write_json,
-)
+from benchmarks import common  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 
@@ -89,7 +70,7 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
     env = envs_jax.make("pursuit", n_wolves=20)
     cfg = learner_config("pursuit", "ippo", dict(num_envs=num_envs, rollout_len=rollout_len, torso=torso,
                                                  total_steps=num_envs * rollout_len * chunk * (repeats + 1)))
-    figures, metrics = time_trainer(make_train(cfg, env), seeds, chunk, repeats)
+    figures, metrics = common.time_trainer(make_train(cfg, env), seeds, chunk, repeats)
     for k in ("loss", "entropy"):
         if not np.isfinite(np.asarray(metrics[k])).all():
             raise FloatingPointError(f"ippo/{torso}: non-finite {k} in the timed updates")
@@ -99,7 +80,7 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
 
 def time_ippo_in_child(torso: str, **kw: Any) -> dict:
     """:func:`time_ippo` in a fresh process (its own peak RSS, no compilations of the others)."""
-    return run_child("benchmarks.bench_ppo", torso, kw)
+    return common.run_child("benchmarks.bench_ppo", torso, kw)
 
 
 # ------------------------------------------------------------------------------------------ part b: vs JaxMARL
@@ -207,7 +188,7 @@ def jaxmarl_ippo_config(repo: Path) -> dict:
 # ippo_ff_mpe.yaml as published (used for our side when no checkout is given)
 PUBLISHED = {"LR": 2.5e-4, "NUM_ENVS": 16, "NUM_STEPS": 128, "TOTAL_TIMESTEPS": 1e7, "UPDATE_EPOCHS": 4,
              "NUM_MINIBATCHES": 4, "GAMMA": 0.99, "GAE_LAMBDA": 0.95, "CLIP_EPS": 0.2, "ENT_COEF": 0.01,
-             "VF_COEF": 0.5, "MAX_GRAD_NORM": 0.5, "ACTIVATION": "tanh", "ENV_NAME": MPE, "ENV_KWARGS": {},
+             "VF_COEF": 0.5, "MAX_GRAD_NORM": 0.5, "ACTIVATION": "tanh", "ENV_NAME": common.MPE, "ENV_KWARGS": {},
              "ANNEAL_LR": True, "SEED": 30, "NUM_SEEDS": 10}
 
 
@@ -246,15 +227,16 @@ def run_jaxmarl(repo: Path, total: int, seeds: int, extra: tuple[str, ...] = (),
     """JaxMARL's ippo_ff_mpe.py with TOTAL_TIMESTEPS=total, NUM_SEEDS=seeds (and ``extra`` hydra overrides) as a
     subprocess: compile time, the fastest of ``repeats`` runs of the compiled training (wall, and its CPU time),
     returns."""
-    overrides = [f"TOTAL_TIMESTEPS={total}", f"NUM_SEEDS={seeds}", f"ENV_NAME={MPE}", "WANDB_MODE=disabled", *extra]
-    return run_jaxmarl_script(_JAXMARL_RUNNER, "ippo_ff_mpe.py", repo, [str(GREEDY_EPISODES), str(repeats)],
-                              overrides, LAST)
+    overrides = [f"TOTAL_TIMESTEPS={total}", f"NUM_SEEDS={seeds}", f"ENV_NAME={common.MPE}", "WANDB_MODE=disabled",
+                 *extra]
+    return common.run_jaxmarl_script(_JAXMARL_RUNNER, "ippo_ff_mpe.py", repo,
+                                     [str(common.GREEDY_EPISODES), str(repeats)], overrides, common.LAST)
 
 
 def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1) -> dict:
     """Our IPPO on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart; the
     fastest of ``repeats`` runs (same keys, the same result each time)."""
-    return run_on_mpe(make_train, cfg, seeds, repeats, "IPPO")
+    return common.run_on_mpe(make_train, cfg, seeds, repeats, "IPPO")
 
 
 def profile_epochs(con: Console, repo: Path | None, cfg: PPOConfig, total: int, epochs: tuple[int, int] = (1, 4),
@@ -291,24 +273,24 @@ def profile_epochs(con: Console, repo: Path | None, cfg: PPOConfig, total: int, 
 
 def part_b(con: Console, repo: Path | None, total: int, seeds: int, profile: int = 0, repeats: int = 2) -> dict:
     """Ours vs JaxMARL's ippo_ff_mpe.py on MPE simple spread; a dict with a 'skipped' reason where it cannot run."""
-    skipped = jaxmarl_missing(con)
+    skipped = common.jaxmarl_missing(con)
     if skipped is not None:
         return skipped
-    repo = usable_repo(con, repo, "IPPO/ippo_ff_mpe.py", "ippo_ff_mpe.yaml")
+    repo = common.usable_repo(con, repo, "IPPO/ippo_ff_mpe.py", "ippo_ff_mpe.yaml")
     if repo is not None and importlib.util.find_spec("distrax") is None:
         con.print("[yellow]part b: ippo_ff_mpe.py imports distrax, which is not installed (pip install -e "
                   "\".[bench]\"): JaxMARL's script is skipped[/]")
         repo = None
     jm = PUBLISHED if repo is None else jaxmarl_ippo_config(repo)
     cfg, gaps = mapped_config(jm, total)
-    out: dict[str, Any] = {**part_b_out(repo, total, seeds), "jaxmarl_config": jm, "not_mapped": gaps,
+    out: dict[str, Any] = {**common.part_b_out(repo, total, seeds), "jaxmarl_config": jm, "not_mapped": gaps,
                            "metric": "team return (sum over agents of episode returns = the agent mean of JaxMARL "
                                      "MPELogWrapper's returned_episode_returns): mean over the training episodes "
-                                     f"that end in the last {LAST:.0%} of updates, and over {GREEDY_EPISODES} "
-                                     "greedy (argmax) episodes at the end"}
+                                     f"that end in the last {common.LAST:.0%} of updates, and over "
+                                     f"{common.GREEDY_EPISODES} greedy (argmax) episodes at the end"}
     theirs = None if repo is None else (f"ippo_ff_mpe.py, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s)",
                                         lambda: run_jaxmarl(repo, total, seeds, repeats=repeats))
-    compare(con, out, theirs, (f"IPPO on JaxMARLEnv({MPE})", lambda: run_ours(cfg, seeds, repeats)))
+    common.compare(con, out, theirs, (f"IPPO on JaxMARLEnv({common.MPE})", lambda: run_ours(cfg, seeds, repeats)))
     if "jaxmarl" in out:
         out["return_diff"] = out["ours"]["train_return"] - out["jaxmarl"]["train_return"]
     if profile:
@@ -321,7 +303,7 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int, profile: int
 
 
 def _write(results: dict) -> None:
-    write_json(RESULTS, results)
+    common.write_json(RESULTS, results)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -338,9 +320,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--profile", type=int, default=0, metavar="STEPS",
                    help="part b: also split each side's update time into rollout+GAE and epochs, from 1-seed runs "
                         "of STEPS env-steps with 1 and 4 epochs (e.g. 409600; default off)")
-    add_part_args(p)
+    common.add_part_args(p)
     args, _ = p.parse_known_args(argv)  # make bench-train passes bench_train's BENCH_ARGS to both modules
-    return bench_main(args, time_ippo, "bench-train (PPO)", memory_note("torso", "timed chunk"), RESULTS, _parts)
+    note = common.memory_note("torso", "timed chunk")
+    return common.bench_main(args, time_ippo, "bench-train (PPO)", note, RESULTS, _parts)
 
 
 def _parts(con: Console, results: dict, args: Any) -> None:
@@ -348,25 +331,23 @@ def _parts(con: Console, results: dict, args: Any) -> None:
     repeats = args.repeats or (1 if args.quick else 2)
     total = args.total_timesteps or (409_600 if args.quick else 2_000_000)
     torsos = [] if args.skip_a else [t for t in args.torsos.split(",") if t]
-    rows = time_all(con, torsos, TORSOS, "torso", lambda torso: {
+    rows = common.time_all(con, torsos, TORSOS, "torso", lambda torso: {
         **time_ippo_in_child(torso, rollout_len=args.rollout, repeats=repeats), "load_average": os.getloadavg()},
         3, prefix="ippo-")
     if rows:
         results["pursuit"] = rows
         _write(results)
         c = rows[0]["config"]
-        con.print(pursuit_table(f"IPPO on pursuit, 20 wolves, {c['num_envs']} envs x {rows[0]['seeds']} seeds (one "
-                                f"per device), rollout {c['rollout_len']}, {c['epochs']} epochs x {c['minibatches']} "
-                                "minibatches", rows, 3))
+        con.print(common.pursuit_table(
+            f"IPPO on pursuit, 20 wolves, {c['num_envs']} envs x {rows[0]['seeds']} seeds (one per device), rollout "
+            f"{c['rollout_len']}, {c['epochs']} epochs x {c['minibatches']} minibatches", rows, 3))
 
     if not args.skip_b:
         runs = args.runs or (1 if args.quick else 2)
         b = results["vs_jaxmarl"] = part_b(con, args.jaxmarl_repo, total, args.seeds, args.profile, runs)
         b["load_average_end"] = os.getloadavg()
         if "ours" in b:
-            con.print(vs_table(f"IPPO on {MPE}, {total:,} env-steps x {args.seeds} seed(s), same hyperparameters", b,
-                               greedy_diff=True))
-            con.print("not mapped onto PPOConfig: " + "; ".join(b["not_mapped"]))
+            common.print_vs(con, b, "IPPO", total, args.seeds, "PPOConfig", greedy_diff=True)
 
 
 if __name__ == "__main__":

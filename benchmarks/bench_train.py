@@ -46,26 +46,7 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 
 import envs_jax  # noqa: E402
-from benchmarks.common import (  # noqa: E402
-    GREEDY_EPISODES,
-    LAST,
-    MPE,
-    add_part_args,
-    bench_main,
-    compare,
-    jaxmarl_missing,
-    memory_note,
-    part_b_out,
-    pursuit_table,
-    run_child,
-    run_jaxmarl_script,
-    run_on_mpe,
-    time_all,
-    time_trainer,
-    usable_repo,
-    vs_table,
-    write_json,
-)
+from benchmarks import common  # noqa: E402
 from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.value import ValueConfig, make_train  # noqa: E402
 
@@ -91,7 +72,7 @@ def time_learner(name: str, num_envs: int = 256, rollout_len: int = 4, chunk: in
     cfg = learner_config("pursuit", algo, dict(num_envs=num_envs, rollout_len=rollout_len, torso="cnn",
                                                total_steps=num_envs * rollout_len * chunk * (repeats + 1),
                                                learning_starts=0, **extra))
-    figures, metrics = time_trainer(make_train(cfg, env), seeds, chunk, repeats)
+    figures, metrics = common.time_trainer(make_train(cfg, env), seeds, chunk, repeats)
     loss = np.asarray(metrics["loss"])
     if not np.isfinite(loss).all() or not (loss > 0).all():
         raise RuntimeError(f"{name}: the timed updates did not all learn (loss {loss})")
@@ -101,7 +82,7 @@ def time_learner(name: str, num_envs: int = 256, rollout_len: int = 4, chunk: in
 
 def time_learner_in_child(name: str, **kw: Any) -> dict:
     """:func:`time_learner` in a fresh process (its own peak RSS, no compilations of the others)."""
-    return run_child("benchmarks.bench_train", name, kw)
+    return common.run_child("benchmarks.bench_train", name, kw)
 
 
 # ------------------------------------------------------------------------------------------ part b: vs JaxMARL
@@ -227,14 +208,14 @@ def mapped_config(jm: dict, total: int) -> tuple[ValueConfig, list[str]]:
 
 def run_jaxmarl(repo: Path, total: int, seeds: int) -> dict:
     """JaxMARL's qmix_rnn.py with ql_rnn_mpe and TOTAL_TIMESTEPS=total, as a subprocess; its timings and returns."""
-    overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={MPE}", "WANDB_MODE=disabled",
+    overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={common.MPE}", "WANDB_MODE=disabled",
                  f"NUM_SEEDS={seeds}", "SEED=0"]
-    return run_jaxmarl_script(_JAXMARL_RUNNER, "qmix_rnn.py", repo, [], overrides, LAST)
+    return common.run_jaxmarl_script(_JAXMARL_RUNNER, "qmix_rnn.py", repo, [], overrides, common.LAST)
 
 
 def run_ours(cfg: ValueConfig, seeds: int) -> dict:
     """Our QMIX-GRU on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart."""
-    r = run_on_mpe(make_train, cfg, seeds, 1, "QMIX")
+    r = common.run_on_mpe(make_train, cfg, seeds, 1, "QMIX")
     del r["runs"]  # one run: train.json has never carried the list
     return r
 
@@ -251,28 +232,29 @@ def with_load(run: Any) -> dict:
 
 
 def _write(results: dict) -> None:
-    write_json(RESULTS, results)
+    common.write_json(RESULTS, results)
 
 
 def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
     """Ours vs JaxMARL's qmix_rnn.py on MPE simple spread; a dict with a 'skipped' reason where it cannot run."""
-    skipped = jaxmarl_missing(con)
+    skipped = common.jaxmarl_missing(con)
     if skipped is not None:
         return skipped
-    repo = usable_repo(con, repo, "QLearning/qmix_rnn.py", "ql_rnn_mpe")
+    repo = common.usable_repo(con, repo, "QLearning/qmix_rnn.py", "ql_rnn_mpe")
     jm = None if repo is None else jaxmarl_alg_config(repo)
     alg = jm or dict(NUM_ENVS=8, NUM_STEPS=26, BUFFER_SIZE=5000, BUFFER_BATCH_SIZE=32, HIDDEN_SIZE=64,
                      MIXER_EMBEDDING_DIM=32, MIXER_HYPERNET_HIDDEN_DIM=128, MIXER_INIT_SCALE=0.001, EPS_START=1.0,
                      EPS_FINISH=0.05, EPS_DECAY=0.1, MAX_GRAD_NORM=25, TARGET_UPDATE_INTERVAL=200, TAU=1.0,
                      NUM_EPOCHS=1, LR=0.005, LEARNING_STARTS=10000, LR_LINEAR_DECAY=True, GAMMA=0.9)
     cfg, gaps = mapped_config(alg, total)
-    out: dict[str, Any] = {**part_b_out(repo, total, seeds), "jaxmarl_alg_config": alg, "not_mapped": gaps,
+    out: dict[str, Any] = {**common.part_b_out(repo, total, seeds), "jaxmarl_alg_config": alg, "not_mapped": gaps,
                            "metric": "team return (sum over agents of episode returns = JaxMARL MPELogWrapper's "
-                                     f"returned_episode_returns): training episodes of the last {LAST:.0%} of "
-                                     f"updates, and {GREEDY_EPISODES} greedy episodes at the end"}
+                                     f"returned_episode_returns): training episodes of the last {common.LAST:.0%} of "
+                                     f"updates, and {common.GREEDY_EPISODES} greedy episodes at the end"}
     theirs = None if repo is None else (f"qmix_rnn.py, ql_rnn_mpe, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s)",
                                         lambda: with_load(lambda: run_jaxmarl(repo, total, seeds)))
-    compare(con, out, theirs, (f"QMIX-GRU on JaxMARLEnv({MPE})", lambda: with_load(lambda: run_ours(cfg, seeds))))
+    common.compare(con, out, theirs,
+                   (f"QMIX-GRU on JaxMARLEnv({common.MPE})", lambda: with_load(lambda: run_ours(cfg, seeds))))
     return out
 
 
@@ -284,9 +266,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=None, help="part a: timed chunks (default 2, quick 1)")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="part b: env-steps of each run (default 1,000,000, quick 208,000)")
-    add_part_args(p)
+    common.add_part_args(p)
     args = p.parse_args(argv)
-    return bench_main(args, time_learner, "bench-train", memory_note("learner", "chunk"), RESULTS, _parts)
+    return common.bench_main(args, time_learner, "bench-train", common.memory_note("learner", "chunk"), RESULTS, _parts)
 
 
 def _parts(con: Console, results: dict, args: Any) -> None:
@@ -295,22 +277,20 @@ def _parts(con: Console, results: dict, args: Any) -> None:
     repeats = args.repeats or (1 if args.quick else 2)
     total = args.total_timesteps or (208_000 if args.quick else 1_000_000)
     learners = [] if args.skip_a else [n for n in args.learners.split(",") if n]
-    rows = time_all(con, learners, LEARNERS, "learner",
-                    lambda name: time_learner_in_child(name, chunk=chunk, repeats=repeats), 2)
+    rows = common.time_all(con, learners, LEARNERS, "learner",
+                           lambda name: time_learner_in_child(name, chunk=chunk, repeats=repeats), 2)
     if not args.skip_a:
         results["pursuit"] = rows
     if rows:
         _write(results)
-        con.print(pursuit_table(f"training on pursuit, 20 wolves, {rows[0]['config']['num_envs']} envs x "
-                                f"{rows[0]['seeds']} seeds (one per device), rollout "
-                                f"{rows[0]['config']['rollout_len']}, CNN torso", rows, 2))
+        con.print(common.pursuit_table(f"training on pursuit, 20 wolves, {rows[0]['config']['num_envs']} envs x "
+                                       f"{rows[0]['seeds']} seeds (one per device), rollout "
+                                       f"{rows[0]['config']['rollout_len']}, CNN torso", rows, 2))
 
     if not args.skip_b:
         b = results["vs_jaxmarl"] = part_b(con, args.jaxmarl_repo, total, args.seeds)
         if "ours" in b:
-            con.print(vs_table(f"QMIX-GRU on {MPE}, {total:,} env-steps x {args.seeds} seed(s), same hyperparameters",
-                               b, greedy_diff=False))
-            con.print("not mapped onto ValueConfig: " + "; ".join(b["not_mapped"]))
+            common.print_vs(con, b, "QMIX-GRU", total, args.seeds, "ValueConfig", greedy_diff=False)
 
 
 if __name__ == "__main__":

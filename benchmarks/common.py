@@ -346,6 +346,13 @@ def pursuit_table(title: str, rows: list[dict], digits: int) -> Table:
     return t
 
 
+def print_vs(con: Console, b: dict, label: str, total: int, seeds: int, config: str, greedy_diff: bool) -> None:
+    """Part b's table (ours against JaxMARL on MPE) and the JaxMARL settings not mapped onto ``config``."""
+    title = f"{label} on {MPE}, {total:,} env-steps x {seeds} seed(s), same hyperparameters"
+    con.print(vs_table(title, b, greedy_diff=greedy_diff))
+    con.print(f"not mapped onto {config}: " + "; ".join(b["not_mapped"]))
+
+
 def vs_table(title: str, b: dict, greedy_diff: bool) -> Table:
     """Part b's table: JaxMARL's side, ours, and (with both) the ratios and return differences."""
     from rich.table import Table

@@ -11,6 +11,7 @@ from envs_jax.pursuit import Pursuit
 from envs_jax.queue import Queue
 from envs_jax.reach import Reach
 from envs_jax.signal import Signal
+from envs_jax.surround import Surround
 from envs_jax.tiger import Tiger
 
 _REGISTRY: dict[str, Callable[..., Env]] = {
@@ -22,6 +23,7 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "signal": Signal,
     "tiger": Tiger,
     "queue": Queue,
+    "surround": Surround,
 }
 
 

@@ -356,3 +356,24 @@ class GridTeamsEnv(TwoTeamEnv):
         cnt = other.sum((1, 2))
         away = -jnp.stack([(other * xs).sum((1, 2)), (other * ys).sum((1, 2))], -1) / jnp.maximum(cnt, 1)[:, None]
         return away, cnt
+
+    def flee(self, key: Array, view: View, world: Any) -> Array:
+        """A scripted policy for the second team (``scripted = {"flee": (its name, "flee")}``): step away from
+        the centroid of the first team's bodies in view, never into a cell seen to be taken (a random free
+        move, "stay" included, when none is in view)."""
+        body = self.grid.groups[1].body
+        obs = view.obs  # [n, V, V, C], the second team's views: the other team is the first
+        away, cnt = self.away_from_others(obs)
+        c = (obs.shape[1] - 1) // 2
+        taken = (obs[..., self.channel("wall")] | obs[..., self.channel("own_presence")]
+                 | obs[..., self.channel("other_presence")]) > 0  # [n, V, V]
+        free = []
+        for dx, dy in body.moves.tolist():  # a move to a cell outside the view is not checked
+            seen = (dx or dy) and abs(dx) <= c and abs(dy) <= c
+            free.append(~taken[:, c + dy, c + dx] if seen else jnp.ones(obs.shape[0], bool))
+        free = jnp.stack(free, -1)  # [n, M]
+        score = away @ jnp.asarray(body.moves, jnp.float32).T  # [n, M]
+        noise = jax.random.uniform(key, score.shape) * 1e-3
+        greedy = jnp.argmax(jnp.where(free, score + noise, -jnp.inf), axis=-1)
+        rand = uniform_legal(jax.random.fold_in(key, 1), free)
+        return jnp.where(cnt > 0, greedy, rand).astype(jnp.int32)

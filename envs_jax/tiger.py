@@ -61,13 +61,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
 import jax.numpy as jnp
 from flax import struct
 
 from envs_jax.core import Array, View
 from envs_jax.grid import Bodies, BodyType, Outcome
-from envs_jax.teams import GridTeamsEnv, Opponent, uniform_legal
+from envs_jax.teams import GridTeamsEnv, Opponent
 
 
 @dataclass(frozen=True)
@@ -172,25 +171,4 @@ class Tiger(GridTeamsEnv):
         state = jnp.concatenate([jnp.ones((g.n, 1)), b.pos / scale, hp[:, None]], -1)
         state = jnp.where(b.alive[:, None], state, 0.0).astype(jnp.float32).reshape(-1)
         return self.team_view(b, team, with_obs, state)
-
-    # ----- scripted deer ------------------------------------------------------------
-    def flee(self, key: Array, view: View, world: TigerState) -> Array:
-        """Move away from the centroid of the tigers in view, never into a cell seen to be taken
-        (a random free move when no tiger is in view)."""
-        deer = self.grid.groups[1].body
-        obs = view.obs  # [n, V, V, C], the deer's views: the other team is the tigers
-        away, cnt = self.away_from_others(obs)
-        c = (obs.shape[1] - 1) // 2
-        taken = (obs[..., self.channel("wall")] | obs[..., self.channel("own_presence")]
-                 | obs[..., self.channel("other_presence")]) > 0  # [n, V, V]
-        free = []
-        for dx, dy in deer.moves.tolist():  # a move to a cell outside the view is not checked
-            seen = (dx or dy) and abs(dx) <= c and abs(dy) <= c
-            free.append(~taken[:, c + dy, c + dx] if seen else jnp.ones(obs.shape[0], bool))
-        free = jnp.stack(free, -1)  # [n, M]
-        score = away @ jnp.asarray(deer.moves, jnp.float32).T  # [n, M]
-        noise = jax.random.uniform(key, score.shape) * 1e-3
-        greedy = jnp.argmax(jnp.where(free, score + noise, -jnp.inf), axis=-1)
-        rand = uniform_legal(jax.random.fold_in(key, 1), free)
-        return jnp.where(cnt > 0, greedy, rand).astype(jnp.int32)
 

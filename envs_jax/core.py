@@ -84,15 +84,21 @@ class Step:
 
 
 def agent_range(field: str, value: int | tuple[int, int], n_max: int) -> tuple[int, int]:
-    """Validate an agent-count option (an int or an inclusive ``(lo, hi)`` range)."""
+    """Validate an agent-count option (an int or an inclusive ``(lo, hi)`` range, ``1 <= lo <= hi <= n_max``)."""
+    lo, hi = count_range(field, value, 1)
+    if hi > n_max:
+        raise ValueError(f"{field}={value!r} exceeds n_max={n_max}")
+    return lo, hi
+
+
+def count_range(field: str, value: int | tuple[int, int], minimum: int = 0) -> tuple[int, int]:
+    """Validate a count option drawn per episode (an int or an inclusive ``(lo, hi)``, ``minimum <= lo <= hi``)."""
     pair = isinstance(value, tuple | list) and len(value) == 2
     if not (is_int(value) or (pair and all(is_int(v) for v in value))):
         raise ValueError(f"{field} must be an int or a (lo, hi) pair of ints, got {value!r}")
-    lo, hi = (value, value) if is_int(value) else (int(value[0]), int(value[1]))
-    if lo < 1 or hi < lo:
-        raise ValueError(f"{field} must satisfy 1 <= lo <= hi, got {value!r}")
-    if hi > n_max:
-        raise ValueError(f"{field}={value!r} exceeds n_max={n_max}")
+    lo, hi = (int(value), int(value)) if is_int(value) else (int(value[0]), int(value[1]))
+    if lo < minimum or hi < lo:
+        raise ValueError(f"{field} must satisfy {minimum} <= lo <= hi, got {value!r}")
     return lo, hi
 
 

@@ -332,6 +332,14 @@ class Grid:
         hi = jnp.array([self.width - 1, self.height - 1])
         return jax.random.randint(key, (n_walls, 2), lo, hi, dtype=jnp.int32)
 
+    def random_cells(self, key: Array, k: int, count: Array) -> Array:
+        """``count`` (traced, at most ``k``) distinct uniformly random interior cells, ``[k, 2]``: the first ``count``
+        rows; the others ``(-1, -1)``, off the map (``add_walls`` leaves them out)."""
+        inner = (self.width - 2, self.height - 2)
+        idx = jax.lax.top_k(jax.random.uniform(key, (inner[0] * inner[1],)), k)[1]  # a random order's first k
+        xy = jnp.stack([idx % inner[0], idx // inner[0]], -1).astype(jnp.int32) + 1
+        return jnp.where((jnp.arange(k) < count)[:, None], xy, -1)
+
     def cells_of(self, pos: Array) -> Array:
         """Flat map index of every body cell, ``[K]`` (``tables["owner"]`` gives the slot)."""
         t = self.tables

@@ -80,7 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Array, View, build_config, check_int, draw_count, is_int
+from envs_jax.core import Array, View, build_config, check_int, count_range, draw_count, is_int
 from envs_jax.grid import Bodies, BodyType
 from envs_jax.teams import GridTeamsEnv, Opponent, TeamStep
 
@@ -128,17 +128,6 @@ class SurroundState:
     t: Array  # [] int32
 
 
-def obstacle_range(value: Any) -> tuple[int, int]:
-    """Validate ``n_obstacles`` (an int or an inclusive ``(lo, hi)`` range, ``0 <= lo <= hi``)."""
-    pair = isinstance(value, tuple | list) and len(value) == 2 and all(is_int(v) for v in value)
-    if not (is_int(value) or pair):
-        raise ValueError(f"n_obstacles must be an int or a (lo, hi) pair of ints, got {value!r}")
-    lo, hi = (int(value), int(value)) if is_int(value) else (int(value[0]), int(value[1]))
-    if lo < 0 or hi < lo:
-        raise ValueError(f"n_obstacles must satisfy 0 <= lo <= hi, got {value!r}")
-    return lo, hi
-
-
 class Surround(GridTeamsEnv):
     """Surrounded; the agents are the ``learner_team`` (the agents by default), the target follows ``opponent``."""
 
@@ -154,7 +143,7 @@ class Surround(GridTeamsEnv):
     def __init__(self, **overrides: Any):
         cfg = build_config(SurroundConfig, overrides, self.name)  # the obstacles first: GridTeamsEnv reads cfg.walls
         check_int("map_size", cfg.map_size, 3)
-        lo, hi = obstacle_range(cfg.n_obstacles)
+        lo, hi = count_range("n_obstacles", cfg.n_obstacles)
         if hi >= (cfg.map_size - 2) ** 2:
             raise ValueError(f"n_obstacles={cfg.n_obstacles!r} does not fit the {(cfg.map_size - 2) ** 2} interior"
                              f" cells of map_size={cfg.map_size}")
@@ -169,14 +158,6 @@ class Surround(GridTeamsEnv):
         return agent, BodyType("target", view_range=cfg.target_view, speed=cfg.target_speed)
 
     # ----- episode ------------------------------------------------------------------
-    def random_obstacles(self, key: Array, count: Array) -> Array:
-        """``count`` distinct random interior cells, ``[hi, 2]``: the first ``count`` rows, the rest ``(-1, -1)``."""
-        g, hi = self.grid, self.obstacle_range[1]
-        k_cells = jax.random.uniform(key, (self.interior,))
-        idx = jax.lax.top_k(k_cells, hi)[1]  # the first hi cells of a random order of the interior
-        xy = jnp.stack([idx % (g.width - 2), idx // (g.width - 2)], -1).astype(jnp.int32) + 1
-        return jnp.where((jnp.arange(hi) < count)[:, None], xy, -1)  # add_walls ignores cells off the map
-
     def init_world(self, key: Array) -> SurroundState:
         """Draw the counts, the obstacles and the bodies of an episode."""
         k_n0, k_n1, k_count, k_cells, k_spawn = jax.random.split(key, 5)
@@ -190,7 +171,7 @@ class Surround(GridTeamsEnv):
         n_obs = draw_count(k_count, *self.obstacle_range)
         m = jnp.asarray(g.base_map())
         if self.obstacle_range[1]:
-            m = g.add_walls(m, self.random_obstacles(k_cells, n_obs))
+            m = g.add_walls(m, g.random_cells(k_cells, self.obstacle_range[1], n_obs))
         m, pos, placed = g.place(k_spawn, m, active)
         bodies = Bodies(map=m, pos=pos, hp=jnp.asarray(g.tables["max_hp"]), alive=placed)
         return SurroundState(bodies=bodies, n_agents=n_0, n_target=n_1, n_obstacles=n_obs, t=jnp.zeros((), jnp.int32))

@@ -647,3 +647,17 @@ def test_in_a_line(make_bodies):
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *batch)
     got = np.asarray(jax.vmap(lambda b: DUEL.in_a_line(b, 0))(stacked))
     assert got.tolist() == [want for _, want in cases[:6]]
+
+
+def test_random_cells_are_a_traced_count_of_distinct_interior_cells(codes):
+    grid = Grid(7, 6, (Group(BodyType("a"), 0, 1),))
+    draw = jax.jit(lambda key, count: grid.random_cells(key, 8, count))
+    for seed, count in ((0, 0), (1, 3), (2, 8)):
+        cells = np.asarray(draw(jax.random.PRNGKey(seed), count))
+        kept, off = cells[:count], cells[count:]
+        assert (off == -1).all() and len({tuple(c) for c in kept}) == count  # distinct
+        assert ((kept >= 1) & (kept <= [grid.width - 2, grid.height - 2])).all()  # interior only
+        walls = codes(grid, grid.add_walls(jnp.asarray(grid.base_map()), jnp.asarray(cells))) == grid.wall
+        assert walls[1:-1, 1:-1].sum() == count  # the rows off the map add no wall
+    every = np.concatenate([np.asarray(draw(jax.random.PRNGKey(s), 8)) for s in range(40)])
+    assert len({tuple(c) for c in every}) == (grid.width - 2) * (grid.height - 2)  # every interior cell is drawn

@@ -20,11 +20,9 @@ import os
 # already in XLA_FLAGS is left as set there.
 # * pytest-xdist runs one worker per core: one XLA intra-op thread each keeps the two from oversubscribing
 #   the cores;
-# * the suite is compile-bound (tiny worlds and budgets: measured on 2 cores, backend compilation is most of
-#   nearly every test's time), so programs are compiled for compile speed, not run speed: LLVM at -O0
-#   without its expensive passes and XLA's older loop emitters (on jaxlib 0.10.2, 855 tests: 24:25 -> 15:52
-#   at -O0 alone; the other two take another ~15% off compile-bound tests). Numbers are the same programs'
-#   (the learning tests assert the same optima); only the machine code is slower.
+# * the suite is compile-bound (tiny worlds and budgets), so programs are compiled for compile speed, not run
+#   speed: LLVM at -O0 without its expensive passes and XLA's older loop emitters (the timings: README).
+#   They are the same programs (the learning tests assert the same optima); only the machine code is slower.
 os.environ["XLA_FLAGS"] = " ".join(
     [os.environ.get("XLA_FLAGS", "")]
     + [flag for flag in ("--xla_cpu_multi_thread_eigen=false", "--xla_backend_optimization_level=0",

@@ -95,7 +95,7 @@ class Pursuit(GridTeamsEnv):
         return wolf, BodyType("sheep", view_range=cfg.sheep_view, speed=cfg.sheep_speed)
 
     # ----- rules ------------------------------------------------------------------
-    def team_rewards(self, world: PursuitState, out: Outcome) -> tuple[Array, Array, dict]:
+    def team_rewards(self, world: PursuitState, bodies: Bodies, out: Outcome) -> tuple[Array, Array, dict]:
         cfg, (w, s) = self.cfg, self.team_slots
         landed = out.target[w] >= 0
         wolf_reward = cfg.attack_penalty * out.attacked[w] + cfg.attack_reward * landed

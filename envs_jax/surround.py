@@ -80,9 +80,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Array, View, build_config, check_int, count_range, draw_count, is_int
-from envs_jax.grid import Bodies, BodyType
-from envs_jax.teams import GridTeamsEnv, Opponent, TeamStep
+from envs_jax.core import Array, View, count_range, draw_count
+from envs_jax.grid import Bodies, BodyType, Outcome
+from envs_jax.teams import GridTeamsEnv, Opponent
 
 EDGE = np.asarray([(0, -1), (-1, 0), (1, 0), (0, 1)], np.int32)  # the four edge neighbours
 DIAGONAL = np.asarray([(-1, -1), (1, -1), (-1, 1), (1, 1)], np.int32)
@@ -112,12 +112,6 @@ class SurroundConfig:
     opponent: str | Opponent = "flee"  # drives the team that does not learn
     learner_team: str = "agents"  # "agents" | "target": the team seen as the agents
 
-    @property
-    def walls(self) -> float:
-        """The largest obstacle count as a fraction of the map (what :class:`GridTeamsEnv` sizes the map by)."""
-        hi = self.n_obstacles if is_int(self.n_obstacles) else self.n_obstacles[1]
-        return hi / self.map_size**2
-
 
 @struct.dataclass
 class SurroundState:
@@ -140,41 +134,32 @@ class Surround(GridTeamsEnv):
     team_names = ("agents", "target")
     int_options = (*GridTeamsEnv.int_options, ("away_every", 1))
 
-    def __init__(self, **overrides: Any):
-        cfg = build_config(SurroundConfig, overrides, self.name)  # the obstacles first: GridTeamsEnv reads cfg.walls
-        check_int("map_size", cfg.map_size, 3)
-        lo, hi = count_range("n_obstacles", cfg.n_obstacles)
+    def max_walls(self, cfg: SurroundConfig) -> int:
+        """The largest obstacle count (checked against the interior)."""
+        hi = count_range("n_obstacles", cfg.n_obstacles)[1]
         if hi >= (cfg.map_size - 2) ** 2:
             raise ValueError(f"n_obstacles={cfg.n_obstacles!r} does not fit the {(cfg.map_size - 2) ** 2} interior"
                              f" cells of map_size={cfg.map_size}")
+        return hi
+
+    def __init__(self, **overrides: Any):
         super().__init__(**overrides)
-        self.obstacle_range = (lo, hi)
+        self.obstacle_range = count_range("n_obstacles", self.cfg.n_obstacles)
         g = self.grid
-        self.interior = (g.height - 2) * (g.width - 2)
-        self.state_shape = (3 * g.n + self.interior,)
+        self.state_shape = (3 * g.n + (g.height - 2) * (g.width - 2),)
 
     def body_types(self, cfg: SurroundConfig) -> tuple[BodyType, BodyType]:
         agent = BodyType("agent", view_range=cfg.agent_view, speed=cfg.agent_speed)
         return agent, BodyType("target", view_range=cfg.target_view, speed=cfg.target_speed)
 
     # ----- episode ------------------------------------------------------------------
-    def init_world(self, key: Array) -> SurroundState:
-        """Draw the counts, the obstacles and the bodies of an episode."""
-        k_n0, k_n1, k_count, k_cells, k_spawn = jax.random.split(key, 5)
-        team_0, team_1 = self.teams
-        g = self.grid
-        n_0 = draw_count(k_n0, *team_0.agent_range)
-        n_1 = n_0 if self.same_counts else draw_count(k_n1, *team_1.agent_range)
-        slots = jnp.arange(g.n)
-        group_0, group_1 = g.groups
-        active = jnp.where(slots < group_0.stop, slots < n_0, slots - group_1.start < n_1)
+    def draw_walls(self, key: Array, m: Array) -> tuple[Array, dict]:
+        """The episode's obstacle count and that many distinct random interior cells made wall."""
+        k_count, k_cells = jax.random.split(key)
         n_obs = draw_count(k_count, *self.obstacle_range)
-        m = jnp.asarray(g.base_map())
-        if self.obstacle_range[1]:
-            m = g.add_walls(m, g.random_cells(k_cells, self.obstacle_range[1], n_obs))
-        m, pos, placed = g.place(k_spawn, m, active)
-        bodies = Bodies(map=m, pos=pos, hp=jnp.asarray(g.tables["max_hp"]), alive=placed)
-        return SurroundState(bodies=bodies, n_agents=n_0, n_target=n_1, n_obstacles=n_obs, t=jnp.zeros((), jnp.int32))
+        if self.n_walls:
+            m = self.grid.add_walls(m, self.grid.random_cells(k_cells, self.n_walls, n_obs))
+        return m, {"n_obstacles": n_obs}
 
     # ----- rules --------------------------------------------------------------------
     def adjacency(self, bodies: Bodies) -> Array:
@@ -190,12 +175,9 @@ class Surround(GridTeamsEnv):
         cells = bodies.map[g.flat(bodies.pos[tg][:, None, :] + EDGE)]  # [m, 4]
         return (cells != g.empty).all(-1) & bodies.alive[tg]
 
-    def transition_teams(self, key: Array, world: SurroundState, actions_0: Array,
-                         actions_1: Array) -> tuple[SurroundState, TeamStep]:
-        """One engine step; the scores read the positions after the moves (rewards are zeroed for slots that did
-        not act). Replaces :meth:`GridTeamsEnv.transition_teams`, whose ``team_rewards`` sees only the old world."""
-        cfg, ag = self.cfg, self.team_slots[0]
-        bodies, _ = self.grid.step(world.bodies, jnp.concatenate([actions_0, actions_1]))
+    def team_rewards(self, world: SurroundState, bodies: Bodies, out: Outcome) -> tuple[Array, Array, dict]:
+        """The scores read the positions after the moves; the away penalty the episode clock before the step."""
+        cfg, (ag, tg) = self.cfg, self.team_slots
         near = self.adjacency(bodies)
         adjacent = near.any(1)
         fined = world.t % cfg.away_every == cfg.away_every - 1  # the 4th, 8th, ... step of the episode
@@ -203,17 +185,13 @@ class Surround(GridTeamsEnv):
         caught = near.sum(0)
         target_reward = cfg.target_penalty * (caught if cfg.target_per_agent else caught > 0)
         acted = world.bodies.alive
-        rewards = tuple(jnp.where(acted[s], r, 0.0).astype(jnp.float32)
-                        for s, r in zip(self.team_slots, (agent_reward, target_reward), strict=True))
-        targets = jnp.maximum(acted[self.team_slots[1]].sum(), 1)
         info = {
             "adjacent": (adjacent & acted[ag]).sum().astype(jnp.int32),
-            "target_score": (rewards[1].sum() / targets).astype(jnp.float32),
+            "target_score": (jnp.where(acted[tg], target_reward, 0.0).sum()
+                             / jnp.maximum(acted[tg].sum(), 1)).astype(jnp.float32),
             "trapped": self.trapped(bodies).sum().astype(jnp.int32),
         }
-        t = world.t + 1
-        step = TeamStep(rewards=rewards, terminated=jnp.asarray(False), truncated=t >= self.max_steps, info=info)
-        return world.replace(bodies=bodies, t=t), step
+        return agent_reward, target_reward, info
 
     def info_spec(self) -> dict:
         return {"adjacent": jnp.zeros((), jnp.int32), "target_score": jnp.zeros((), jnp.float32),

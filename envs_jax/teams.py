@@ -238,9 +238,10 @@ class GridTeamsEnv(TwoTeamEnv):
     """A two-team hunt on a walled square :class:`~envs_jax.grid.Grid`: the first team's bodies attack the second's.
 
     A subclass sets ``config`` (its config dataclass), ``state_type``, ``team_names`` and
-    writes ``body_types(cfg)``, ``team_rewards(world, out)`` and ``observe_team`` (with
-    :meth:`team_view`), plus ``check_config(cfg)`` for its own checks. The config has
-    ``map_size``, ``walls`` (a fraction of the map), ``max_steps``, ``opponent``,
+    writes ``body_types(cfg)``, ``team_rewards(world, bodies, out)`` and ``observe_team`` (with
+    :meth:`team_view`), plus ``check_config(cfg)`` for its own checks and, for walls other than
+    the default random ones, ``max_walls(cfg)`` and ``draw_walls(key, map)``. The config has
+    ``map_size``, ``walls`` (a fraction of the map, read by the default walls), ``max_steps``, ``opponent``,
     ``learner_team``, the first team's slots ``n_max`` and count ``n_<first>``, the second
     team's slots ``n_max_<second>`` and count ``n_<second>`` (None: ``n_max`` slots and as
     many as the first team). The state (``state_type``) has the fields ``bodies``,
@@ -269,12 +270,11 @@ class GridTeamsEnv(TwoTeamEnv):
         range_1 = range_0 if count_1 is None else agent_range(f"n_{second}", count_1, n_second)
         if count_1 is None and range_0[1] > n_second:
             raise ValueError(f"n_{first}={count_0!r} needs as many {second} but {slots_name}={n_second}")
-        if not 0 <= cfg.walls < 1:
-            raise ValueError(f"walls must be a fraction in [0, 1), got {cfg.walls}")
+        self.n_walls = self.max_walls(cfg)
         self.check_config(cfg)
         body_0, body_1 = self.body_types(cfg)
         interior = (cfg.map_size - 2) ** 2
-        need = cfg.n_max * body_0.width**2 + n_second * body_1.width**2 + cfg.walls * cfg.map_size**2
+        need = cfg.n_max * body_0.width**2 + n_second * body_1.width**2 + self.n_walls
         if need > interior / 2:
             raise ValueError(
                 f"map_size={cfg.map_size} too small: bodies and walls need {need:.0f} cells,"
@@ -288,7 +288,6 @@ class GridTeamsEnv(TwoTeamEnv):
         self.obs_scale = 1 / 255
         self.max_steps = cfg.max_steps
         self.pos_extent = float(cfg.map_size - 1)
-        self.n_walls = int(round(cfg.walls * cfg.map_size**2))
         channels = self.grid.channel_names()
         teams = tuple(Team(name, grp.size, (grp.body.view_side, grp.body.view_side, len(channels)),
                            grp.body.num_actions, rng, channels)
@@ -303,9 +302,21 @@ class GridTeamsEnv(TwoTeamEnv):
     def check_config(self, cfg: Any) -> None:
         """The world's own checks of ``cfg`` (after the shared ones, before the bodies are made)."""
 
-    def team_rewards(self, world: Any, out: Outcome) -> tuple[Array, Array, dict]:
-        """Both teams' per-slot rewards and the step's ``info`` from the engine's outcome of a step from ``world``."""
+    def team_rewards(self, world: Any, bodies: Bodies, out: Outcome) -> tuple[Array, Array, dict]:
+        """Both teams' per-slot rewards and the step's ``info`` from a step from ``world`` to ``bodies``, with the
+        engine's ``out``come of it."""
         raise NotImplementedError
+
+    def max_walls(self, cfg: Any) -> int:
+        """The most wall cells ``draw_walls`` adds (checked; what the map is sized by): the ``walls`` fraction."""
+        if not 0 <= cfg.walls < 1:
+            raise ValueError(f"walls must be a fraction in [0, 1), got {cfg.walls}")
+        return int(round(cfg.walls * cfg.map_size**2))
+
+    def draw_walls(self, key: Array, m: Array) -> tuple[Array, dict]:
+        """An episode's map ``m`` with its walls added, and the state fields they add (none): ``n_walls``
+        uniformly random interior cells, duplicates possible."""
+        return self.grid.add_walls(m, self.grid.random_walls(key, self.n_walls)), {}
 
     # --- the shared rules ---------------------------------------------------------
     def init_world(self, key: Array) -> Any:
@@ -318,16 +329,16 @@ class GridTeamsEnv(TwoTeamEnv):
         group_0, group_1 = g.groups
         slots = jnp.arange(g.n)
         active = jnp.where(slots < group_0.stop, slots < n_0, slots - group_1.start < n_1)
-        m = g.add_walls(jnp.asarray(g.base_map()), g.random_walls(k_walls, self.n_walls))
+        m, fields = self.draw_walls(k_walls, jnp.asarray(g.base_map()))
         m, pos, placed = g.place(k_spawn, m, active)  # a body that fits nowhere sits the episode out
         bodies = Bodies(map=m, pos=pos, hp=jnp.asarray(g.tables["max_hp"]), alive=placed)
         counts = {f"n_{team_0.name}": n_0, f"n_{team_1.name}": n_1}
-        return self.state_type(bodies=bodies, **counts, t=jnp.zeros((), jnp.int32))
+        return self.state_type(bodies=bodies, **counts, **fields, t=jnp.zeros((), jnp.int32))
 
     def transition_teams(self, key: Array, world: Any, actions_0: Array, actions_1: Array) -> tuple[Any, TeamStep]:
         """One engine step; rewards (from ``team_rewards``) are zeroed for slots that did not act."""
         bodies, out = self.grid.step(world.bodies, jnp.concatenate([actions_0, actions_1]))
-        *rewards, info = self.team_rewards(world, out)
+        *rewards, info = self.team_rewards(world, bodies, out)
         acted = world.bodies.alive
         rewards = tuple(jnp.where(acted[s], r, 0.0).astype(jnp.float32)
                         for s, r in zip(self.team_slots, rewards, strict=True))

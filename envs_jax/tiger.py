@@ -139,7 +139,7 @@ class Tiger(GridTeamsEnv):
         return tiger, deer
 
     # ----- rules ------------------------------------------------------------------
-    def team_rewards(self, world: TigerState, out: Outcome) -> tuple[Array, Array, dict]:
+    def team_rewards(self, world: TigerState, bodies: Bodies, out: Outcome) -> tuple[Array, Array, dict]:
         cfg, (ti, de) = self.cfg, self.team_slots
         # the pair rule: a tiger's hit counts as joint when its deer took another tiger's attack too
         target = out.target[ti]

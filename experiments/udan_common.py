@@ -29,20 +29,23 @@ def figure_profiles(setting: str, episodes: int, steps: int, fast_episodes: int,
                     smoke_world: Mapping, fast_world: Mapping, fast_note: str) -> dict[str, Profile]:
     """Full (``episodes`` of ``steps`` env-steps per run, 5 seeds), fast (``fast_episodes`` on the world
     changed by ``fast_world``, whose episodes last ``fast_world["max_steps"]``, 2 seeds) and smoke profiles
-    where every algorithm trains on ``setting`` with the same budget (GCTDE-UDAN's fast run: half)."""
+    where every algorithm trains on ``setting`` with the same budget: env-steps, gradient steps per update and,
+    in the full profile, transitions per gradient step (GCTDE-UDAN's fast run: half the env-steps)."""
     full, fast = episodes * steps, fast_episodes * fast_world.get("max_steps", steps)
 
     def value(total: int, **kw) -> dict:
         return dict(total_steps=total, num_envs=8, rollout_len=rollout_len, **kw)
 
     value_full = value(full, target_update=67, grad_steps=4, batch_size=64, eps_steps=full // 5)
+    # GCTDE-UDAN samples whole stored sequences: as many as hold about the baselines' 64 transitions
+    udan_batch = max(1, round(value_full["batch_size"] / rollout_len))
     value_fast = value(fast, target_update=20, learning_starts=8 * rollout_len * 10, eps_steps=fast * 2 // 5)
     every = {a: (setting,) for a in NAMES}
     return {
         "full": Profile(name="full", seeds=5, settings=every, eval_episodes=64, budget_s=4 * 3600, gif_steps=steps,
                         tests=(setting,),
                         learner={**{a: value_full for a in VALUE}, "coma": dict(total_steps=full),
-                                 "udan": dict(value_full, batch_size=8, grad_steps=8)}),
+                                 "udan": dict(value_full, batch_size=udan_batch)}),
         "fast": Profile(name="fast", seeds=2, settings=every, eval_episodes=16, budget_s=300, gif_steps=100,
                         world=dict(fast_world), tests=(setting,), note=f"{FAST_NOTE}: {fast_note}",
                         learner={**{a: value_fast for a in VALUE}, "coma": dict(total_steps=fast),

@@ -50,6 +50,15 @@ group starting with the observer's own, the others in cyclic order]``, as MAgent
 divides by 255 to get MAgent's values. Cells outside the view circle are zero in every
 channel; cells beyond the map are walls. ``Grid.channel_names`` names the channels
 (``wall``, ``own_presence``, ``own_hp``, ``other_presence``, ``other_hp`` for two groups).
+
+**Cell kinds.** A grid may name ``kinds`` of cells that are neither wall nor body (a water
+source, a ball, a hole, a restaurant): ``Bodies.kinds`` is a second flat padded map, one
+code per cell (0 plain, ``i + 1`` the ``i``-th kind), written with ``mark``. Kind cells are
+floor: bodies walk onto them and the id map does not see them. Each kind adds one view
+channel after the groups' (255 where the cell is of that kind), named after the kind, and
+``on_kind`` tells which bodies stand on one. A world changes kinds as its rules say (a ball
+picked up is unmarked). ``region`` masks (``bool [height, width]``) confine ``place`` and
+``random_cells`` to part of the map.
 """
 
 from __future__ import annotations
@@ -178,6 +187,7 @@ class Bodies:
     pos: Array  # [N, 2] int32 (x, y) of the top-left body cell
     hp: Array  # [N] float32
     alive: Array  # [N] bool
+    kinds: Array | None = None  # [Hp * Wp] uint8 cell kind codes, flat and padded (None: a grid without kinds)
 
 
 @struct.dataclass
@@ -198,7 +208,8 @@ class Grid:
     """Static description of a grid world's geometry and bodies; methods are pure.
 
     ``can_attack[g][h]`` says whether group ``g`` may hit group ``h`` (defaults to
-    "every other group"). Every slot may be active at once, so the bodies of all slots
+    "every other group"); ``kinds`` names the cell kinds (module docstring). Every slot may be active at once,
+    so the bodies of all slots
     must fit the interior: a body wider than it, or a total body area above its cell
     count, is a ``ValueError``.
     """
@@ -207,6 +218,7 @@ class Grid:
     width: int
     groups: tuple[Group, ...]
     can_attack: tuple[tuple[bool, ...], ...] | None = None
+    kinds: tuple[str, ...] = ()
     pad: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -227,6 +239,8 @@ class Grid:
         if area > inner_h * inner_w:
             raise ValueError(f"{self.n} bodies cover {area} cells, more than the {inner_h * inner_w} interior cells"
                              f" of a {self.width}x{self.height} map")
+        if len(set(self.kinds)) != len(self.kinds) or len(self.kinds) > 254:
+            raise ValueError(f"cell kinds must be distinct names (at most 254), got {self.kinds!r}")
         if self.can_attack is None:
             n = len(self.groups)
             object.__setattr__(
@@ -321,10 +335,39 @@ class Grid:
         p = self.pad
         return m[: (self.height + 2 * p) * self.stride].reshape(-1, self.stride)[p: p + self.height, p: p + self.width]
 
+    def write(self, m: Array, xy: Array, value: int) -> Array:
+        """Set the cells at ``xy [K, 2]`` of a flat padded map to ``value`` (coordinates outside the map are
+        ignored)."""
+        inside = ((xy >= 0) & (xy < jnp.array([self.width, self.height]))).all(-1)
+        return m.at[jnp.where(inside, self.flat(xy), self.cells)].set(jnp.asarray(value, m.dtype), mode="drop")
+
     def add_walls(self, m: Array, xy: Array) -> Array:
         """Write wall cells at ``xy [K, 2]`` (coordinates outside the map are ignored)."""
-        inside = ((xy >= 0) & (xy < jnp.array([self.width, self.height]))).all(-1)
-        return m.at[jnp.where(inside, self.flat(xy), self.cells)].set(jnp.asarray(self.wall, m.dtype), mode="drop")
+        return self.write(m, xy, self.wall)
+
+    # ----- cell kinds --------------------------------------------------------------
+    def kind(self, name: str) -> int:
+        """The code of cell kind ``name`` in ``Bodies.kinds``."""
+        if name not in self.kinds:
+            raise ValueError(f"unknown cell kind {name!r}; this grid has {self.kinds!r}")
+        return self.kinds.index(name) + 1
+
+    def base_kinds(self) -> np.ndarray | None:
+        """The kind map with no kind cells (numpy constant), or None for a grid without kinds."""
+        return np.zeros(self.cells, np.uint8) if self.kinds else None
+
+    def mark(self, kinds: Array, xy: Array, name: str | None) -> Array:
+        """Make the cells at ``xy [K, 2]`` of kind ``name`` (None: plain again); outside the map is ignored."""
+        return self.write(kinds, xy, 0 if name is None else self.kind(name))
+
+    def kind_cells(self, kinds: Array, name: str) -> Array:
+        """``bool [height, width]``: the cells of kind ``name``."""
+        return self.unpad(kinds) == self.kind(name)
+
+    def on_kind(self, state: Bodies, name: str) -> Array:
+        """``bool [N]``: a live body covers a cell of kind ``name``."""
+        cells = state.kinds[self.body_cells(state.pos)] == self.kind(name)  # [N, w*w]
+        return cells.any(-1) & state.alive
 
     def random_walls(self, key: Array, n_walls: int) -> Array:
         """``n_walls`` uniformly random interior cells (duplicates possible), ``[K, 2]``."""
@@ -332,13 +375,26 @@ class Grid:
         hi = jnp.array([self.width - 1, self.height - 1])
         return jax.random.randint(key, (n_walls, 2), lo, hi, dtype=jnp.int32)
 
-    def random_cells(self, key: Array, k: int, count: Array) -> Array:
+    def random_cells(self, key: Array, k: int, count: Array, region: np.ndarray | None = None) -> Array:
         """``count`` (traced, at most ``k``) distinct uniformly random interior cells, ``[k, 2]``: the first ``count``
-        rows; the others ``(-1, -1)``, off the map (``add_walls`` leaves them out)."""
-        inner = (self.width - 2, self.height - 2)
-        idx = jax.lax.top_k(jax.random.uniform(key, (inner[0] * inner[1],)), k)[1]  # a random order's first k
-        xy = jnp.stack([idx % inner[0], idx // inner[0]], -1).astype(jnp.int32) + 1
-        return jnp.where((jnp.arange(k) < count)[:, None], xy, -1)
+        rows; the others ``(-1, -1)``, off the map (``write`` leaves them out). ``region`` (a static ``bool
+        [height, width]``) limits the draw to its interior cells."""
+        cells = np.argwhere(self.interior(region))[:, ::-1].astype(np.int32)  # (x, y) row-major
+        if k > len(cells):
+            raise ValueError(f"{k} distinct cells asked for, the region has {len(cells)}")
+        idx = jax.lax.top_k(jax.random.uniform(key, (len(cells),)), k)[1]  # a random order's first k
+        return jnp.where((jnp.arange(k) < count)[:, None], jnp.asarray(cells)[idx], -1)
+
+    def interior(self, region: np.ndarray | None = None) -> np.ndarray:
+        """``bool [height, width]``: the interior cells (inside the border), within ``region`` if given."""
+        inner = np.zeros((self.height, self.width), bool)
+        inner[1:-1, 1:-1] = True
+        if region is None:
+            return inner
+        region = np.asarray(region, bool)
+        if region.shape != inner.shape:
+            raise ValueError(f"region of shape {region.shape}, the map is {inner.shape}")
+        return inner & region
 
     def cells_of(self, pos: Array) -> Array:
         """Flat map index of every body cell, ``[K]`` (``tables["owner"]`` gives the slot)."""
@@ -443,8 +499,8 @@ class Grid:
         m = m.at[clear].set(jnp.asarray(self.empty, m.dtype), mode="drop")
         return m, won
 
-    def place(self, key: Array, m: Array, active: Array,
-              max_rounds: int = SPAWN_ROUNDS) -> tuple[Array, Array, Array]:
+    def place(self, key: Array, m: Array, active: Array, max_rounds: int = SPAWN_ROUNDS,
+              region: np.ndarray | None = None) -> tuple[Array, Array, Array]:
         """Place the ``active`` bodies on random free cells without overlap; always ends.
 
         Up to ``max_rounds`` (a static int) rounds of parallel rejection sampling: every
@@ -455,10 +511,19 @@ class Grid:
         in ``m``, ``pos = (0, 0)``, ``placed`` false); a 1x1 body fits while a free cell is
         left. A spawn that ends within the rounds draws nothing more.
         Returns ``(map with bodies, pos, placed)``; inactive slots get ``pos = (0, 0)`` and
-        ``placed`` false, so ``(active & ~placed).sum()`` counts the bodies left out.
+        ``placed`` false, so ``(active & ~placed).sum()`` counts the bodies left out. With ``region``
+        (a static ``bool [height, width]``) bodies are placed inside it only.
         """
         if not isinstance(max_rounds, int) or isinstance(max_rounds, bool) or max_rounds < 0:
             raise ValueError(f"max_rounds must be an int >= 0, got {max_rounds!r}")
+        if region is not None:  # the cells outside read as wall while placing, then are restored
+            outside = np.ones((self.height + 2 * self.pad + self._void_rows, self.stride), bool)
+            p = self.pad
+            outside[p: p + self.height, p: p + self.width] = ~self.interior(region)
+            outside = jnp.asarray(outside.reshape(-1))
+            placed_map, pos, placed = self.place(key, jnp.where(outside, jnp.asarray(self.wall, m.dtype), m), active,
+                                                 max_rounds)
+            return jnp.where(outside, m, placed_map), pos, placed
         width = jnp.asarray(self.tables["width"])
         span = jnp.stack([self.width - 1 - width, self.height - 1 - width], -1)
 
@@ -557,7 +622,7 @@ class Grid:
 
         out = Outcome(attacked=is_att, target=target, hits=hits, killed=killed, kills=kills,
                       moved=won, blocked=mover & ~won)
-        return Bodies(map=m, pos=pos, hp=hp, alive=alive), out
+        return Bodies(map=m, pos=pos, hp=hp, alive=alive, kinds=state.kinds), out
 
     def hp_is_constant(self, gi: int) -> bool:
         """True when group ``gi``'s hp can never change (so its hp channel is static)."""
@@ -589,7 +654,7 @@ class Grid:
         # a table maps each cell code to its channels (a gather is the fastest way on CPU)
         see = circle.reshape(-1)
         ids = jnp.where(see, ids, jnp.asarray(self.empty, ids.dtype))
-        table = np.zeros((self.n + 2, self.n_channels()), np.uint8)
+        table = np.zeros((self.n + 2, 1 + 2 * len(self.groups)), np.uint8)  # the kinds come after
         table[self.wall, 0] = 255
         k = len(self.groups)
         dynamic = []
@@ -604,18 +669,24 @@ class Grid:
             for h, ch in dynamic:
                 table = table.at[h.start: h.stop, ch].set(hp255[h.start: h.stop])
         obs = table.at[ids].get(mode="promise_in_bounds")
-        return obs.reshape(g.size, side, side, table.shape[1])
+        if self.kinds:
+            krows = state.kinds.reshape(-1, self.stride)
+            codes = jax.vmap(lambda t: jax.lax.dynamic_slice(krows, (t[1], t[0]), (side, side)))(top)
+            codes = jnp.where(see, codes.reshape(g.size, -1), 0)
+            kinds = jnp.arange(1, len(self.kinds) + 1, dtype=codes.dtype)
+            obs = jnp.concatenate([obs, jnp.where(codes[..., None] == kinds, 255, 0).astype(jnp.uint8)], -1)
+        return obs.reshape(g.size, side, side, self.n_channels())
 
     def n_channels(self) -> int:
-        return 1 + 2 * len(self.groups)
+        return 1 + 2 * len(self.groups) + len(self.kinds)
 
     def channel_names(self) -> tuple[str, ...]:
         """Names of the view's channels: ``wall``, then ``own_presence``, ``own_hp`` and the other
         groups' ``other_presence``, ``other_hp`` (``other1_...``, ``other2_...`` in cyclic order with
-        more than two groups)."""
+        more than two groups), then one per cell kind, named after it."""
         k = len(self.groups)
         teams = ["own"] + (["other"] if k == 2 else [f"other{off}" for off in range(1, k)])
-        return ("wall", *(f"{t}_{what}" for t in teams for what in ("presence", "hp")))
+        return ("wall", *(f"{t}_{what}" for t in teams for what in ("presence", "hp")), *self.kinds)
 
     # ----- line detection ----------------------------------------------------------
     def in_a_line(self, state: Bodies, gi: int) -> Array:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from envs_jax.core import Env
+from envs_jax.find_water import FindWater
 from envs_jax.goal import Goal
 from envs_jax.matrix import MatrixGame, TwoStepGame
 from envs_jax.pursuit import Pursuit
@@ -24,6 +25,7 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "tiger": Tiger,
     "queue": Queue,
     "surround": Surround,
+    "find_water": FindWater,
 }
 
 

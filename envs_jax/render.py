@@ -1,9 +1,10 @@
 """Pictures and GIFs of the grid worlds.
 
 :func:`frame` draws any grid-world state as an RGB image from the engine's id map: walls dark grey,
-empty cells light, every live body a filled square of its ``width`` cells in its group's colour (group 0,
-the wolves, red; group 1, the sheep, blue; further groups further colours), each body outlined so that
-touching bodies stay apart. Dead and inactive slots are not drawn. :func:`rollout` plays an episode under
+empty cells light, cells of the grid's kinds (water, balls, ...) pale tints of their own, every live
+body a filled square of its ``width`` cells in its group's colour (group 0, the wolves, red; group 1,
+the sheep, blue; further groups further colours), each body outlined so that touching bodies stay
+apart. Dead and inactive slots are not drawn. :func:`rollout` plays an episode under
 ``jax.jit`` (random legal actions by default) and :func:`save_gif` writes the frames with pillow.
 
     python -m envs_jax.render pursuit --out pursuit.gif [--steps 100] [--seed 0] [--cell 4] [--set n_wolves=20]
@@ -40,7 +41,21 @@ PALETTE = (
     (200, 60, 150),
     (140, 100, 50),
 )
+KIND_PALETTE = (
+    (150, 205, 240),  # kind 0 (water in find-water): pale blue
+    (245, 215, 120),
+    (170, 225, 160),
+    (235, 170, 200),
+)
 _EDGE = 0.55  # brightness of a body's outline relative to its fill
+
+
+def kind_colour(i: int) -> tuple[int, int, int]:
+    """Colour of the cells of kind ``i``: the fixed palette, then pale spread hues."""
+    if i < len(KIND_PALETTE):
+        return KIND_PALETTE[i]
+    h = (i * 0.618033988749895 + 0.3) % 1.0
+    return tuple(int(round(255 * c)) for c in colorsys.hsv_to_rgb(h, 0.3, 0.95))
 
 
 def group_colour(i: int) -> tuple[int, int, int]:
@@ -95,7 +110,13 @@ def frame(env: Any, state: Any, cell: int = 6, outline: bool = True) -> np.ndarr
     lut = _lut(g, alive)
     h, w = m.shape
     img = np.empty((h, cell, w, cell, 3), np.uint8)
-    img[...] = lut[m][:, None, :, None, :]
+    rgb = lut[m]
+    if g.kinds and b.kinds is not None:
+        codes = g.unpad(np.asarray(b.kinds)).astype(np.int64)
+        kind_lut = np.asarray([EMPTY, *(kind_colour(i) for i in range(len(g.kinds)))], np.uint8)
+        floor = (m == g.empty) | ((m < g.n) & ~alive[np.minimum(m, g.n - 1)])
+        rgb = np.where((floor & (codes > 0))[..., None], kind_lut[codes], rgb)
+    img[...] = rgb[:, None, :, None, :]
     if outline and cell >= 3:
         body = (m < g.n) & alive[np.minimum(m, g.n - 1)]
         ids = np.where(body, m, -1)

@@ -661,3 +661,53 @@ def test_random_cells_are_a_traced_count_of_distinct_interior_cells(codes):
         assert walls[1:-1, 1:-1].sum() == count  # the rows off the map add no wall
     every = np.concatenate([np.asarray(draw(jax.random.PRNGKey(s), 8)) for s in range(40)])
     assert len({tuple(c) for c in every}) == (grid.width - 2) * (grid.height - 2)  # every interior cell is drawn
+
+
+# ----------------------------------------------------------------------------- cell kinds and regions
+WADER = BodyType("wader", view_range=1)
+POOL = Grid(8, 8, (Group(WADER, 0, 2), Group(BodyType("wide", width=2), 2, 1)), kinds=("water", "ball"))
+
+
+def test_kind_cells_are_floor_with_their_own_view_channel(jit_step, make_bodies, actions):
+    kinds = POOL.mark(jnp.asarray(POOL.base_kinds()), jnp.asarray([[3, 3], [5, 5]]), "water")
+    kinds = POOL.mark(kinds, jnp.asarray([[2, 5], [-1, -1]]), "ball")  # off-map rows are left out
+    b = make_bodies(POOL, {0: (3, 2), 1: (1, 1), 2: (4, 4)}).replace(kinds=kinds)
+    assert POOL.channel_names()[-2:] == ("water", "ball") and POOL.n_channels() == 7
+    assert np.asarray(POOL.kind_cells(kinds, "water")).sum() == 2 and POOL.kind("ball") == 2
+    assert np.asarray(POOL.on_kind(b, "water")).tolist() == [False, False, True]  # the 2x2 body covers (5, 5)
+    nb, out = run(jit_step, POOL, b, actions(POOL, {0: DOWN}))  # onto the water: a move like any other
+    assert xy(nb, 0) == (3, 3) and out.moved[0] and np.asarray(nb.kinds).tolist() == np.asarray(kinds).tolist()
+    assert np.asarray(POOL.on_kind(nb, "water")).tolist() == [True, False, True]
+    assert not np.asarray(POOL.on_kind(nb.replace(alive=jnp.asarray([False, True, True])), "water"))[0]
+    view = np.asarray(POOL.view(nb, 0))  # 3 x 3 circle: the four neighbours and the eye
+    water, ball = view[..., 5], view[..., 6]
+    assert water[0, 1, 1] == 255 and water[0].sum() == 255  # its own cell; (5, 5) is outside its view
+    assert ball.sum() == 0 and (view[1, ..., 5:] == 0).all()
+    cleared = POOL.mark(kinds, jnp.asarray([[3, 3]]), None)
+    assert np.asarray(POOL.kind_cells(cleared, "water")).sum() == 1
+
+
+def test_kind_names_are_checked():
+    with pytest.raises(ValueError, match="distinct"):
+        Grid(8, 8, (Group(WADER, 0, 1),), kinds=("water", "water"))
+    with pytest.raises(ValueError, match="unknown cell kind 'hole'"):
+        POOL.kind("hole")
+    assert DUEL.base_kinds() is None and DUEL.n_channels() == 5
+
+
+def test_place_and_random_cells_keep_to_a_region(codes):
+    grid = Grid(9, 9, (Group(WADER, 0, 6),))
+    top = np.zeros((9, 9), bool)
+    top[:3] = True  # interior rows 1-2: 14 cells
+    place = jax.jit(lambda k: grid.place(k, jnp.asarray(grid.base_map()), jnp.ones(6, bool), region=top))
+    draw = jax.jit(lambda k: grid.random_cells(k, 5, 5, region=~top))
+    for s in range(20):
+        m, pos, placed = place(jax.random.PRNGKey(s))
+        assert np.asarray(placed).all() and (np.asarray(pos)[:, 1] <= 2).all()
+        c = codes(grid, m)
+        assert (c[3:-1, 1:-1] == grid.empty).all() and (c[0] == grid.wall).all()  # the rest of the map as it was
+        assert sorted(c[1:3, 1:-1].reshape(-1).tolist()).count(grid.empty) == 14 - 6
+        cells = np.asarray(draw(jax.random.PRNGKey(s)))
+        assert (cells[:, 1] >= 3).all() and len({tuple(x) for x in cells}) == 5
+    with pytest.raises(ValueError, match="the region has 14"):
+        grid.random_cells(jax.random.PRNGKey(0), 15, 3, region=top)

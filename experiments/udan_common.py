@@ -1,12 +1,16 @@
-"""What the GCTDE-UDAN paper's experiments share: its five algorithms, the smoke budgets, and Fig. 5's
+"""What the GCTDE-UDAN paper's experiments share: its five algorithms, the smoke budgets, Fig. 5's
 declaration (one training setting for every algorithm, the training curves as the figure, the greedy
-policy's return as the table, the paper's words beside ours). Not an experiment itself (no ``EXPERIMENT``)."""
+policy's return as the table, the paper's words beside ours) and the physical experiments' (Tables V and
+VI: baselines on 3 agents, GCTDE-UDAN on every count, all tested on every agent count x obstacle count
+cell). Not an experiment itself (no ``EXPERIMENT``)."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 
-from jaxmarl_lab.experiment import Algo, Experiment, Profile, TableSpec, Test, count_settings
+import numpy as np
+
+from jaxmarl_lab.experiment import Algo, CellTable, Experiment, Profile, TableSpec, Test, count_settings
 
 ALGOS = (Algo("dqn", "DQN", "tab:blue"), Algo("vdn", "VDN", "tab:orange"), Algo("qmix", "QMIX", "tab:green"),
          Algo("coma", "COMA", "tab:purple"), Algo("udan", "GCTDE-UDAN", "tab:red", emphasis=True))
@@ -25,13 +29,16 @@ SMOKE_NOTE = "a tiny world and budget that check the pipeline; its numbers mean 
 FAST_NOTE = "a first look at a few hundred episodes, not the paper's budget"
 
 
-def figure_profiles(setting: str, episodes: int, steps: int, fast_episodes: int, rollout_len: int,
-                    smoke_world: Mapping, fast_world: Mapping, fast_note: str) -> dict[str, Profile]:
+def figure_profiles(settings: Mapping[str, tuple[str, ...]], tests: tuple[str, ...], episodes: int, steps: int,
+                    fast_episodes: int, rollout_len: int, smoke_world: Mapping, fast_world: Mapping, fast_note: str,
+                    eval_episodes: tuple[int, int, int] = (64, 16, 2)) -> dict[str, Profile]:
     """Full (``episodes`` of ``steps`` env-steps per run, 5 seeds), fast (``fast_episodes`` on the world
-    changed by ``fast_world``, whose episodes last ``fast_world["max_steps"]``, 2 seeds) and smoke profiles
-    where every algorithm trains on ``setting`` with the same budget: env-steps, gradient steps per update and,
-    in the full profile, transitions per gradient step (GCTDE-UDAN's fast run: half the env-steps)."""
+    changed by ``fast_world``, whose episodes last ``fast_world.get("max_steps", steps)``, 2 seeds) and smoke
+    profiles where every algorithm trains on its ``settings`` with the same budget: env-steps, gradient steps
+    per update and, in the full profile, transitions per gradient step (GCTDE-UDAN's fast run: half the
+    env-steps); every model plays the ``tests`` on ``eval_episodes`` (full, fast, smoke) episodes each."""
     full, fast = episodes * steps, fast_episodes * fast_world.get("max_steps", steps)
+    every = dict(settings)
 
     def value(total: int, **kw) -> dict:
         return dict(total_steps=total, num_envs=8, rollout_len=rollout_len, **kw)
@@ -40,18 +47,17 @@ def figure_profiles(setting: str, episodes: int, steps: int, fast_episodes: int,
     # GCTDE-UDAN samples whole stored sequences: as many as hold about the baselines' 64 transitions
     udan_batch = max(1, round(value_full["batch_size"] / rollout_len))
     value_fast = value(fast, target_update=20, learning_starts=8 * rollout_len * 10, eps_steps=fast * 2 // 5)
-    every = {a: (setting,) for a in NAMES}
     return {
-        "full": Profile(name="full", seeds=5, settings=every, eval_episodes=64, budget_s=4 * 3600, gif_steps=steps,
-                        tests=(setting,),
+        "full": Profile(name="full", seeds=5, settings=every, eval_episodes=eval_episodes[0], budget_s=4 * 3600,
+                        gif_steps=steps, tests=tests,
                         learner={**{a: value_full for a in VALUE}, "coma": dict(total_steps=full),
                                  "udan": dict(value_full, batch_size=udan_batch)}),
-        "fast": Profile(name="fast", seeds=2, settings=every, eval_episodes=16, budget_s=300, gif_steps=100,
-                        world=dict(fast_world), tests=(setting,), note=f"{FAST_NOTE}: {fast_note}",
+        "fast": Profile(name="fast", seeds=2, settings=every, eval_episodes=eval_episodes[1], budget_s=300,
+                        gif_steps=100, world=dict(fast_world), tests=tests, note=f"{FAST_NOTE}: {fast_note}",
                         learner={**{a: value_fast for a in VALUE}, "coma": dict(total_steps=fast),
                                  "udan": dict(value_fast, batch_size=8, grad_steps=4, total_steps=fast // 2)}),
-        "smoke": Profile(name="smoke", seeds=2, settings=every, eval_episodes=2, budget_s=60, gif_steps=10,
-                         world=dict(smoke_world), tests=(setting,), fast_compile=True, learner=SMOKE_LEARNERS,
+        "smoke": Profile(name="smoke", seeds=2, settings=every, eval_episodes=eval_episodes[2], budget_s=60,
+                         gif_steps=10, world=dict(smoke_world), tests=tests, fast_compile=True, learner=SMOKE_LEARNERS,
                          note=SMOKE_NOTE),
     }
 
@@ -74,3 +80,38 @@ def figure_experiment(*, name: str, figure: str, world: str, option: str, settin
             observations=observations),
         profiles=profiles, setting_world=count_settings(option, n_max, unit), unit=f"{unit}s",
         metric=f"average per-{unit} episode reward", gif=f"{world}.gif", choices=choices)
+
+
+PHYSICAL = tuple(a for a in ALGOS if a.name != "coma")  # Figs. 7-8 compare UDAN with QMIX, VDN and DQN
+BASELINE_AGENTS = "3"  # the physical experiments' baselines train with 3 agents
+
+
+def cells_experiment(*, name: str, table: str, world: str, label: str, agents: tuple[int, int],
+                     obstacles: tuple[int, int], seed: int, profiles: Mapping[str, Profile],
+                     paper: Mapping[tuple[int, int], float], observations: tuple[str, ...],
+                     choices: tuple[str, ...], caption: str) -> Experiment:
+    """A physical experiment of the GCTDE-UDAN paper: DQN, VDN and QMIX on 3 agents, GCTDE-UDAN on
+    ``agents`` (a range drawn per episode), all on ``agents[1]`` slots, tested on episodes drawn with every
+    agent count in ``agents`` and obstacle count in ``obstacles`` and reported per cell (the paper's table
+    ``table``: rows obstacles, columns agents; ``paper`` its GCTDE-UDAN numbers by (obstacles, agents)); ``label``
+    names the world in titles."""
+    n_max = agents[1]
+    udan = f"{agents[0]}-{agents[1]}"
+    cells = Test("cells", {"n_agents": agents, "n_obstacles": obstacles, "n_max": n_max}, seed=seed,
+                 cells=("n_agents", "n_obstacles"))
+    return Experiment(
+        name=name, title=f"{table}, GCTDE-UDAN on {label}", world_name=world, algos=PHYSICAL, tests=(cells,),
+        table=TableSpec(
+            title=f"{table} (all cells): average per-agent episode reward, {label} ({udan} agents, "
+                  f"{obstacles[0]}-{obstacles[1]} obstacles)",
+            test="cells", columns=(BASELINE_AGENTS, udan),
+            paper={**{a: {BASELINE_AGENTS: "below GCTDE-UDAN (no numbers)"} for a in VALUE},
+                   "udan": {udan: round(float(np.mean(list(paper.values()))), 2)}},
+            caption=f"Columns: the training agent count (baselines) or range (GCTDE-UDAN). Paper: the mean of "
+                    f"the legible cells of its {table}; it gives the baselines as bars only.",
+            observations=observations),
+        cell_tables=(CellTable(name="score", title=f"{table}: average agent score by obstacles and agents",
+                               test="cells", rows="n_obstacles", columns="n_agents", paper={"udan": dict(paper)},
+                               caption=caption, observations=observations),),
+        profiles=profiles, setting_world=count_settings("n_agents", n_max), unit="agents",
+        metric="average per-agent episode reward", gif=f"{world}.gif", choices=choices)

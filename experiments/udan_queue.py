@@ -14,7 +14,7 @@ table's paper column.
 
 from __future__ import annotations
 
-from experiments.udan_common import figure_experiment, figure_profiles
+from experiments.udan_common import NAMES, figure_experiment, figure_profiles
 
 SETTING = "3-5"
 CHOICES = (
@@ -26,7 +26,8 @@ CHOICES = (
 EXPERIMENT = figure_experiment(
     name="queue", figure="5(b)", world="queue", option="n_agents", setting=SETTING, n_max=5, unit="agent",
     seed=20_000,
-    profiles=figure_profiles(SETTING, episodes=5_000, steps=300, fast_episodes=2_000, rollout_len=30,
+    profiles=figure_profiles({a: (SETTING,) for a in NAMES}, (SETTING,), episodes=5_000, steps=300,
+                             fast_episodes=2_000, rollout_len=30,
                              smoke_world=dict(map_size=12, max_steps=25), fast_world=dict(map_size=7, max_steps=50),
                              fast_note="a 7 x 7 map and 50-step episodes (on the paper's 30 x 30 map random agents "
                                        "never stand in one line, so there is nothing to learn from in minutes)"),

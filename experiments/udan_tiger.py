@@ -14,7 +14,7 @@ figure, only what it shows: its words stand in the table's paper column.
 
 from __future__ import annotations
 
-from experiments.udan_common import figure_experiment, figure_profiles
+from experiments.udan_common import NAMES, figure_experiment, figure_profiles
 
 SETTING = "8-20"
 CHOICES = (
@@ -27,7 +27,8 @@ CHOICES = (
 EXPERIMENT = figure_experiment(
     name="tiger", figure="5(c)", world="tiger", option="n_tigers", setting=SETTING, n_max=20, unit="tiger",
     seed=30_000,
-    profiles=figure_profiles(SETTING, episodes=3_500, steps=200, fast_episodes=1_200, rollout_len=25,
+    profiles=figure_profiles({a: (SETTING,) for a in NAMES}, (SETTING,), episodes=3_500, steps=200,
+                             fast_episodes=1_200, rollout_len=25,
                              smoke_world=dict(map_size=20, max_steps=25), fast_world=dict(map_size=12, max_steps=50),
                              fast_note="a 12 x 12 map and 50-step episodes (on the paper's 50 x 50 map random tigers "
                                        "make a joint hit about once in 12,000 steps)"),

@@ -68,6 +68,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 # the paper's other MAgent-style worlds (Fig. 5(b), 5(c)) start from pursuit's settings: MLP torsos, the same
 # update schedule; their experiments set the budgets
 PRESETS["queue"] = PRESETS["tiger"] = PRESETS["pursuit"]
+# the physical experiments (Surrounded, Find-water): the same, with GCTDE-UDAN's attention within the agents' view (3)
+PRESETS["surround"] = PRESETS["find_water"] = {**PRESETS["pursuit"],
+                                                "udan": dict(PRESETS["pursuit"]["udan"], attn_radius=3)}
 
 _CONSTANTS = {"true": True, "false": False, "none": None}
 

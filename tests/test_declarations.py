@@ -44,6 +44,19 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
     assert len(curves) > 1
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["choices"] == list(exp.choices)
+    for c in exp.cell_tables:  # a test split into cells: cells.csv, the tables, a heat map and the bars
+        assert c.title in table and (tmp_path / f"heatmap_{c.name}.png").stat().st_size > 0
+        assert (tmp_path / f"bars_{c.name}.png").stat().st_size > 0
+        cells = list(csv.DictReader((tmp_path / "cells.csv").open()))
+        fields = exp.test(c.test).cells
+        assert cells and set(fields) <= set(cells[0]) and {r["algo"] for r in cells} == {algo}
+        whole = {(r["seed"], r["test"]): float(r["return"]) for r in rows}
+        for seed in {r["seed"] for r in cells}:  # the cells partition the test's episodes
+            mine = [r for r in cells if r["seed"] == seed and r["test"] == c.test]
+            n = sum(int(r["episodes"]) for r in mine)
+            assert n == smoke.eval_episodes
+            assert math.isclose(sum(float(r["return"]) * int(r["episodes"]) for r in mine) / n,
+                                whole[(seed, c.test)], rel_tol=1e-5, abs_tol=1e-6)
 
 
 @pytest.mark.parametrize("name", sorted(registry.experiments()))

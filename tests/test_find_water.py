@@ -150,3 +150,17 @@ def test_frames_draw_the_water(env, make_bodies):
     img = frame(env, craft(env, make_bodies, {0: (4, 6)}, [(4, 7), (5, 7)]), cell=4)
     assert img[7 * 4 + 1, 4 * 4 + 1].tolist() == list(KIND_PALETTE[0]) == img[7 * 4 + 1, 5 * 4 + 1].tolist()
     assert img[8 * 4 + 1, 4 * 4 + 1].tolist() == list(EMPTY)
+
+
+def test_episode_draws_are_the_counts_of_the_evaluated_episodes():
+    """``episode_draws`` reads the counts of the very episodes ``greedy_returns`` plays from a key."""
+    from envs_jax.wrappers import AutoReset, EpisodeStats
+    from jaxmarl_lab.learners.evaluate import episode_draws
+
+    env = make("find_water")
+    key = jax.random.key(5)
+    draws = episode_draws(env, key, 64, ("n_agents", "n_obstacles"))
+    states, ts = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, 64))
+    assert np.asarray(draws["n_agents"]).tolist() == np.asarray(ts.active.sum(1)).tolist()
+    assert np.asarray(draws["n_obstacles"]).tolist() == np.asarray(states.inner.n_obstacles).tolist()
+    assert len(set(np.asarray(draws["n_obstacles"]).tolist())) > 5

@@ -11,7 +11,17 @@ and GIF programs), :mod:`.store` (the resumable run store), :mod:`.outputs` (tab
 
 from jaxmarl_lab.experiment.engine import Options, execute, plan_runs, reevaluate
 from jaxmarl_lab.experiment.registry import experiments, get
-from jaxmarl_lab.experiment.spec import Algo, Experiment, Profile, TableSpec, Test, Variant, count_settings, parse_count
+from jaxmarl_lab.experiment.spec import (
+                                         Algo,
+                                         CellTable,
+                                         Experiment,
+                                         Profile,
+                                         TableSpec,
+                                         Test,
+                                         Variant,
+                                         count_settings,
+                                         parse_count,
+)
 
-__all__ = ["Algo", "Experiment", "Options", "Profile", "TableSpec", "Test", "Variant", "count_settings", "execute",
-           "experiments", "get", "parse_count", "plan_runs", "reevaluate"]
+__all__ = ["Algo", "CellTable", "Experiment", "Options", "Profile", "TableSpec", "Test", "Variant", "count_settings",
+           "execute", "experiments", "get", "parse_count", "plan_runs", "reevaluate"]

@@ -62,7 +62,7 @@ from jaxmarl_lab.experiment.store import (
     save_run,
 )
 from jaxmarl_lab.learners import algorithms, config_class, make_train
-from jaxmarl_lab.learners.evaluate import default_cap
+from jaxmarl_lab.learners.evaluate import default_cap, episode_draws
 
 __all__ = ["Options", "execute", "plan_runs", "reevaluate"]
 
@@ -274,6 +274,26 @@ def eval_targets(exp: Experiment, r: Run, profile: Profile) -> list[tuple[str, A
     return out
 
 
+def test_rows(exp: Experiment, r: Run, test: str, ret: np.ndarray, env: Any, episodes: int) -> list[dict]:
+    """``results`` rows of a run's seeds on ``test`` from the evaluation's returns: ``[seeds]``, or for a
+    test with cells ``[seeds, episodes]``, whose rows are the test's means plus one per seed and cell
+    (``"cell": {field: value}``, ``episodes``: that cell's episodes), the cells read from the episodes' draws."""
+    ret = np.asarray(ret)
+    spec = exp.test(test)
+    if not spec.cells:
+        return seed_rows(r.algo, r.train, test, ret, env.n_max, episodes)
+    rows = seed_rows(r.algo, r.train, test, ret.mean(1), env.n_max, episodes)
+    draws = {k: np.asarray(v) for k, v in episode_draws(env, jax.random.key(spec.seed), episodes, spec.cells).items()}
+    keys = np.stack([draws[f] for f in spec.cells], -1)
+    for cell in sorted({tuple(int(v) for v in k) for k in keys}):
+        inside = (keys == cell).all(-1)
+        where = dict(zip(spec.cells, cell, strict=True))
+        for sd, per_seed in enumerate(ret[:, inside].mean(1)):
+            rows.append({"algo": r.algo, "train": r.train, "seed": sd, "test": test, "return": float(per_seed),
+                         "n_max": env.n_max, "episodes": int(inside.sum()), "cell": where})
+    return rows
+
+
 def _shape_skip(r: Run, test: str, env: Any) -> dict:
     return {"algo": r.algo, "train": r.train, "test": test,
             "why": f"parameter shapes depend on the number of slots ({r.env.n_max} -> {env.n_max})"}
@@ -299,7 +319,7 @@ def _eval_jobs(exp: Experiment, runs: list[Run], profile: Profile, episodes: int
                     r.skipped.append(_shape_skip(r, test, env))
                 continue
             try:
-                fn, args = eval_program(trainer, env, episodes, members[0].seeds)
+                fn, args = eval_program(trainer, env, episodes, members[0].seeds, bool(exp.test(test).cells))
                 future = compiler.submit(fn, *args)
             except Exception as err:
                 for r in members:
@@ -325,7 +345,7 @@ def evaluate_run(exp: Experiment, r: Run, jobs: dict[tuple[str, int, str], dict]
             ret, t_eval = run_eval(job["compiled"], r.params, exp.test(test).seed)
         r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": job["env"].n_max,
                         "models": len(ret), "compile_s": job["compile_s"] / job.get("users", 1), "eval_s": t_eval})
-        r.results.extend(seed_rows(r.algo, r.train, test, ret, job["env"].n_max, episodes))
+        r.results.extend(test_rows(exp, r, test, ret, job["env"], episodes))
 
 
 def _params(r: Run, store: Path) -> Any:
@@ -346,8 +366,8 @@ def add_variants(exp: Experiment, r: Run, profile: Profile, episodes: int, store
         env = test_world(exp, r, profile, v.test)
         with console.status(f"evaluating {r.label} on test {v.name} ..."):
             ret, _ = evaluate(make_train(cfg, env), _params(r, store), env, episodes, exp.test(v.test).seed,
-                              profile.fast_compile)
-        r.results.extend(seed_rows(r.algo, r.train, v.name, ret, env.n_max, episodes))
+                              profile.fast_compile, bool(exp.test(v.test).cells))
+        r.results.extend(test_rows(exp, r, v.name, ret, env, episodes))
 
 
 def retest_run(exp: Experiment, r: Run, profile: Profile, episodes: int, store: Path, console: Console) -> None:
@@ -362,9 +382,10 @@ def retest_run(exp: Experiment, r: Run, profile: Profile, episodes: int, store: 
             r.skipped.append(_shape_skip(r, test, env))
             continue
         with console.status(f"evaluating {r.label} again on test {test} ({episodes} episodes) ..."):
-            ret, tm = evaluate(trainer, params, env, episodes, exp.test(test).seed, profile.fast_compile)
+            ret, tm = evaluate(trainer, params, env, episodes, exp.test(test).seed, profile.fast_compile,
+                               bool(exp.test(test).cells))
         r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": env.n_max, "models": len(ret), **tm})
-        r.results.extend(seed_rows(r.algo, r.train, test, ret, env.n_max, episodes))
+        r.results.extend(test_rows(exp, r, test, ret, env, episodes))
     add_variants(exp, r, profile, episodes, store, console)
     t["eval_compile_s"] = sum(e["compile_s"] for e in r.evals)
     t["compile_wall_s"] = train_compile + t["eval_compile_s"]
@@ -773,9 +794,12 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
     order = [(exp.algo_names.index(row["algo"]), test_order.index(row["test"]), k, row["seed"], row)
              for k, r in enumerate(runs) if r.status == "done" for row in r.results]
     results = [o[-1] for o in sorted(order, key=lambda o: o[:4])]
+    cells = [row for row in results if "cell" in row]  # a test's cells (cells.csv, the cell tables)
+    results = [row for row in results if "cell" not in row]
     evals = [e for r in runs if r.status == "done" for e in r.evals]
     skipped = [x for r in runs for x in r.skipped]
-    n_new = sum(len(r.results) for r in runs if r.status == "done" and (r.retest or not r.reused))
+    n_new = sum(len([x for x in r.results if "cell" not in x]) for r in runs
+                if r.status == "done" and (r.retest or not r.reused))
     con.print(f"evaluated {n_new} (model, test) pairs in {hms(t_eval)}"
               + (f"; {len(results) - n_new} reused" if len(results) > n_new else ""))
     gen_rows = _print_tables(exp, con, runs, results, profile)
@@ -783,7 +807,11 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
     # ---- files
     done = [r for r in runs if r.status == "done"]
     (out / "results.csv").write_text(outputs.results_csv(results))
-    (out / "table.md").write_text(outputs.table_markdown(exp, runs, results, profile, episodes))
+    (out / "table.md").write_text(outputs.table_markdown(exp, runs, results, profile, episodes)
+                                  + outputs.cell_markdown(exp, cells, profile))
+    if cells:
+        (out / "cells.csv").write_text(outputs.cells_csv(exp, cells))
+        outputs.plot_cells(out, exp, cells, profile)
     steps = episode_steps(runs[0].env) if runs else 1
     outputs.write_curves(out, exp, runs, profile, steps)
     gif = _gif(exp, con, runs, results, profile, out, store) if opts.gif else None

@@ -17,11 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from jaxmarl_lab.experiment.spec import Experiment, Profile
+from jaxmarl_lab.experiment.spec import CellTable, Experiment, Profile
 from jaxmarl_lab.experiment.store import Run
 
-__all__ = ["CURVES_HEAD", "RESULT_COLUMNS", "console_rows", "curve_rows", "generalisation_rows", "results_csv",
-           "seeds_text", "summary", "table_markdown", "table_rows", "variant_rows", "versions", "write_curves"]
+__all__ = ["CURVES_HEAD", "RESULT_COLUMNS", "cell_markdown", "cells_csv", "ci95", "console_rows", "curve_rows",
+           "generalisation_rows", "plot_cells", "results_csv", "seeds_text", "summary", "table_markdown", "table_rows",
+           "variant_rows", "versions", "write_curves"]
 
 RESULT_COLUMNS = ("algo", "train", "seed", "test", "return", "n_max", "episodes")
 CURVES_HEAD = "algo,train,seed,update,episodes,return\n"
@@ -165,7 +166,8 @@ def results_csv(results: list[dict]) -> str:
     w = csv.DictWriter(buf, RESULT_COLUMNS, lineterminator="\r\n")
     w.writeheader()
     for r in results:
-        w.writerow({k: r[k] for k in RESULT_COLUMNS})
+        if "cell" not in r:  # a test's cells go to cells.csv
+            w.writerow({k: r[k] for k in RESULT_COLUMNS})
     return buf.getvalue()
 
 
@@ -175,6 +177,175 @@ def _curve(r: Run, env_steps_per_episode: int) -> tuple[np.ndarray, np.ndarray, 
     episodes = np.arange(1, ret.shape[1] + 1) * r.trainer.steps_per_update / env_steps_per_episode
     ended = np.cumsum(np.asarray(r.metrics["episodes"]), axis=1) > 0  # the metric means something
     return ret, episodes, ended
+
+
+# ----------------------------------------------------------------------------------------------- cell tables
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+
+
+def ci95(values: Sequence[float]) -> float:
+    """Half-width of the 95% confidence interval of the mean (Student's t, ``n - 1`` degrees of freedom;
+    nan for fewer than two values)."""
+    v = np.asarray(values, np.float64)
+    if len(v) < 2:
+        return float("nan")
+    return float(_T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / np.sqrt(len(v)))
+
+
+def fmt_ci(values: Sequence[float] | None) -> str:
+    """``"mean ± 95% CI"`` over seeds, two decimals (``—`` for nothing, no ± for one seed)."""
+    if values is None or len(values) == 0:
+        return "—"
+    mean = round(float(np.mean(values)), 2) + 0.0
+    return f"{mean:.2f}" if len(values) < 2 else f"{mean:.2f} ± {ci95(values):.2f}"
+
+
+def cells_csv(exp: Experiment, cells: list[dict]) -> str:
+    """``cells.csv``: one row per algorithm, training setting, seed, test and cell (the cell's fields as columns)."""
+    fields = sorted({f for row in cells for f in row["cell"]}, key=lambda f: (f != "n_agents", f))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, ["algo", "train", "seed", "test", *fields, "return", "episodes"], lineterminator="\r\n")
+    w.writeheader()
+    for row in cells:
+        w.writerow({**{k: row[k] for k in ("algo", "train", "seed", "test", "return", "episodes")}, **row["cell"]})
+    return buf.getvalue()
+
+
+def _grid(c: CellTable, cells: list[dict]) -> dict[tuple[str, str], dict[tuple[int, int], list[float]]]:
+    """``{(algo, train): {(row value, column value): [return per seed]}}`` of table ``c``'s test."""
+    out: dict[tuple[str, str], dict[tuple[int, int], list[float]]] = {}
+    for row in cells:
+        if row["test"] == c.test:
+            key = (row["cell"][c.rows], row["cell"][c.columns])
+            out.setdefault((row["algo"], row["train"]), {}).setdefault(key, []).append(row["return"])
+    return out
+
+
+def _by_column(grid: dict[tuple[int, int], list[float]], columns: Sequence[int]) -> dict[int, list[float]]:
+    """Per column value, every seed's mean over the rows: ``{column: [per seed]}``."""
+    out = {}
+    for col in columns:
+        per_row = [np.asarray(v) for (r, c), v in sorted(grid.items()) if c == col]
+        if per_row and len({len(v) for v in per_row}) == 1:
+            out[col] = list(np.mean(per_row, axis=0))
+    return out
+
+
+def _axes(c: CellTable, grids: dict) -> tuple[list[int], list[int]]:
+    keys = {k for g in grids.values() for k in g} | {k for p in c.paper.values() for k in p}
+    return sorted({r for r, _ in keys}), sorted({col for _, col in keys})
+
+
+def cell_markdown(exp: Experiment, cells: list[dict], profile: Profile) -> str:
+    """The cell tables for ``table.md``: per trained model its grid (ours beside the paper's where the paper has
+    that algorithm), then every model's score per column value averaged over the rows, with its spread."""
+    parts: list[str] = []
+    for c in exp.cell_tables:
+        grids = _grid(c, cells)
+        if not grids:
+            continue
+        rows, cols = _axes(c, grids)
+        seeds = sorted({len(v) for g in grids.values() for v in g.values()})
+        counts = [x["episodes"] for x in cells if x["test"] == c.test and x["seed"] == 0]
+        parts += [f"## {c.title}", "",
+                  f"Ours: mean ± 95% confidence interval (Student's t) over {'/'.join(map(str, seeds))} seed(s) "
+                  f"of the greedy policy's {exp.metric} on the test {c.test}'s episodes with that {c.rows} "
+                  f"(rows) and {c.columns} (columns), drawn at random: {min(counts)}-{max(counts)} episodes per cell "
+                  f"(profile `{profile.name}`). {c.caption}", ""]
+        for (algo, train), g in sorted(grids.items(), key=lambda kv: exp.algo_names.index(kv[0][0])):
+            paper = c.paper.get(algo, {})
+            head = [f"{c.rows} \\ {c.columns}"] + [f"{col}: {w}" for col in cols for w in (("ours", "paper")
+                                                                                            if paper else ("ours",))]
+            body = []
+            for r in rows:
+                line = [str(r)]
+                for col in cols:
+                    line.append(fmt_ci(g.get((r, col))))
+                    if paper:
+                        line.append(paper_text(paper[(r, col)]) if (r, col) in paper else "—")
+                body.append(line)
+            parts += [f"### {exp.label(algo)} (trained on {train})", "", markdown(head, body), ""]
+        head = ["algorithm", "trained on"] + [f"{c.columns} {col}" for col in cols] + ["spread (max - min)"]
+        body = []
+        for (algo, train), g in sorted(grids.items(), key=lambda kv: exp.algo_names.index(kv[0][0])):
+            by = _by_column(g, cols)
+            means = [float(np.mean(by[col])) for col in cols if col in by]
+            body.append([exp.label(algo), train] + [fmt_ci(by.get(col)) for col in cols]
+                        + [f"{max(means) - min(means):.2f}" if means else "—"])
+            if c.paper.get(algo):
+                pm = {col: np.mean([v for (r, cc), v in c.paper[algo].items() if cc == col]) for col in cols}
+                pv = [float(v) for v in pm.values() if not np.isnan(v)]
+                body.append([f"{exp.label(algo)} (paper)", ""] + [f"{pm[col]:.2f}" for col in cols]
+                            + [f"{max(pv) - min(pv):.2f}"])
+        parts += [f"### By {c.columns} (each seed averaged over the {c.rows} rows first)", "", markdown(head, body), ""]
+        if c.observations:
+            parts += [f"The paper's observations: {' '.join(c.observations)}", ""]
+    return "\n".join(parts)
+
+
+def plot_cells(out: Path, exp: Experiment, cells: list[dict], profile: Profile) -> None:
+    """Per cell table: ``heatmap_<name>.png`` (one panel per model, the paper's beside) and ``bars_<name>.png``
+    (per column value, every model's score averaged over the rows, with 95% confidence intervals)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for c in exp.cell_tables:
+        grids = _grid(c, cells)
+        if not grids:
+            continue
+        rows, cols = _axes(c, grids)
+        order = sorted(grids, key=lambda k: exp.algo_names.index(k[0]))
+        panels = [(f"{exp.label(a)} ({t})", {k: float(np.mean(v)) for k, v in grids[(a, t)].items()}) for a, t in order]
+        panels += [(f"{exp.label(a)} (paper)", dict(p)) for a, p in c.paper.items() if p]
+        values = [v for _, g in panels for v in g.values()]
+        lo, hi = min(values), max(values)
+        fig, axes = plt.subplots(1, len(panels), figsize=(2.2 + 0.55 * len(cols) * len(panels), 0.45 * len(rows) + 1.6),
+                                 squeeze=False)
+        for ax, (title, g) in zip(axes[0], panels, strict=True):
+            m = np.full((len(rows), len(cols)), np.nan)
+            for (r, col), v in g.items():
+                m[rows.index(r), cols.index(col)] = v
+            im = ax.imshow(m, cmap="viridis", vmin=lo, vmax=hi, aspect="auto")
+            for i in range(len(rows)):
+                for j in range(len(cols)):
+                    if not np.isnan(m[i, j]):
+                        ax.text(j, i, f"{m[i, j]:.1f}", ha="center", va="center", fontsize=6,
+                                color="white" if m[i, j] < (lo + hi) / 2 else "black")
+            ax.set_xticks(range(len(cols)), [str(x) for x in cols], fontsize=7)
+            ax.set_yticks(range(len(rows)), [str(x) for x in rows], fontsize=7)
+            ax.set_xlabel(c.columns, fontsize=8)
+            ax.set_title(title, fontsize=8)
+        axes[0][0].set_ylabel(c.rows, fontsize=8)
+        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=exp.metric)
+        fig.suptitle(f"{c.title} (profile {profile.name}, mean over seeds)", fontsize=9)
+        fig.savefig(out / f"heatmap_{c.name}.png", dpi=110, bbox_inches="tight")
+        plt.close(fig)
+
+        fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(cols) + 3), 4.2))
+        bars = [(f"{exp.label(a)} ({t})", exp.algo(a).colour, _by_column(grids[(a, t)], cols)) for a, t in order]
+        bars += [(f"{exp.label(a)} (paper)", exp.algo(a).colour,
+                  {col: [float(np.mean([v for (r, cc), v in p.items() if cc == col]))] for col in cols})
+                 for a, p in c.paper.items() if p]
+        width = 0.8 / len(bars)
+        for k, (label, colour, by) in enumerate(bars):
+            xs = [j + (k - (len(bars) - 1) / 2) * width for j, col in enumerate(cols) if col in by]
+            ys = [float(np.mean(by[col])) for col in cols if col in by]
+            err = [ci95(by[col]) if len(by[col]) > 1 else 0.0 for col in cols if col in by]
+            paper = label.endswith("(paper)")
+            ax.bar(xs, ys, width, yerr=None if paper else err, capsize=2, label=label, color=colour,
+                   alpha=0.45 if paper else 0.9,
+                   hatch="//" if paper else None, edgecolor="black", linewidth=0.4)
+        ax.set_xticks(range(len(cols)), [str(x) for x in cols])
+        ax.set_xlabel(c.columns)
+        ax.set_ylabel(f"{exp.metric}\n(mean over {c.rows})")
+        ax.set_title(f"{c.title}: by {c.columns} (profile {profile.name}; 95% CI over seeds)", fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7, ncol=2)
+        fig.tight_layout()
+        fig.savefig(out / f"bars_{c.name}.png", dpi=110)
+        plt.close(fig)
 
 
 def curve_rows(r: Run, env_steps_per_episode: int) -> str:

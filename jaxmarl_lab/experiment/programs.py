@@ -170,9 +170,12 @@ def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
     return params, metrics, {"compile_s": t_compile, **timing}
 
 
-def eval_program(trainer: Any, env: Any, episodes: int, models: int) -> tuple[Any, tuple]:
-    """``(jitted fn, abstract args)``: greedy mean per-agent return ``[M]`` of M stacked models on ``env``."""
-    fn = seed_jit(lambda p, k: trainer.greedy_returns(p, k, episodes, env).mean(), mesh_for(models))
+def eval_program(trainer: Any, env: Any, episodes: int, models: int,
+                 per_episode: bool = False) -> tuple[Any, tuple]:
+    """``(jitted fn, abstract args)``: greedy mean per-agent return ``[M]`` of M stacked models on ``env``
+    (``per_episode``: of every episode, ``[M, episodes]``)."""
+    reduce = (lambda r: r) if per_episode else (lambda r: r.mean())
+    fn = seed_jit(lambda p, k: reduce(trainer.greedy_returns(p, k, episodes, env)), mesh_for(models))
     params = jax.tree.map(lambda x: jax.ShapeDtypeStruct((models, *x.shape), x.dtype), abstract_params(trainer))
     keys = jax.eval_shape(lambda: jax.vmap(jax.random.key)(jnp.zeros(models, jnp.int32)))
     return fn, (params, keys)
@@ -188,13 +191,13 @@ def run_eval(compiled: Any, params: Any, seed: int) -> tuple[np.ndarray, float]:
     return out, time.perf_counter() - t0
 
 
-def evaluate(trainer: Any, params: Any, env: Any, episodes: int, seed: int,
-             fast_compile: bool = False) -> tuple[np.ndarray, dict[str, float]]:
-    """Compile and run :func:`eval_program` now: ``(returns [M], {compile_s, eval_s})``."""
+def evaluate(trainer: Any, params: Any, env: Any, episodes: int, seed: int, fast_compile: bool = False,
+             per_episode: bool = False) -> tuple[np.ndarray, dict[str, float]]:
+    """Compile and run :func:`eval_program` now: ``(returns [M] or [M, episodes], {compile_s, eval_s})``."""
     m = int(jax.tree.leaves(params)[0].shape[0])
     compiler = Compiler(fast_compile, workers=1)
     try:
-        fn, args = eval_program(trainer, env, episodes, m)
+        fn, args = eval_program(trainer, env, episodes, m, per_episode)
         compiled, t_compile = compiler.submit(fn, *args).result()
     finally:
         compiler.close()

@@ -13,7 +13,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Algo", "Experiment", "Profile", "TableSpec", "Test", "Variant", "count_settings", "parse_count"]
+__all__ = ["Algo", "CellTable", "Experiment", "Profile", "TableSpec", "Test", "Variant", "count_settings",
+           "parse_count"]
 
 
 def parse_count(setting: str, n_max: int, unit: str = "agent") -> tuple[int, int]:
@@ -58,6 +59,9 @@ class Test:
     name: str
     world: Mapping[str, Any]
     seed: int  # draws the test episodes: every model of the experiment plays the same ones
+    # world state fields drawn per episode (e.g. "n_agents", "n_obstacles") that split the test's episodes into
+    # cells: every model's return per cell goes to cells.csv and the experiment's cell tables
+    cells: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,22 @@ class TableSpec:
     paper: Mapping[str, Mapping[str, float | str]]  # algo -> column -> the paper's number (or words)
     caption: str = ""  # what the numbers are (markdown)
     observations: tuple[str, ...] = ()  # the paper's statements about the results, said under the table
+
+
+@dataclass(frozen=True)
+class CellTable:
+    """A paper table over one test's cells (:attr:`Test.cells`): a row per value of the field ``rows``, a
+    column per value of ``columns``, one table per trained model, ours beside ``paper`` (algo -> ``{(row
+    value, column value): number}``); drawn as heat maps and, per column value, as grouped bars."""
+
+    name: str  # the files' stem: heatmap_<name>.png, bars_<name>.png
+    title: str
+    test: str
+    rows: str
+    columns: str
+    paper: Mapping[str, Mapping[tuple[int, int], float]] = field(default_factory=dict)
+    caption: str = ""
+    observations: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -137,6 +157,7 @@ class Experiment:
     profiles: Mapping[str, Profile]
     setting_world: Callable[[str, str, bool], dict | None]
     variants: tuple[Variant, ...] = ()
+    cell_tables: tuple[CellTable, ...] = ()
     unit: str = "agents"  # what a setting counts, for the console ("QMIX on 10 wolves")
     metric: str = "average per-agent episode return"
     gif: str = "episode.gif"
@@ -157,6 +178,11 @@ class Experiment:
             if v.test not in tests or v.name in tests:
                 raise ValueError(f"experiment {self.name!r}: variant {v.name!r} needs a test of its own name's "
                                  f"base ({v.test!r}) and a name no test has")
+        for c in self.cell_tables:
+            t = next((t for t in self.tests if t.name == c.test), None)
+            if t is None or {c.rows, c.columns} - set(t.cells):
+                raise ValueError(f"experiment {self.name!r}: cell table {c.name!r} needs a test {c.test!r} whose "
+                                 f"cells include {c.rows!r} and {c.columns!r}")
         for p in self.profiles.values():
             bad = [t for t in p.tests if t not in tests] + [a for a in p.settings if a not in names]
             if bad:

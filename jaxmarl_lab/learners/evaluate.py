@@ -2,6 +2,7 @@
 
     returns = greedy_returns(env, act, key, episodes)  # [episodes]
     returns = trainer_returns(trainer, params, key, episodes, env)  # the trainer's greedy policy
+    draws = episode_draws(env, key, episodes, ("n_agents",))  # what each of those episodes drew at reset
 
 with ``act(ts, key, carry, first) -> (actions, carry)`` the (greedy) actions of a batch of
 time steps; the trainers' ``greedy_returns(params, key, episodes, env=None)`` methods are
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 from envs_jax.core import Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
 
-__all__ = ["Act", "default_cap", "greedy_returns", "trainer_returns"]
+__all__ = ["Act", "default_cap", "episode_draws", "greedy_returns", "trainer_returns"]
 
 Act = Callable[[Any, jax.Array, Any, jax.Array], tuple[Any, Any]]
 
@@ -74,3 +75,22 @@ def trainer_returns(trainer: Any, params: Any, key: jax.Array, episodes: int, en
         return trainer.act(params, ts, k, carry, first, greedy=True)
 
     return greedy_returns(env, act, key, episodes, trainer.initial_carry((episodes, env.n_max)), cap)
+
+
+def state_field(state: Any, name: str) -> Any:
+    """Field ``name`` of a world state, looked up on the state, then under ``.world`` / ``.inner`` (a two-team
+    match, a wrapper's state)."""
+    seen = [state]
+    while seen:
+        s = seen.pop(0)
+        if hasattr(s, name):
+            return getattr(s, name)
+        seen += [c for c in (getattr(s, "world", None), getattr(s, "inner", None)) if c is not None]
+    raise ValueError(f"{type(state).__name__} has no field {name!r} (looked under .world and .inner too)")
+
+
+def episode_draws(env: Env, key: jax.Array, episodes: int, fields: tuple[str, ...]) -> dict[str, jax.Array]:
+    """``{field: [episodes]}``: the world state fields (counts drawn per episode) of the episodes that
+    :func:`greedy_returns` plays from ``key``: the same resets, ``env.reset`` of ``split(key, episodes)``."""
+    states, _ = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    return {f: state_field(states, f) for f in fields}

@@ -1,0 +1,52 @@
+"""Table V and Fig. 7 of the GCTDE-UDAN paper on Surrounded: the agents close in on a fleeing target.
+
+    python -m jaxmarl_lab exp run surround                    # full: 20,000 episodes of 50 steps per run, 5 seeds
+    python -m jaxmarl_lab exp run surround --profile fast     # a first look
+    python -m jaxmarl_lab exp run surround --profile smoke    # CI: tiny budget, checks the pipeline
+    make exp-surround                                         # = full; FAST=1 make exp-surround = fast
+
+DQN, VDN and QMIX train with 3 agents, GCTDE-UDAN with 1-4 agents drawn per episode (4 slots for
+all), every one with 0-10 obstacles drawn per episode, the same budget in env-steps and the same
+seeds. Every model then plays the same test episodes, drawn with 1-4 agents and 0-10 obstacles,
+and its score is reported per (obstacles, agents) cell beside the paper's Table V (``table.md``,
+``cells.csv``, ``heatmap_score.png``) and per agent count as Fig. 7's bars (``bars_score.png``).
+The score is the greedy policy's mean per-agent episode return. The target flees.
+"""
+
+from __future__ import annotations
+
+from experiments.udan_common import BASELINE_AGENTS, VALUE, cells_experiment, figure_profiles
+
+AGENTS, OBSTACLES = (1, 4), (0, 10)
+# Table V, upper half: average agent score by obstacles (rows 0-9) and agents (1-4)
+TABLE_V = {
+    0: (29.329, 28.277, 26.937, 28.677), 1: (30.077, 29.502, 27.844, 29.727), 2: (30.279, 29.620, 28.025, 28.959),
+    3: (30.101, 29.434, 27.841, 28.182), 4: (29.634, 29.128, 27.756, 26.640), 5: (29.305, 29.004, 27.288, 26.164),
+    6: (29.095, 28.069, 27.207, 25.370), 7: (28.585, 27.770, 26.798, 25.147), 8: (27.691, 27.377, 26.565, 24.527),
+    9: (28.194, 27.530, 26.238, 25.080),
+}
+PAPER = {(o, a + 1): v for o, row in TABLE_V.items() for a, v in enumerate(row)}
+CHOICES = (
+    "baselines (DQN, VDN, QMIX) train with 3 agents, GCTDE-UDAN with 1-4 drawn per episode, all on 4 slots",
+    "0-10 obstacles drawn per episode in training and test (Table V has rows 0-9; the prose says 0-10)",
+    "the rules of envs_jax/surround.py: +1 per step edge-adjacent to the target, -1 every 4th step away",
+    "the target flees (the world's default scripted opponent)",
+    "the test: episodes drawn with 1-4 agents and 0-10 obstacles, grouped by their counts",
+    "Table V's lower half (the target's 'goal score') is not reproduced: no reading of the rules gives it",
+    "the budget is in env-steps, equal for every algorithm: 20,000 episodes of 50 steps in the full profile",
+)
+
+EXPERIMENT = cells_experiment(
+    name="surround", table="Table V", world="surround", label="Surrounded", agents=AGENTS, obstacles=OBSTACLES,
+    seed=40_000,
+    profiles=figure_profiles({**{a: (BASELINE_AGENTS,) for a in VALUE}, "udan": ("1-4",)}, ("cells",),
+                             episodes=20_000, steps=50, fast_episodes=4_000, rollout_len=25,
+                             smoke_world=dict(max_steps=20), fast_world={}, eval_episodes=(4_096, 1_024, 88),
+                             fast_note="a fifth of the full budget"),
+    paper=PAPER,
+    observations=("Compared with the baselines, GCTDE-UDAN scores higher (Fig. 7) and varies little across agent",
+                  "counts; with few obstacles four agents surround the target, with many the agents use the",
+                  "terrain and a fourth agent has nothing to do, so the score drops."),
+    choices=CHOICES,
+    caption="Paper: Table V of the GCTDE-UDAN paper (GCTDE-UDAN only; no row for 10 obstacles).",
+)

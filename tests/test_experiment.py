@@ -399,3 +399,11 @@ def test_train_settings_go_to_the_algorithms_that_have_them():
 def test_declarations_are_checked():
     with pytest.raises(ValueError, match="table's test"):
         dataclasses.replace(EXP, table=dataclasses.replace(EXP.table, test="nope"))
+
+
+def test_confidence_intervals_use_students_t():
+    from jaxmarl_lab.experiment.outputs import ci95, fmt_ci
+
+    assert ci95([1.0, 2.0, 3.0]) == pytest.approx(4.303 / 3**0.5)  # t(0.975, 2 dof) * s / sqrt(n), s = 1
+    assert ci95([5.0]) != ci95([5.0]) and fmt_ci([5.0]) == "5.00" and fmt_ci([]) == "—"
+    assert fmt_ci([1.0, 2.0, 3.0]) == "2.00 ± 2.48"

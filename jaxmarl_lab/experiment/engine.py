@@ -555,19 +555,26 @@ def estimate(exp: Experiment, runs: list[Run], profile: Profile, episodes: int, 
 # ----------------------------------------------------------------------------------------------- the run
 
 
-def _progress_printer(r: Run, tag: str, status: Any) -> Any:
-    """``show(done, total)``: the status line of a training run (updates, env-steps/s, ETA)."""
+def _progress_printer(r: Run, tag: str, status: Any, con: Console) -> Any:
+    """``show(done, total)``: the status line of a training run (updates, env-steps/s, ETA); where the console is
+    not a terminal (a log file), the same as a printed line at every tenth of the run."""
     t0 = time.perf_counter()
     seeds = r.seeds - r.base_seed
     spu = int(r.trainer.steps_per_update) * seeds
+    printed = [0]
 
     def show(done: int, total: int) -> None:
         dt = time.perf_counter() - t0
         rate = spu * done / max(dt, 1e-9)
         eta = (total - done) * dt / done if done else float("nan")
         eta_text = hms(eta) if done else "?"
-        status.update(f"{tag} training {r.label} ({_seed_range(r)} in one call): {done}/{total} updates, "
-                      f"{rate:,.0f} env-steps/s, {hms(dt)} elapsed, ETA {eta_text}")
+        line = (f"{tag} training {r.label} ({_seed_range(r)} in one call): {done}/{total} updates, "
+                f"{rate:,.0f} env-steps/s, {hms(dt)} elapsed, ETA {eta_text}")
+        status.update(line)
+        tenth = 10 * done // max(total, 1)
+        if not con.is_terminal and tenth > printed[0]:
+            printed[0] = tenth
+            con.print(line)
 
     return show
 
@@ -748,7 +755,7 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
             continue
         with con.status(f"{tag} training {r.label}: {_seed_range(r)} in one call ...") as status:
             try:
-                show = _progress_printer(r, tag, status) if progress is not None else None
+                show = _progress_printer(r, tag, status, con) if progress is not None else None
                 params, metrics, timing = run_training(compiled.pop(i), keys[i], r.trainer, progress, show)
                 if r.base_seed:
                     extend_run(r, params, metrics, timing, store)

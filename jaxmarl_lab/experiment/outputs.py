@@ -278,9 +278,22 @@ def cell_markdown(exp: Experiment, cells: list[dict], profile: Profile) -> str:
                 body.append([f"{exp.label(algo)} (paper)", ""] + [f"{pm[col]:.2f}" for col in cols]
                             + [f"{max(pv) - min(pv):.2f}"])
         parts += [f"### By {c.columns} (each seed averaged over the {c.rows} rows first)", "", markdown(head, body), ""]
+        parts += [_verdict(exp, c, grids, cols), ""]
         if c.observations:
             parts += [f"The paper's observations: {' '.join(c.observations)}", ""]
     return "\n".join(parts)
+
+
+def _verdict(exp: Experiment, c: CellTable, grids: dict, cols: Sequence[int]) -> str:
+    """Which model varies least across the columns, and which scores highest at each column value."""
+    means = {k: {col: float(np.mean(v)) for col, v in _by_column(g, cols).items()} for k, g in grids.items()}
+    means = {k: m for k, m in means.items() if m}
+    name = lambda k: f"{exp.label(k[0])} ({k[1]})"
+    spread = {k: max(m.values()) - min(m.values()) for k, m in means.items()}
+    least = min(spread, key=spread.get)
+    best = [f"{col}: {name(max(means, key=lambda k, col=col: means[k].get(col, -np.inf)))}" for col in cols]
+    return (f"Least spread across {c.columns}: {name(least)}, {spread[least]:.2f}. Highest mean at each "
+            f"{c.columns}: {'; '.join(best)}.")
 
 
 def plot_cells(out: Path, exp: Experiment, cells: list[dict], profile: Profile) -> None:

@@ -25,6 +25,8 @@ SMOKE_LEARNERS: dict[str, dict] = {
     "udan": dict(VALUE_SMOKE, torso="mlp", total_steps=160, rollout_len=10, buffer_size=400, batch_size=4,
                  hidden=16, group_size=2, max_groups=2),
 }
+# the paper's protocol: every algorithm learns from the team's reward (VDN, QMIX and GCTDE-UDAN always do)
+TEAM = {"dqn": dict(team_reward=True), "coma": dict(reward_alpha=0.0)}
 SMOKE_NOTE = "a tiny world and budget that check the pipeline; its numbers mean nothing"
 FAST_NOTE = "a first look at a few hundred episodes, not the paper's budget"
 
@@ -34,7 +36,8 @@ def figure_profiles(settings: Mapping[str, tuple[str, ...]], tests: tuple[str, .
                     eval_episodes: tuple[int, int, int] = (64, 16, 2)) -> dict[str, Profile]:
     """Full (``episodes`` of ``steps`` env-steps per run, 5 seeds), fast (``fast_episodes`` on the world
     changed by ``fast_world``, whose episodes last ``fast_world.get("max_steps", steps)``, 2 seeds) and smoke
-    profiles where every algorithm trains on its ``settings`` with the same budget: env-steps, gradient steps
+    profiles where every algorithm trains on its ``settings`` with the team's reward (:data:`TEAM`) and the
+    same budget: env-steps, gradient steps
     per update and, in the full profile, transitions per gradient step (GCTDE-UDAN's fast run: half the
     env-steps); every model plays the ``tests`` on ``eval_episodes`` (full, fast, smoke) episodes each."""
     full, fast = episodes * steps, fast_episodes * fast_world.get("max_steps", steps)
@@ -50,11 +53,13 @@ def figure_profiles(settings: Mapping[str, tuple[str, ...]], tests: tuple[str, .
     return {
         "full": Profile(name="full", seeds=5, settings=every, eval_episodes=eval_episodes[0], budget_s=4 * 3600,
                         gif_steps=steps, tests=tests,
-                        learner={**{a: value_full for a in VALUE}, "coma": dict(total_steps=full),
+                        learner={**{a: value_full for a in VALUE}, "dqn": dict(value_full, **TEAM["dqn"]),
+                                 "coma": dict(total_steps=full, **TEAM["coma"]),
                                  "udan": dict(value_full, batch_size=udan_batch)}),
         "fast": Profile(name="fast", seeds=2, settings=every, eval_episodes=eval_episodes[1], budget_s=300,
                         gif_steps=100, world=dict(fast_world), tests=tests, note=f"{FAST_NOTE}: {fast_note}",
-                        learner={**{a: value_fast for a in VALUE}, "coma": dict(total_steps=fast),
+                        learner={**{a: value_fast for a in VALUE}, "dqn": dict(value_fast, **TEAM["dqn"]),
+                                 "coma": dict(total_steps=fast, **TEAM["coma"]),
                                  "udan": dict(value_fast, batch_size=8, grad_steps=4, total_steps=fast // 2)}),
         "smoke": Profile(name="smoke", seeds=2, settings=every, eval_episodes=eval_episodes[2], budget_s=60,
                          gif_steps=10, world=dict(smoke_world), tests=tests, fast_compile=True, learner=SMOKE_LEARNERS,

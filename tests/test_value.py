@@ -645,3 +645,18 @@ def test_every_imported_package_is_declared():
     names = {"orbax": "orbax-checkpoint"}
     missing = sorted(p for p in third_party if names.get(p, p) not in declared)
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
+
+
+@pytest.mark.parametrize(("team", "want"), [(False, 2.0), (True, 4.0)])
+def test_dqn_learns_its_own_or_the_teams_summed_reward(team, want):
+    """A one-shot game paying each of the 2 agents 2 whatever they play: Q is 2 on own rewards, 4 on the team's."""
+    env = envs_jax.make("matrix", payoff=((2.0, 2.0), (2.0, 2.0)))
+    tr = make_train(learner_config("matrix", "dqn", {"team_reward": team, "total_steps": 4_000}), env)
+    state, _ = jax.jit(tr.train)(jax.random.key(0))
+    q = tr.q_values(state.params, jnp.ones((1, 2, 1)), jnp.ones((1, 2), bool))
+    np.testing.assert_allclose(np.asarray(q), want, atol=0.05)
+
+
+def test_team_reward_is_for_dqn_only():
+    with pytest.raises(ValueError, match="team_reward"):
+        ValueConfig(algo="qmix", team_reward=True)

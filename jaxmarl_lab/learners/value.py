@@ -18,7 +18,8 @@ Losses (all masked by ``active``: a slot that did not act contributes nothing, a
 that left the episode is not bootstrapped):
 
 * ``dqn``: per-agent TD error ``r_i + g (1 - term) Q'_i(o'_i, a*) - Q_i(o_i, a_i)``;
-  ``a*`` from the online network (double Q) or the target network;
+  ``a*`` from the online network (double Q) or the target network; with ``team_reward``
+  every agent's ``r_i`` is the team's ``sum_j r_j`` (the GCTDE-UDAN paper's protocol);
 * ``vdn``: ``Q_tot = sum_i Q_i`` against ``sum_i r_i + g (1 - term) sum_i Q'_i``;
 * ``qmix``: ``Q_tot = mixer(Q, s)`` (pymarl's monotonic mixer); ``s`` is the world's
   global state, or the masked mean of the agents' observations when it has none;
@@ -85,6 +86,7 @@ class ValueConfig:
     target_update: float = 200  # > 1: hard copy every N updates; <= 1: soft update with this tau
     double_q: bool = True
     share_params: bool = True  # dqn only: False gives every slot its own network
+    team_reward: bool = False  # dqn only: every agent learns from the team's summed reward (VDN/QMIX always do)
     agent_id: bool = True
     torso: str = "auto"  # mlp | cnn | auto
     hidden: int = 64
@@ -132,6 +134,9 @@ class ValueConfig:
             raise ValueError(f"buffer_size ({self.buffer_size}) must be >= batch_size ({self.batch_size})")
         if not self.share_params and self.algo != "dqn":
             raise ValueError("share_params=False is only supported with algo='dqn'")
+        if not isinstance(self.team_reward, bool) or (self.team_reward and self.algo != "dqn"):
+            raise ValueError(f"team_reward must be True or False and applies to algo='dqn' only (the mixers always "
+                             f"learn the team's summed reward), got {self.team_reward!r} with algo={self.algo!r}")
         if self.recurrent not in ("none", "gru", "lstm"):
             raise ValueError(f"recurrent must be 'none', 'gru' or 'lstm', got {self.recurrent!r}")
         if self.agent_init not in INITS:
@@ -393,7 +398,8 @@ class ValueTrainer(TrainerBase):
         q_next = greedy_next(q_next_t, q_next_online, batch.next_mask)
         cont = gamma * (1.0 - batch.terminated.astype(jnp.float32))
         if cfg.algo == "dqn":
-            y = batch.reward + cont[..., None] * nxt_act * q_next
+            reward = (batch.reward * act).sum(-1, keepdims=True) if cfg.team_reward else batch.reward
+            y = reward + cont[..., None] * nxt_act * q_next
             return td_loss(y, q_a, act if ok is None else act * ok[..., None]), q_a
         q_tot = self.mix(params, q_a, batch.obs, batch.state, act)
         q_tot_next = jax.lax.stop_gradient(

@@ -247,6 +247,23 @@ def test_a_second_invocation_reuses_every_run(smoke, tmp_path, monkeypatch):
     assert "this invocation" in text and f"summed over the {len(ALGOS)} runs' recorded" in text
 
 
+def test_runs_saved_before_an_option_existed_are_reused(smoke, tmp_path, monkeypatch):
+    """A learner option added since a run was saved (its default is the old behaviour) does not invalidate it."""
+    out, _ = smoke
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    meta_path = again / "runs" / NAMES[0] / "run.json"
+    meta = json.loads(meta_path.read_text())
+    learner = meta["config"]["learner"]
+    dropped = next(k for k in ("mlp_layers", "critic_steps", "agent_init") if k in learner)
+    del learner[dropped]
+    meta_path.write_text(json.dumps(meta))
+    for name in ("train_program", "run_training", "eval_program", "run_eval"):
+        monkeypatch.setattr(engine, name, _no_training)
+    summary, _ = _run(again, "--algos", ALGOS[0])
+    assert NAMES[0] in summary["reused"]
+
+
 def test_algos_in_pieces_give_the_same_table_as_all_at_once(smoke, tmp_path):
     out, first = smoke
     pieces = tmp_path / "pieces"

@@ -60,6 +60,7 @@ from jaxmarl_lab.experiment.store import (
     load_saved,
     run_config,
     save_run,
+    with_new_defaults,
 )
 from jaxmarl_lab.learners import algorithms, config_class, make_train
 from jaxmarl_lab.learners.evaluate import default_cap, episode_draws
@@ -456,7 +457,7 @@ def resume(exp: Experiment, runs: list[Run], profile: Profile, episodes: int, se
                 continue
             r.selected = False
             extra.append(r)
-        saved_cfg, now = meta.get("config", {}), run_config(r, profile, episodes, exp.name)
+        saved_cfg, now = with_new_defaults(meta.get("config", {}), r.config), run_config(r, profile, episodes, exp.name)
         how = how_to_reuse(saved_cfg, now)
         if how == "retrain" or (how == "extend" and not r.selected):  # add seeds only to the runs asked for
             errors.append(f"{store / name}: {'; '.join(config_diff(saved_cfg, now))}")

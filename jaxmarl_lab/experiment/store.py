@@ -97,6 +97,16 @@ def run_config(r: Run, profile: Any, episodes: int, experiment: str) -> dict:
                   "base_seed": 0, "eval_episodes": episodes, "tests": list(profile.tests)})
 
 
+def with_new_defaults(saved: dict, cfg: Any) -> dict:
+    """A saved run config whose learner lacks options added since (their defaults keep the old behaviour), with
+    those options at the defaults of ``cfg``'s class, so that adding an option does not invalidate saved runs."""
+    if "learner" not in saved:
+        return saved
+    defaults = plain(config_dict(type(cfg)(algo=cfg.algo)))
+    return {**saved, "learner": {**{k: v for k, v in defaults.items() if k not in saved["learner"]},
+                                 **saved["learner"]}}
+
+
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():

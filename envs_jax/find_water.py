@@ -61,8 +61,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, count_range, draw_count
-from envs_jax.grid import Bodies, BodyType, Grid, Group
+from envs_jax.core import Array, Step, View, agent_range, build_config, check_int, count_range, draw_count
+from envs_jax.grid import Bodies, BodyType
+from envs_jax.teams import GridAgentsEnv
 
 
 @dataclass(frozen=True)
@@ -92,7 +93,7 @@ class FindWaterState:
     t: Array  # [] int32
 
 
-class FindWater(Env):
+class FindWater(GridAgentsEnv):
     """Find-water: each agent earns ``drink_reward`` on every step it stands on a water source."""
 
     name = "find_water"
@@ -119,18 +120,8 @@ class FindWater(Env):
         y = np.arange(cfg.map_size)[:, None] * np.ones((1, cfg.map_size), int)
         self.areas = {"start": y <= cfg.start_rows, "water": y > inner - cfg.water_rows,
                       "obstacles": (y > cfg.start_rows) & (y <= inner - cfg.water_rows)}
-        body = BodyType("agent", view_range=cfg.view, speed=cfg.speed)
-        self.cfg = cfg
-        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(body, 0, cfg.n_max),), kinds=("water",))
-        self.n_max = cfg.n_max
-        self.num_actions = body.num_actions
-        self.noop = body.noop
-        self.obs_channels = self.grid.channel_names()
-        self.obs_shape = (body.view_side, body.view_side, len(self.obs_channels))
-        self.obs_scale = 1 / 255
-        self.state_shape = (3 * cfg.n_max + 2 * inner**2,)
-        self.max_steps = cfg.max_steps
-        self.pos_extent = float(cfg.map_size - 1)
+        self.set_grid(cfg, BodyType("agent", view_range=cfg.view, speed=cfg.speed), state_extra=2 * inner**2,
+                      kinds=("water",))
 
     # ----- episode ----------------------------------------------------------------
     def init_state(self, key: Array) -> FindWaterState:
@@ -166,11 +157,4 @@ class FindWater(Env):
 
     def observe(self, state: FindWaterState) -> View:
         g, b = self.grid, state.bodies
-        active = b.alive
-        pos = g.positions(b, 0)
-        slots = jnp.concatenate([pos, active[:, None].astype(jnp.float32)], -1).reshape(-1)
-        obstacles = (g.unpad(b.map)[1:-1, 1:-1] == g.wall).reshape(-1)
-        water = g.kind_cells(b.kinds, "water")[1:-1, 1:-1].reshape(-1)
-        glob = jnp.concatenate([slots, obstacles, water]).astype(jnp.float32)
-        mask = jnp.zeros((g.n, self.num_actions), bool).at[:, self.noop].set(True) | active[:, None]
-        return View(obs=g.view(b, 0), active=active, action_mask=mask, state=glob, pos=pos)
+        return self.agents_view(b, g.unpad(b.map)[1:-1, 1:-1] == g.wall, g.kind_cells(b.kinds, "water")[1:-1, 1:-1])

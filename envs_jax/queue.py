@@ -50,8 +50,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, draw_count
-from envs_jax.grid import Bodies, BodyType, Grid, Group
+from envs_jax.core import Array, Step, View, agent_range, build_config, check_int, draw_count
+from envs_jax.grid import Bodies, BodyType
+from envs_jax.teams import GridAgentsEnv
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,7 @@ class QueueState:
     t: Array  # [] int32
 
 
-class Queue(Env):
+class Queue(GridAgentsEnv):
     """Cooperative Queue: every active agent earns ``line_reward`` on each step they all stand in one line."""
 
     name = "queue"
@@ -98,18 +99,7 @@ class Queue(Env):
         if need > inner**2 / 2:
             raise ValueError(f"map_size={cfg.map_size} too small: agents and walls need {need:.0f} cells,"
                              f" more than half of the {inner**2} interior cells")
-        body = BodyType("agent", view_range=cfg.view, speed=cfg.speed)
-        self.cfg = cfg
-        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(body, 0, cfg.n_max),))
-        self.n_max = cfg.n_max
-        self.num_actions = body.num_actions
-        self.noop = body.noop
-        self.obs_channels = self.grid.channel_names()
-        self.obs_shape = (body.view_side, body.view_side, len(self.obs_channels))
-        self.obs_scale = 1 / 255
-        self.state_shape = (3 * cfg.n_max,)
-        self.max_steps = cfg.max_steps
-        self.pos_extent = float(cfg.map_size - 1)
+        self.set_grid(cfg, BodyType("agent", view_range=cfg.view, speed=cfg.speed))
         self.n_walls = int(round(cfg.walls * cfg.map_size**2))
 
     # ----- episode ----------------------------------------------------------------
@@ -139,9 +129,4 @@ class Queue(Env):
         return {"in_line": jnp.zeros((), jnp.int32)}
 
     def observe(self, state: QueueState) -> View:
-        g = self.grid
-        active = state.bodies.alive
-        pos = g.positions(state.bodies, 0)
-        glob = jnp.concatenate([pos, active[:, None].astype(jnp.float32)], -1).reshape(-1)
-        mask = jnp.zeros((g.n, self.num_actions), bool).at[:, self.noop].set(True) | active[:, None]
-        return View(obs=g.view(state.bodies, 0), active=active, action_mask=mask, state=glob, pos=pos)
+        return self.agents_view(state.bodies)

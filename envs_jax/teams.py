@@ -388,3 +388,38 @@ class GridTeamsEnv(TwoTeamEnv):
         greedy = jnp.argmax(jnp.where(free, score + noise, -jnp.inf), axis=-1)
         rand = uniform_legal(jax.random.fold_in(key, 1), free)
         return jnp.where(cnt > 0, greedy, rand).astype(jnp.int32)
+
+
+class GridAgentsEnv(Env):
+    """A cooperative grid world with one team of agents on a walled square :class:`~envs_jax.grid.Grid`.
+
+    A subclass calls :meth:`set_grid` from its ``__init__`` (after its own checks) and builds its
+    ``observe`` on :meth:`agents_view`. The config has ``map_size``, ``n_max`` and ``max_steps``.
+    """
+
+    def set_grid(self, cfg: Any, body: BodyType, state_extra: int = 0, kinds: tuple[str, ...] = ()) -> None:
+        """The grid of ``n_max`` bodies of type ``body`` and the spaces: views of the engine's channels, a global
+        state of ``(x, y, active)`` per slot and ``state_extra`` entries more."""
+        self.cfg = cfg
+        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(body, 0, cfg.n_max),), kinds=kinds)
+        self.n_max = cfg.n_max
+        self.num_actions = body.num_actions
+        self.noop = body.noop
+        self.obs_channels = self.grid.channel_names()
+        self.obs_shape = (body.view_side, body.view_side, len(self.obs_channels))
+        self.obs_scale = 1 / 255
+        self.state_shape = (3 * cfg.n_max + state_extra,)
+        self.max_steps = cfg.max_steps
+        self.pos_extent = float(cfg.map_size - 1)
+
+    def agents_view(self, bodies: Bodies, *extra: Array) -> View:
+        """The agents' views; live slots act, the others may only stay. The global state: per slot
+        ``(x, y, active)`` over ``map_size - 1`` (zero for an inactive slot), then ``extra`` flattened."""
+        g = self.grid
+        active = bodies.alive
+        pos = g.positions(bodies, 0)
+        slots = jnp.concatenate([pos, active[:, None].astype(jnp.float32)], -1).reshape(-1)
+        state = jnp.concatenate([slots, *(jnp.asarray(x, jnp.float32).reshape(-1) for x in extra)])
+        mask = jnp.zeros((g.n, self.num_actions), bool).at[:, self.noop].set(True) | active[:, None]
+        return View(obs=g.view(bodies, 0), active=active, action_mask=mask, state=state, pos=pos)
+

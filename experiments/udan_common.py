@@ -92,23 +92,34 @@ BASELINE_AGENTS = "3"  # the physical experiments' baselines train with 3 agents
 
 
 def cells_experiment(*, name: str, table: str, world: str, label: str, agents: tuple[int, int],
-                     obstacles: tuple[int, int], seed: int, profiles: Mapping[str, Profile],
-                     paper: Mapping[tuple[int, int], float], observations: tuple[str, ...],
-                     choices: tuple[str, ...], caption: str) -> Experiment:
+                     obstacles: tuple[int, int], seed: int, eval_episodes: tuple[int, int, int],
+                     paper: Mapping[tuple[int, int], float], observations: tuple[str, ...], choices: tuple[str, ...],
+                     caption: str, episodes: int = 20_000, steps: int = 50) -> Experiment:
     """A physical experiment of the GCTDE-UDAN paper: DQN, VDN and QMIX on 3 agents, GCTDE-UDAN on
-    ``agents`` (a range drawn per episode), all on ``agents[1]`` slots, tested on episodes drawn with every
-    agent count in ``agents`` and obstacle count in ``obstacles`` and reported per cell (the paper's table
-    ``table``: rows obstacles, columns agents; ``paper`` its GCTDE-UDAN numbers by (obstacles, agents)); ``label``
-    names the world in titles."""
+    ``agents`` (a range drawn per episode), all on ``agents[1]`` slots, with ``episodes`` of ``steps`` per run
+    (fast: a fifth), tested on ``eval_episodes`` (full, fast, smoke) drawn with every agent count in ``agents``
+    and obstacle count in ``obstacles`` and reported per cell (the paper's table ``table``: rows obstacles,
+    columns agents; ``paper`` its GCTDE-UDAN numbers by (obstacles, agents)); ``label`` names the world in
+    titles, ``choices`` are the world's own (the shared ones are added)."""
     n_max = agents[1]
     udan = f"{agents[0]}-{agents[1]}"
+    span = f"{agents[0]}-{agents[1]} agents and {obstacles[0]}-{obstacles[1]} obstacles"
     cells = Test("cells", {"n_agents": agents, "n_obstacles": obstacles, "n_max": n_max}, seed=seed,
                  cells=("n_agents", "n_obstacles"))
+    profiles = figure_profiles({**{a: (BASELINE_AGENTS,) for a in VALUE}, "udan": (udan,)}, ("cells",),
+                               episodes=episodes, steps=steps, fast_episodes=episodes // 5, rollout_len=steps // 2,
+                               smoke_world=dict(max_steps=20), fast_world={}, eval_episodes=eval_episodes,
+                               fast_note="a fifth of the full budget")
+    shared = (f"baselines (DQN, VDN, QMIX) train with {BASELINE_AGENTS} agents, GCTDE-UDAN with {udan} drawn per "
+              f"episode, all on {n_max} slots; {obstacles[0]}-{obstacles[1]} obstacles drawn per episode",
+              f"the test: the same episodes for every model, drawn with {span}, grouped by their counts",
+              "every algorithm learns from the team's reward (DQN the sum, COMA the mean, the mixers the sum)",
+              f"the budget is in env-steps, equal for every algorithm: {episodes:,} episodes of {steps} steps in the "
+              f"full profile")
     return Experiment(
         name=name, title=f"{table}, GCTDE-UDAN on {label}", world_name=world, algos=PHYSICAL, tests=(cells,),
         table=TableSpec(
-            title=f"{table} (all cells): average per-agent episode reward, {label} ({udan} agents, "
-                  f"{obstacles[0]}-{obstacles[1]} obstacles)",
+            title=f"{table} (all cells): average per-agent episode reward, {label} ({span})",
             test="cells", columns=(BASELINE_AGENTS, udan),
             paper={**{a: {BASELINE_AGENTS: "below GCTDE-UDAN (no numbers)"} for a in VALUE},
                    "udan": {udan: round(float(np.mean(list(paper.values()))), 2)}},
@@ -119,4 +130,4 @@ def cells_experiment(*, name: str, table: str, world: str, label: str, agents: t
                                test="cells", rows="n_obstacles", columns="n_agents", paper={"udan": dict(paper)},
                                caption=caption, observations=observations),),
         profiles=profiles, setting_world=count_settings("n_agents", n_max), unit="agents",
-        metric="average per-agent episode reward", gif=f"{world}.gif", choices=choices)
+        metric="average per-agent episode reward", gif=f"{world}.gif", choices=(*shared, *choices))

@@ -15,7 +15,7 @@ The score is the greedy policy's mean per-agent episode return (+1 per step on a
 
 from __future__ import annotations
 
-from experiments.udan_common import BASELINE_AGENTS, VALUE, cells_experiment, figure_profiles
+from experiments.udan_common import cells_experiment
 
 AGENTS, OBSTACLES = (1, 5), (0, 14)
 # Table VI: average agent score by walls and agents (1-5); rows 2, 3, 6 and 7 are illegible, the row printed
@@ -30,22 +30,16 @@ TABLE_VI = {
 }
 PAPER = {(o, a + 1): v for o, row in TABLE_VI.items() for a, v in enumerate(row) if v is not None}
 CHOICES = (
-    "baselines (DQN, VDN, QMIX) train with 3 agents, GCTDE-UDAN with 1-5 drawn per episode, all on 5 slots",
-    "0-14 obstacles drawn per episode in training and test, only in the obstacle area (they may cut agents off)",
+    "obstacles only in the obstacle area, where they may cut agents off from every source",
     "the reward (the paper's is cut off): +1 per agent per step on a water source, 50-step episodes, "
     "see envs_jax/find_water.py",
     "as many sources as agents; one body per cell, so a source serves one agent at a time",
-    "the test: episodes drawn with 1-5 agents and 0-14 obstacles, grouped by their counts",
-    "the budget is in env-steps, equal for every algorithm: 20,000 episodes of 50 steps in the full profile",
 )
 
 EXPERIMENT = cells_experiment(
     name="findwater", table="Table VI", world="find_water", label="Find-water", agents=AGENTS, obstacles=OBSTACLES,
     seed=50_000,
-    profiles=figure_profiles({**{a: (BASELINE_AGENTS,) for a in VALUE}, "udan": ("1-5",)}, ("cells",),
-                             episodes=20_000, steps=50, fast_episodes=4_000, rollout_len=25,
-                             smoke_world=dict(max_steps=20), fast_world={}, eval_episodes=(6_000, 1_500, 150),
-                             fast_note="a fifth of the full budget"),
+    eval_episodes=(6_000, 1_500, 150),
     paper=PAPER,
     observations=("The agent count has no consistent effect; the baselines, which learned only three agents'",
                   "cooperation, fluctuate wildly across counts while GCTDE-UDAN hardly fluctuates, and at three",

@@ -15,7 +15,7 @@ The score is the greedy policy's mean per-agent episode return. The target flees
 
 from __future__ import annotations
 
-from experiments.udan_common import BASELINE_AGENTS, VALUE, cells_experiment, figure_profiles
+from experiments.udan_common import cells_experiment
 
 AGENTS, OBSTACLES = (1, 4), (0, 10)
 # Table V, upper half: average agent score by obstacles (rows 0-9) and agents (1-4)
@@ -27,22 +27,16 @@ TABLE_V = {
 }
 PAPER = {(o, a + 1): v for o, row in TABLE_V.items() for a, v in enumerate(row)}
 CHOICES = (
-    "baselines (DQN, VDN, QMIX) train with 3 agents, GCTDE-UDAN with 1-4 drawn per episode, all on 4 slots",
-    "0-10 obstacles drawn per episode in training and test (Table V has rows 0-9; the prose says 0-10)",
+    "0-10 obstacles, as in the prose (Table V has rows 0-9)",
     "the rules of envs_jax/surround.py: +1 per step edge-adjacent to the target, -1 every 4th step away",
     "the target flees (the world's default scripted opponent)",
-    "the test: episodes drawn with 1-4 agents and 0-10 obstacles, grouped by their counts",
     "Table V's lower half (the target's 'goal score') is not reproduced: no reading of the rules gives it",
-    "the budget is in env-steps, equal for every algorithm: 20,000 episodes of 50 steps in the full profile",
 )
 
 EXPERIMENT = cells_experiment(
     name="surround", table="Table V", world="surround", label="Surrounded", agents=AGENTS, obstacles=OBSTACLES,
     seed=40_000,
-    profiles=figure_profiles({**{a: (BASELINE_AGENTS,) for a in VALUE}, "udan": ("1-4",)}, ("cells",),
-                             episodes=20_000, steps=50, fast_episodes=4_000, rollout_len=25,
-                             smoke_world=dict(max_steps=20), fast_world={}, eval_episodes=(4_096, 1_024, 88),
-                             fast_note="a fifth of the full budget"),
+    eval_episodes=(4_096, 1_024, 88),
     paper=PAPER,
     observations=("Compared with the baselines, GCTDE-UDAN scores higher (Fig. 7) and varies little across agent",
                   "counts; with few obstacles four agents surround the target, with many the agents use the",

@@ -424,3 +424,17 @@ def test_confidence_intervals_use_students_t():
     assert ci95([1.0, 2.0, 3.0]) == pytest.approx(4.303 / 3**0.5)  # t(0.975, 2 dof) * s / sqrt(n), s = 1
     assert ci95([5.0]) != ci95([5.0]) and fmt_ci([5.0]) == "5.00" and fmt_ci([]) == "—"
     assert fmt_ci([1.0, 2.0, 3.0]) == "2.00 ± 2.48"
+
+
+def test_publish_copies_a_finished_profile_and_refuses_anything_else(smoke, tmp_path):
+    from jaxmarl_lab.experiment.outputs import publish
+
+    out, _ = smoke
+    with pytest.raises(ValueError, match="only the 'full' profile"):
+        publish(EXP, out, tmp_path / "pub")
+    with pytest.raises(ValueError, match="not every run of profile 'smoke' has finished"):
+        publish(EXP, out, tmp_path / "pub", profile="smoke")  # the smoke run trained a subset of the algorithms
+    files = {p.name for p in publish(dataclasses.replace(EXP, profiles={"smoke": dataclasses.replace(
+        SMOKE, settings={a: SMOKE.settings[a] for a in ALGOS})}, default_profile="smoke"), out, tmp_path / "pub")}
+    assert {"table.md", "results.csv", "curves.png", "config.json"} <= files and "runs" not in files
+    assert (tmp_path / "pub" / "table.md").read_text() == (out / "table.md").read_text()

@@ -4,6 +4,7 @@
     python -m jaxmarl_lab exp run pursuit [--profile fast] [--algos qmix,udan] [--set udan:grad_steps=8] ...
     python -m jaxmarl_lab exp run pursuit --estimate        # time short runs, print the profile's estimate
     python -m jaxmarl_lab exp reevaluate pursuit --episodes 128 --seed 54321
+    python -m jaxmarl_lab exp publish queue                 # a finished full profile -> experiments/published/
 
 Killed or interrupted? Run the same command again: the finished runs are reused, the rest is trained.
 """
@@ -18,8 +19,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from jaxmarl_lab.experiment import registry
 from jaxmarl_lab.experiment.engine import Options, default_out, execute, reevaluate, reevaluation_table
-from jaxmarl_lab.experiment.outputs import results_csv
+from jaxmarl_lab.experiment.outputs import publish, results_csv
 from jaxmarl_lab.experiment.registry import experiments, get
 from jaxmarl_lab.experiment.spec import Experiment
 
@@ -108,6 +110,21 @@ def _reevaluate(argv: list[str], console: Console) -> list[dict]:
     return rows
 
 
+def _publish(argv: list[str], console: Console) -> list[Path]:
+    p = argparse.ArgumentParser(prog="python -m jaxmarl_lab exp publish",
+                                description="copy a finished full profile's results to experiments/published/")
+    p.add_argument("name")
+    p.add_argument("--out", type=Path, default=None, help="the results folder (default experiments/results/NAME)")
+    p.add_argument("--to", type=Path, default=None,
+                   help="where to (default experiments/published/<the declaring module>)")
+    args = p.parse_args(argv)
+    exp = get(args.name)
+    dest = args.to or registry.ROOT / "experiments" / "published" / registry.module_of(exp.name)
+    files = publish(exp, args.out or default_out(exp), dest)
+    console.print(f"published {len(files)} files to {dest}: {', '.join(f.name for f in files)}")
+    return files
+
+
 def setup_xla() -> None:
     """Two host devices (the seeds split over them) and one thread per device (faster updates here)."""
     os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -119,7 +136,7 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> objec
     """``exp list | run NAME ... | reevaluate NAME ...``; a bad command line exits with its error."""
     argv = list(sys.argv[1:] if argv is None else argv)
     con = console or Console()
-    usage = "usage: python -m jaxmarl_lab exp {list,run,reevaluate} ..."
+    usage = "usage: python -m jaxmarl_lab exp {list,run,reevaluate,publish} ..."
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return None
@@ -137,6 +154,8 @@ def main(argv: list[str] | None = None, console: Console | None = None) -> objec
             return run(get(rest[0]), args, con)
         if command == "reevaluate":
             return _reevaluate(rest, con)
+        if command == "publish":
+            return _publish(rest, con)
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
     raise SystemExit(f"{usage}\nunknown command {command!r}")

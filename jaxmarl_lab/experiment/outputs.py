@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import platform
+import shutil
 import subprocess
 from collections.abc import Sequence
 from importlib import metadata
@@ -21,8 +23,8 @@ from jaxmarl_lab.experiment.spec import CellTable, Experiment, Profile
 from jaxmarl_lab.experiment.store import Run
 
 __all__ = ["CURVES_HEAD", "RESULT_COLUMNS", "cell_markdown", "cells_csv", "ci95", "console_rows", "curve_rows",
-           "generalisation_rows", "plot_cells", "results_csv", "seeds_text", "summary", "table_markdown", "table_rows",
-           "variant_rows", "versions", "write_curves"]
+           "generalisation_rows", "plot_cells", "publish", "results_csv", "seeds_text", "summary", "table_markdown",
+           "table_rows", "variant_rows", "versions", "write_curves"]
 
 RESULT_COLUMNS = ("algo", "train", "seed", "test", "return", "n_max", "episodes")
 CURVES_HEAD = "algo,train,seed,update,episodes,return\n"
@@ -423,3 +425,36 @@ def versions() -> dict[str, str]:
     except (OSError, subprocess.SubprocessError):
         out["git_commit"] = "unknown"
     return out
+
+
+PUBLISHED = ("table.md", "results.csv", "cells.csv", "curves.png", "curves.csv", "config.json")
+GIF_LIMIT = 4 << 20  # bytes: a larger GIF stays in the results folder
+
+
+def publish(exp: Experiment, out: Path, dest: Path, profile: str | None = None) -> list[Path]:
+    """Copy an experiment's results (``out``: the folder ``exp run`` wrote) to ``dest``: the tables, CSVs,
+    plots, config and GIF, not the saved runs. Refused (``ValueError``) unless ``out`` holds the ``profile``'s
+    results (default: the experiment's default, its full profile) with every run of that profile finished."""
+    profile = profile or exp.default_profile
+    path = out / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{out} holds no results of experiment {exp.name} (no config.json): run it first")
+    config = json.loads(path.read_text())
+    got = config.get("profile", {}).get("name")
+    if config.get("experiment") != exp.name or got != profile:
+        raise ValueError(f"{out} holds experiment {config.get('experiment')!r}, profile {got!r}: only the "
+                         f"{profile!r} profile of {exp.name!r} is published")
+    done = {(r["algo"], str(r["train"])) for r in config.get("runs", []) if r.get("status") == "done"}
+    want = {(a, s) for a, settings in exp.profiles[profile].settings.items() for s in settings}
+    if want - done:
+        missing = ", ".join(f"{a} on {s}" for a, s in sorted(want - done))
+        raise ValueError(f"{out}: not every run of profile {profile!r} has finished ({missing}); run it again")
+    dest.mkdir(parents=True, exist_ok=True)
+    names = [n for n in PUBLISHED if (out / n).is_file()]
+    names += sorted(p.name for p in out.glob("heatmap_*.png")) + sorted(p.name for p in out.glob("bars_*.png"))
+    gif = out / exp.gif
+    if gif.is_file() and gif.stat().st_size <= GIF_LIMIT:
+        names.append(exp.gif)
+    for n in names:
+        shutil.copy2(out / n, dest / n)
+    return [dest / n for n in names]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from jaxmarl_lab.experiment.spec import Experiment
 
-__all__ = ["experiments", "get"]
+__all__ = ["experiments", "get", "module_of"]
 
 ROOT = Path(__file__).resolve().parents[2]  # the repository (experiments/ lives beside the packages)
 
@@ -33,7 +33,17 @@ def experiments() -> dict[str, Experiment]:
             if exp.name in out:
                 raise ValueError(f"experiment name {exp.name!r} is declared twice (experiments/{stem}.py)")
             out[exp.name] = exp
+            _MODULES[exp.name] = stem
     return out
+
+
+_MODULES: dict[str, str] = {}
+
+
+def module_of(name: str) -> str:
+    """The module (``experiments/<module>.py``) that declares experiment ``name``."""
+    get(name)
+    return _MODULES[name]
 
 
 def get(name: str) -> Experiment:

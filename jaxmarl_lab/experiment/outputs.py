@@ -427,7 +427,8 @@ def versions() -> dict[str, str]:
     return out
 
 
-PUBLISHED = ("table.md", "results.csv", "cells.csv", "curves.png", "curves.csv", "config.json")
+# curves.csv (every seed's return per update, megabytes at the full budgets) stays with the saved runs
+PUBLISHED = ("table.md", "results.csv", "cells.csv", "curves.png", "config.json")
 GIF_LIMIT = 4 << 20  # bytes: a larger GIF stays in the results folder
 
 

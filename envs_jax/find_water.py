@@ -30,8 +30,8 @@ obstacles, costs the team. Nothing ends an episode early: it is truncated after 
 The reward rule is this world's own: the paper's sentence giving it is cut off
 (``reference/paper_details.md``, item 4). Under it an agent that reaches a free source in ``d``
 steps scores ``max_steps - d + 1`` (it drinks on the step it arrives): ``d`` is at least 4 from
-the lowest start row to the highest water row and its nearest source is 7 steps away on average
-with no obstacles (measured over 2,000 drawn episodes), so about 44 of 50, the scale of the
+the lowest start row to the highest water row and its nearest source is about 7 steps away on
+average with no obstacles, so about 44 of 50, the scale of the
 paper's Table VI (about 42 per agent with no walls, falling to about 32 with 14).
 
 Observation: the engine's view, ``uint8 [7, 7, 4]`` (``obs_channels``: ``wall``,
@@ -45,9 +45,9 @@ after the step (summed by ``EpisodeStats`` to the agent-steps spent drinking).
 
 Choices where the paper is silent (all configurable): the reward rule above; the areas'
 heights (3 rows each); up is the start and down the water; obstacles only in the obstacle
-area, where they may cut agents off from every source (with 14 obstacles in its 27 cells, 19%
-of 2,000 drawn episodes have an agent cut off; those agents score 0); the view only as
-observation. The optimal return is not known in
+area, where they may cut agents off from every source (with 14 obstacles in its 27 cells about
+a fifth of the episodes have one, see experiments/README.md; such an agent scores 0); the view
+only as observation. The optimal return is not known in
 general (it depends on the draw); with one agent and no obstacles it is ``max_steps + 1`` minus
 the agent's shortest distance to a source.
 """

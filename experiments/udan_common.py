@@ -91,16 +91,21 @@ PHYSICAL = tuple(a for a in ALGOS if a.name != "coma")  # Figs. 7-8 compare UDAN
 BASELINE_AGENTS = "3"  # the physical experiments' baselines train with 3 agents
 
 
+CELL_AXES = dict(test="cells", rows="n_obstacles", columns="n_agents")  # the physical tables' layout
+
+
 def cells_experiment(*, name: str, table: str, world: str, label: str, agents: tuple[int, int],
                      obstacles: tuple[int, int], seed: int, eval_episodes: tuple[int, int, int],
                      paper: Mapping[tuple[int, int], float], observations: tuple[str, ...], choices: tuple[str, ...],
-                     caption: str, episodes: int = 20_000, steps: int = 50) -> Experiment:
+                     caption: str, episodes: int = 20_000, steps: int = 50,
+                     more_tables: tuple[CellTable, ...] = ()) -> Experiment:
     """A physical experiment of the GCTDE-UDAN paper: DQN, VDN and QMIX on 3 agents, GCTDE-UDAN on
     ``agents`` (a range drawn per episode), all on ``agents[1]`` slots, with ``episodes`` of ``steps`` per run
     (fast: a fifth), tested on ``eval_episodes`` (full, fast, smoke) drawn with every agent count in ``agents``
     and obstacle count in ``obstacles`` and reported per cell (the paper's table ``table``: rows obstacles,
     columns agents; ``paper`` its GCTDE-UDAN numbers by (obstacles, agents)); ``label`` names the world in
-    titles, ``choices`` are the world's own (the shared ones are added)."""
+    titles, ``choices`` are the world's own (the shared ones are added); ``more_tables`` are further cell
+    tables (on :data:`CELL_AXES`, e.g. of a world metric)."""
     n_max = agents[1]
     udan = f"{agents[0]}-{agents[1]}"
     span = f"{agents[0]}-{agents[1]} agents and {obstacles[0]}-{obstacles[1]} obstacles"
@@ -127,7 +132,7 @@ def cells_experiment(*, name: str, table: str, world: str, label: str, agents: t
                     f"the legible cells of its {table}; it gives the baselines as bars only.",
             observations=observations),
         cell_tables=(CellTable(name="score", title=f"{table}: average agent score by obstacles and agents",
-                               test="cells", rows="n_obstacles", columns="n_agents", paper={"udan": dict(paper)},
-                               caption=caption, observations=observations),),
+                               **CELL_AXES, paper={"udan": dict(paper)}, caption=caption,
+                               observations=observations), *more_tables),
         profiles=profiles, setting_world=count_settings("n_agents", n_max), unit="agents",
         metric="average per-agent episode reward", gif=f"{world}.gif", choices=(*shared, *choices))

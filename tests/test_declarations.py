@@ -50,6 +50,7 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
         cells = list(csv.DictReader((tmp_path / "cells.csv").open()))
         fields = exp.test(c.test).cells
         assert cells and set(fields) <= set(cells[0]) and {r["algo"] for r in cells} == {algo}
+        assert c.metric == "return" or all(math.isfinite(float(r[c.metric])) for r in cells)  # a world metric
         whole = {(r["seed"], r["test"]): float(r["return"]) for r in rows}
         for seed in {r["seed"] for r in cells}:  # the cells partition the test's episodes
             mine = [r for r in cells if r["seed"] == seed and r["test"] == c.test]

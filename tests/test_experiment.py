@@ -438,3 +438,40 @@ def test_publish_copies_a_finished_profile_and_refuses_anything_else(smoke, tmp_
         SMOKE, settings={a: SMOKE.settings[a] for a in ALGOS})}, default_profile="smoke"), out, tmp_path / "pub")}
     assert {"table.md", "results.csv", "curves.png", "config.json"} <= files and "runs" not in files
     assert (tmp_path / "pub" / "table.md").read_text() == (out / "table.md").read_text()
+
+
+def _cell_rows(metric: dict[tuple[int, int], list[float]]) -> list[dict]:
+    """Hand-made cell rows of one GCTDE-UDAN run on Surrounded's test: ``{(obstacles, agents): [per seed]}`` of the
+    target's score, each row's return its negation."""
+    return [{"algo": "udan", "train": "1-4", "seed": sd, "test": "cells", "return": -v, "episodes": 3, "n_max": 4,
+             "cell": {"n_agents": a, "n_obstacles": o}, "metrics": {"target_score": v, "adjacent": 1.0}}
+            for (o, a), per in metric.items() for sd, v in enumerate(per)]
+
+
+def test_a_cell_table_reads_its_metric_and_lists_every_metric_in_cells_csv():
+    """Surrounded's Table V lower half is the target's score (a world metric), the upper half the return."""
+    surround = registry.get("surround")
+    rows = _cell_rows({(0, 1): [-10.0, -12.0], (0, 2): [-20.0, -22.0]})
+    grids = {c.name: outputs._grid(c, rows) for c in surround.cell_tables}
+    assert grids["target"][("udan", "1-4")] == {(0, 1): [-10.0, -12.0], (0, 2): [-20.0, -22.0]}
+    assert grids["score"][("udan", "1-4")][(0, 2)] == [20.0, 22.0]
+    text = outputs.cell_markdown(surround, rows, surround.profiles["smoke"])
+    lower = text.split("## Table V (lower half)")[1]
+    assert "target's episode score" in lower and outputs.fmt_ci([-20.0, -22.0]) in lower and "-36.838" in lower
+    head, *body = list(csv.reader(io.StringIO(outputs.cells_csv(surround, rows))))
+    assert head == ["algo", "train", "seed", "test", "n_agents", "n_obstacles", "return", "adjacent", "target_score",
+                    "episodes"] and len(body) == 4
+
+
+def test_cell_metrics_are_checked_and_runs_saved_without_them_are_evaluated_again():
+    surround = registry.get("surround")
+    env = engine.world(surround, surround.profiles["smoke"], {})
+    engine.check_metrics_known(surround, env)  # target_score is one of Surrounded's metrics
+    bad = dataclasses.replace(surround, cell_tables=(dataclasses.replace(surround.cell_tables[1], metric="nope"),))
+    with pytest.raises(ValueError, match="reads metric 'nope'.*target_score"):
+        engine.check_metrics_known(bad, env)
+    rows = _cell_rows({(0, 1): [-1.0]})
+    assert engine.missing_metrics(surround, rows) == []
+    old = [{k: v for k, v in r.items() if k != "metrics"} for r in rows]  # saved before metrics were recorded
+    assert engine.missing_metrics(surround, old) == ["target_score"]
+    assert engine.missing_metrics(EXP, old) == [] and engine.missing_metrics(surround, []) == []

@@ -244,3 +244,23 @@ def test_target_can_learn(base, make_bodies):
 def test_bad_configs_raise(bad, match):
     with pytest.raises(ValueError, match=match):
         make("surround", **bad)
+
+
+def test_greedy_episodes_sum_the_target_score_per_episode():
+    """``greedy_episodes`` reports every episode's metric sums beside its return. With one agent fined on every
+    step (``away_every=1``) an episode's return is ``2 * adjacent - max_steps`` and the target's score is
+    ``-adjacent``: the three numbers of each episode must agree."""
+    from jaxmarl_lab.learners.evaluate import greedy_episodes, greedy_returns
+
+    env = make("surround", n_agents=1, n_max=1, n_obstacles=0, away_every=1, max_steps=30)
+
+    def act(ts, key, carry, first):  # random moves
+        return jax.random.randint(key, ts.obs.shape[:2], 0, 5), carry
+
+    key = jax.random.PRNGKey(3)
+    stats = {k: np.asarray(v) for k, v in greedy_episodes(env, act, key, 256).items()}
+    assert {"return", "adjacent", "target_score", "trapped"} <= set(stats)
+    assert stats["adjacent"].sum() > 0  # some episodes caught the target for a while
+    np.testing.assert_allclose(stats["target_score"], -stats["adjacent"])
+    np.testing.assert_allclose(stats["return"], 2 * stats["adjacent"] - 30)
+    np.testing.assert_allclose(np.asarray(greedy_returns(env, act, key, 256)), stats["return"])

@@ -275,24 +275,49 @@ def eval_targets(exp: Experiment, r: Run, profile: Profile) -> list[tuple[str, A
     return out
 
 
-def test_rows(exp: Experiment, r: Run, test: str, ret: np.ndarray, env: Any, episodes: int) -> list[dict]:
+def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: int) -> list[dict]:
     """``results`` rows of a run's seeds on ``test`` from the evaluation's returns: ``[seeds]``, or for a
-    test with cells ``[seeds, episodes]``, whose rows are the test's means plus one per seed and cell
-    (``"cell": {field: value}``, ``episodes``: that cell's episodes), the cells read from the episodes' draws."""
-    ret = np.asarray(ret)
+    test with cells the per-episode ``{"return": [seeds, episodes], metric: [seeds, episodes], ...}``, whose
+    rows are the test's means plus one per seed and cell (``"cell": {field: value}``, ``episodes``: that
+    cell's episodes, ``"metrics"``: the cell's mean of every world metric), the cells read from the draws."""
     spec = exp.test(test)
     if not spec.cells:
-        return seed_rows(r.algo, r.train, test, ret, env.n_max, episodes)
-    rows = seed_rows(r.algo, r.train, test, ret.mean(1), env.n_max, episodes)
+        return seed_rows(r.algo, r.train, test, np.asarray(ret), env.n_max, episodes)
+    per = {k: np.asarray(v) for k, v in ret.items()}
+    rows = seed_rows(r.algo, r.train, test, per["return"].mean(1), env.n_max, episodes)
     draws = {k: np.asarray(v) for k, v in episode_draws(env, jax.random.key(spec.seed), episodes, spec.cells).items()}
     keys = np.stack([draws[f] for f in spec.cells], -1)
     for cell in sorted({tuple(int(v) for v in k) for k in keys}):
         inside = (keys == cell).all(-1)
         where = dict(zip(spec.cells, cell, strict=True))
-        for sd, per_seed in enumerate(ret[:, inside].mean(1)):
-            rows.append({"algo": r.algo, "train": r.train, "seed": sd, "test": test, "return": float(per_seed),
-                         "n_max": env.n_max, "episodes": int(inside.sum()), "cell": where})
+        means = {k: v[:, inside].mean(1) for k, v in per.items()}
+        for sd in range(len(means["return"])):
+            rows.append({"algo": r.algo, "train": r.train, "seed": sd, "test": test,
+                         "return": float(means["return"][sd]), "n_max": env.n_max, "episodes": int(inside.sum()),
+                         "cell": where, "metrics": {k: float(v[sd]) for k, v in means.items() if k != "return"}})
     return rows
+
+
+def missing_metrics(exp: Experiment, results: list[dict]) -> list[str]:
+    """The world metrics that the experiment's cell tables read and a run's cell rows lack."""
+    need = {c.metric for c in exp.cell_tables if c.metric != "return"}
+    cells = [set(x.get("metrics", {})) for x in results if "cell" in x]
+    return sorted(need - set.intersection(*cells)) if cells else []
+
+
+def check_metrics_known(exp: Experiment, env: Any) -> None:
+    """Raise ``ValueError`` where a cell table reads a metric the world does not report."""
+    known = {k for k, v in env.info_spec().items() if getattr(v, "ndim", None) == 0}
+    for c in exp.cell_tables:
+        if c.metric != "return" and c.metric not in known:
+            raise ValueError(f"experiment {exp.name!r}: cell table {c.name!r} reads metric {c.metric!r}, which "
+                             f"world {exp.world_name!r} does not report (its scalar metrics: "
+                             f"{', '.join(sorted(known)) or 'none'})")
+
+
+def _models(ret: Any) -> int:
+    """How many models an evaluation's output holds (its returns' first axis)."""
+    return len(ret["return"] if isinstance(ret, dict) else ret)
 
 
 def _shape_skip(r: Run, test: str, env: Any) -> dict:
@@ -345,7 +370,7 @@ def evaluate_run(exp: Experiment, r: Run, jobs: dict[tuple[str, int, str], dict]
         with console.status(f"{prefix}evaluating {r.label} on test {test} ..."):
             ret, t_eval = run_eval(job["compiled"], r.params, exp.test(test).seed)
         r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": job["env"].n_max,
-                        "models": len(ret), "compile_s": job["compile_s"] / job.get("users", 1), "eval_s": t_eval})
+                        "models": _models(ret), "compile_s": job["compile_s"] / job.get("users", 1), "eval_s": t_eval})
         r.results.extend(test_rows(exp, r, test, ret, job["env"], episodes))
 
 
@@ -385,7 +410,8 @@ def retest_run(exp: Experiment, r: Run, profile: Profile, episodes: int, store: 
         with console.status(f"evaluating {r.label} again on test {test} ({episodes} episodes) ..."):
             ret, tm = evaluate(trainer, params, env, episodes, exp.test(test).seed, profile.fast_compile,
                                bool(exp.test(test).cells))
-        r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": env.n_max, "models": len(ret), **tm})
+        r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": env.n_max, "models": _models(ret),
+                        **tm})
         r.results.extend(test_rows(exp, r, test, ret, env, episodes))
     add_variants(exp, r, profile, episodes, store, console)
     t["eval_compile_s"] = sum(e["compile_s"] for e in r.evals)
@@ -463,6 +489,9 @@ def resume(exp: Experiment, runs: list[Run], profile: Profile, episodes: int, se
             errors.append(f"{store / name}: {'; '.join(config_diff(saved_cfg, now))}")
         else:
             r.retest = config_diff(saved_cfg, now) if how == "retest" else []
+            lacking = missing_metrics(exp, meta.get("results", []))
+            if how == "reuse" and lacking:  # saved before these metrics were recorded
+                r.retest = [f"its results lack the metric(s) {', '.join(lacking)}"]
             pairs.append((r, meta, store / name, how))
     if errors:
         raise ValueError("finished runs in " + str(store) + " were made with other settings than this command's:\n  "
@@ -704,6 +733,8 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
     settings = parse_train(exp, opts.train, profile, algos)
     sets = parse_sets(exp, opts.sets, algos)
     runs = plan_runs(exp, algos, profile, settings, sets, seeds)
+    if runs:
+        check_metrics_known(exp, runs[0].env)
     out = Path(opts.out) if opts.out is not None else default_out(exp)
     store = out / RUNS_DIR
     if not opts.estimate:

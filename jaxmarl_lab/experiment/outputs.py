@@ -203,24 +203,35 @@ def fmt_ci(values: Sequence[float] | None) -> str:
 
 
 def cells_csv(exp: Experiment, cells: list[dict]) -> str:
-    """``cells.csv``: one row per algorithm, training setting, seed, test and cell (the cell's fields as columns)."""
+    """``cells.csv``: one row per algorithm, training setting, seed, test and cell (the cell's fields as columns),
+    with the mean return and the mean episode sum of every world metric over the cell's episodes."""
     fields = sorted({f for row in cells for f in row["cell"]}, key=lambda f: (f != "n_agents", f))
+    metrics = sorted({m for row in cells for m in row.get("metrics", {})})
     buf = io.StringIO()
-    w = csv.DictWriter(buf, ["algo", "train", "seed", "test", *fields, "return", "episodes"], lineterminator="\r\n")
+    w = csv.DictWriter(buf, ["algo", "train", "seed", "test", *fields, "return", *metrics, "episodes"],
+                       lineterminator="\r\n")
     w.writeheader()
     for row in cells:
-        w.writerow({**{k: row[k] for k in ("algo", "train", "seed", "test", "return", "episodes")}, **row["cell"]})
+        w.writerow({**{k: row[k] for k in ("algo", "train", "seed", "test", "return", "episodes")}, **row["cell"],
+                    **row.get("metrics", {})})
     return buf.getvalue()
 
 
 def _grid(c: CellTable, cells: list[dict]) -> dict[tuple[str, str], dict[tuple[int, int], list[float]]]:
-    """``{(algo, train): {(row value, column value): [return per seed]}}`` of table ``c``'s test."""
+    """``{(algo, train): {(row value, column value): [value per seed]}}`` of table ``c``'s test and metric
+    (rows without that metric are left out)."""
     out: dict[tuple[str, str], dict[tuple[int, int], list[float]]] = {}
     for row in cells:
-        if row["test"] == c.test:
+        value = row["return"] if c.metric == "return" else row.get("metrics", {}).get(c.metric)
+        if row["test"] == c.test and value is not None:
             key = (row["cell"][c.rows], row["cell"][c.columns])
-            out.setdefault((row["algo"], row["train"]), {}).setdefault(key, []).append(row["return"])
+            out.setdefault((row["algo"], row["train"]), {}).setdefault(key, []).append(value)
     return out
+
+
+def _label(exp: Experiment, c: CellTable) -> str:
+    """What table ``c``'s numbers are."""
+    return c.label or (exp.metric if c.metric == "return" else f"episode sum of {c.metric}")
 
 
 def _by_column(grid: dict[tuple[int, int], list[float]], columns: Sequence[int]) -> dict[int, list[float]]:
@@ -251,7 +262,7 @@ def cell_markdown(exp: Experiment, cells: list[dict], profile: Profile) -> str:
         counts = [x["episodes"] for x in cells if x["test"] == c.test and x["seed"] == 0]
         parts += [f"## {c.title}", "",
                   f"Ours: mean ± 95% confidence interval (Student's t) over {'/'.join(map(str, seeds))} seed(s) "
-                  f"of the greedy policy's {exp.metric} on the test {c.test}'s episodes with that {c.rows} "
+                  f"of the {_label(exp, c)} under the greedy policy on the test {c.test}'s episodes with that {c.rows} "
                   f"(rows) and {c.columns} (columns), drawn at random: {min(counts)}-{max(counts)} episodes per cell "
                   f"(profile `{profile.name}`). {c.caption}", ""]
         for (algo, train), g in sorted(grids.items(), key=lambda kv: exp.algo_names.index(kv[0][0])):
@@ -333,7 +344,7 @@ def plot_cells(out: Path, exp: Experiment, cells: list[dict], profile: Profile) 
             ax.set_xlabel(c.columns, fontsize=8)
             ax.set_title(title, fontsize=8)
         axes[0][0].set_ylabel(c.rows, fontsize=8)
-        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=exp.metric)
+        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=_label(exp, c))
         fig.suptitle(f"{c.title} (profile {profile.name}, mean over seeds)", fontsize=9)
         fig.savefig(out / f"heatmap_{c.name}.png", dpi=110, bbox_inches="tight")
         plt.close(fig)
@@ -354,7 +365,7 @@ def plot_cells(out: Path, exp: Experiment, cells: list[dict], profile: Profile) 
                    hatch="//" if paper else None, edgecolor="black", linewidth=0.4)
         ax.set_xticks(range(len(cols)), [str(x) for x in cols])
         ax.set_xlabel(c.columns)
-        ax.set_ylabel(f"{exp.metric}\n(mean over {c.rows})")
+        ax.set_ylabel(f"{_label(exp, c)}\n(mean over {c.rows})")
         ax.set_title(f"{c.title}: by {c.columns} (profile {profile.name}; 95% CI over seeds)", fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7, ncol=2)

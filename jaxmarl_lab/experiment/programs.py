@@ -25,6 +25,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from jaxmarl_lab.learners.common import run_updates
+from jaxmarl_lab.learners.evaluate import trainer_episodes
 from jaxmarl_lab.runner import check_metrics, seed_jit, seed_mesh, shard_seeds
 from jaxmarl_lab.sweep import seed_keys
 
@@ -173,27 +174,33 @@ def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
 def eval_program(trainer: Any, env: Any, episodes: int, models: int,
                  per_episode: bool = False) -> tuple[Any, tuple]:
     """``(jitted fn, abstract args)``: greedy mean per-agent return ``[M]`` of M stacked models on ``env``
-    (``per_episode``: of every episode, ``[M, episodes]``)."""
-    reduce = (lambda r: r) if per_episode else (lambda r: r.mean())
-    fn = seed_jit(lambda p, k: reduce(trainer.greedy_returns(p, k, episodes, env)), mesh_for(models))
+    (``per_episode``: every episode's return and world metrics, ``{"return": [M, episodes], metric: [M,
+    episodes], ...}``, :func:`~jaxmarl_lab.learners.evaluate.trainer_episodes`)."""
+    if per_episode:
+        def program(p, k):
+            return trainer_episodes(trainer, p, k, episodes, env)
+    else:
+        def program(p, k):
+            return trainer.greedy_returns(p, k, episodes, env).mean()
+    fn = seed_jit(program, mesh_for(models))
     params = jax.tree.map(lambda x: jax.ShapeDtypeStruct((models, *x.shape), x.dtype), abstract_params(trainer))
     keys = jax.eval_shape(lambda: jax.vmap(jax.random.key)(jnp.zeros(models, jnp.int32)))
     return fn, (params, keys)
 
 
-def run_eval(compiled: Any, params: Any, seed: int) -> tuple[np.ndarray, float]:
+def run_eval(compiled: Any, params: Any, seed: int) -> tuple[Any, float]:
     """Run a compiled :func:`eval_program` on stacked host params; every model plays the SAME test episodes."""
     m = int(jax.tree.leaves(params)[0].shape[0])
     mesh = mesh_for(m)
     args = (shard_seeds(params, mesh), shard_seeds(jax.vmap(jax.random.key)(jnp.full(m, seed)), mesh))
     t0 = time.perf_counter()
-    out = np.asarray(jax.block_until_ready(compiled(*args)))
+    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
     return out, time.perf_counter() - t0
 
 
 def evaluate(trainer: Any, params: Any, env: Any, episodes: int, seed: int, fast_compile: bool = False,
-             per_episode: bool = False) -> tuple[np.ndarray, dict[str, float]]:
-    """Compile and run :func:`eval_program` now: ``(returns [M] or [M, episodes], {compile_s, eval_s})``."""
+             per_episode: bool = False) -> tuple[Any, dict[str, float]]:
+    """Compile and run :func:`eval_program` now: ``(returns [M] or per_episode's dict, {compile_s, eval_s})``."""
     m = int(jax.tree.leaves(params)[0].shape[0])
     compiler = Compiler(fast_compile, workers=1)
     try:

@@ -98,7 +98,9 @@ class TableSpec:
 class CellTable:
     """A paper table over one test's cells (:attr:`Test.cells`): a row per value of the field ``rows``, a
     column per value of ``columns``, one table per trained model, ours beside ``paper`` (algo -> ``{(row
-    value, column value): number}``); drawn as heat maps and, per column value, as grouped bars."""
+    value, column value): number}``); drawn as heat maps and, per column value, as grouped bars. Its numbers
+    are the greedy policy's mean per-agent episode return, or with ``metric`` the episode sum of that
+    scalar metric of the world's ``info`` (e.g. Surrounded's ``target_score``), described by ``label``."""
 
     name: str  # the files' stem: heatmap_<name>.png, bars_<name>.png
     title: str
@@ -108,6 +110,8 @@ class CellTable:
     paper: Mapping[str, Mapping[tuple[int, int], float]] = field(default_factory=dict)
     caption: str = ""
     observations: tuple[str, ...] = ()
+    metric: str = "return"
+    label: str = ""  # what the numbers are (default: the experiment's metric, or the metric's name)
 
 
 @dataclass(frozen=True)

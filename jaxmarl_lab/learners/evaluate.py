@@ -1,6 +1,7 @@
 """Evaluation shared by the learners: the returns of a batch of episodes played with a given policy.
 
     returns = greedy_returns(env, act, key, episodes)  # [episodes]
+    stats = greedy_episodes(env, act, key, episodes)  # {"return": [episodes], <world metric>: [episodes], ...}
     returns = trainer_returns(trainer, params, key, episodes, env)  # the trainer's greedy policy
     draws = episode_draws(env, key, episodes, ("n_agents",))  # what each of those episodes drew at reset
 
@@ -20,7 +21,8 @@ import jax.numpy as jnp
 from envs_jax.core import Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
 
-__all__ = ["Act", "default_cap", "episode_draws", "greedy_returns", "trainer_returns"]
+__all__ = ["Act", "default_cap", "episode_draws", "greedy_episodes", "greedy_returns", "trainer_episodes",
+           "trainer_returns"]
 
 Act = Callable[[Any, jax.Array, Any, jax.Array], tuple[Any, Any]]
 
@@ -46,23 +48,37 @@ def greedy_returns(env: Env, act: Act, key: jax.Array, episodes: int, carry: Any
     recurrent policy resets. Each step draws ``key, sub = split(key)``; ``act`` gets ``sub`` and the
     envs ``split(sub, episodes)``.
     """
+    return greedy_episodes(env, act, key, episodes, carry, cap)["return"]
+
+
+def greedy_episodes(env: Env, act: Act, key: jax.Array, episodes: int, carry: Any = None,
+                    cap: int | None = None) -> dict[str, jax.Array]:
+    """The episodes of :func:`greedy_returns` with the world's metrics: ``{"return": [episodes], name:
+    [episodes], ...}``, ``name`` every scalar metric of the world's ``info`` summed over the episode
+    (:class:`~envs_jax.wrappers.EpisodeStats`; e.g. Surrounded's ``target_score``), 0 where unfinished."""
     world = EpisodeStats(AutoReset(env))
     state, ts = jax.vmap(world.reset)(jax.random.split(key, episodes))
     limit = default_cap(world) if cap is None else cap
+    names = list(state.metrics)
+
+    def pick(ep: dict) -> dict:
+        return {"return": ep["mean_return"], **{k: ep[k] for k in names}}
 
     def cond(c):
         return ~c[2].all() & (c[3] < limit)
 
     def body(c):
-        state, ts, done, t, ret, k, carry, first = c
+        state, ts, done, t, stats, k, carry, first = c
         k, sub = jax.random.split(k)
         action, carry = act(ts, sub, carry, first)
         state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, action)
         ep = ts.info["episode"]
         newly = ep["done"] & ~done
-        return state, ts, done | ep["done"], t + 1, jnp.where(newly, ep["mean_return"], ret), k, carry, ts.done
+        stats = jax.tree.map(lambda new, old: jnp.where(newly, new, old), pick(ep), stats)
+        return state, ts, done | ep["done"], t + 1, stats, k, carry, ts.done
 
-    init = (state, ts, jnp.zeros(episodes, bool), 0, jnp.zeros(episodes), key, carry, jnp.ones(episodes, bool))
+    zeros = {k: jnp.zeros(episodes) for k in ("return", *names)}
+    init = (state, ts, jnp.zeros(episodes, bool), 0, zeros, key, carry, jnp.ones(episodes, bool))
     return jax.lax.while_loop(cond, body, init)[4]
 
 
@@ -70,11 +86,17 @@ def trainer_returns(trainer: Any, params: Any, key: jax.Array, episodes: int, en
                     cap: int | None = None) -> jax.Array:
     """:func:`greedy_returns` of a trainer's greedy policy on ``env``: ``trainer.act(..., greedy=True)``
     from ``trainer.initial_carry((episodes, env.n_max))`` (the slots of the test world)."""
+    return trainer_episodes(trainer, params, key, episodes, env, cap)["return"]
+
+
+def trainer_episodes(trainer: Any, params: Any, key: jax.Array, episodes: int, env: Env,
+                     cap: int | None = None) -> dict[str, jax.Array]:
+    """:func:`greedy_episodes` of a trainer's greedy policy on ``env`` (as :func:`trainer_returns`)."""
 
     def act(ts, k, carry, first):
         return trainer.act(params, ts, k, carry, first, greedy=True)
 
-    return greedy_returns(env, act, key, episodes, trainer.initial_carry((episodes, env.n_max)), cap)
+    return greedy_episodes(env, act, key, episodes, trainer.initial_carry((episodes, env.n_max)), cap)
 
 
 def state_field(state: Any, name: str) -> Any:

@@ -94,6 +94,15 @@ def circle_offsets(radius: float, inner: float, parity: int) -> np.ndarray:
     return np.asarray(cells, dtype=np.int32).reshape(-1, 2)
 
 
+def square_window(pos: Array, radius: int, shape: tuple[int, int]) -> Array:
+    """``bool [N, H, W]``: the cells of an ``H x W`` map within Chebyshev distance ``radius`` of each ``(x, y)``
+    of ``pos [N, 2]`` (a square view on a map in absolute coordinates, rather than :meth:`Grid.view`'s
+    egocentric window)."""
+    ys, xs = jnp.arange(shape[0])[:, None], jnp.arange(shape[1])[None, :]
+    x, y = pos[:, 0, None, None], pos[:, 1, None, None]
+    return (jnp.abs(xs - x) <= radius) & (jnp.abs(ys - y) <= radius)
+
+
 def view_window(radius: float, parity: int) -> tuple[int, np.ndarray]:
     """Side of the square view and the boolean circle mask ``[side, side]``."""
     c = int(math.floor(radius))

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from envs_jax.core import Env
 from envs_jax.find_water import FindWater
 from envs_jax.goal import Goal
+from envs_jax.hole import Hole
 from envs_jax.matrix import MatrixGame, TwoStepGame
 from envs_jax.pursuit import Pursuit
 from envs_jax.queue import Queue
@@ -26,6 +27,7 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "queue": Queue,
     "surround": Surround,
     "find_water": FindWater,
+    "hole": Hole,
 }
 
 

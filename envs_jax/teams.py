@@ -412,14 +412,16 @@ class GridAgentsEnv(Env):
         self.max_steps = cfg.max_steps
         self.pos_extent = float(cfg.map_size - 1)
 
-    def agents_view(self, bodies: Bodies, *extra: Array) -> View:
-        """The agents' views; live slots act, the others may only stay. The global state: per slot
-        ``(x, y, active)`` over ``map_size - 1`` (zero for an inactive slot), then ``extra`` flattened."""
+    def agents_view(self, bodies: Bodies, *extra: Array, obs: Array | None = None) -> View:
+        """The agents' views (the engine's, or ``obs``); live slots act, the others may only stay. The global
+        state: per slot ``(x, y, active)`` over ``map_size - 1`` (zero for an inactive slot), then ``extra``
+        flattened."""
         g = self.grid
         active = bodies.alive
         pos = g.positions(bodies, 0)
         slots = jnp.concatenate([pos, active[:, None].astype(jnp.float32)], -1).reshape(-1)
         state = jnp.concatenate([slots, *(jnp.asarray(x, jnp.float32).reshape(-1) for x in extra)])
         mask = jnp.zeros((g.n, self.num_actions), bool).at[:, self.noop].set(True) | active[:, None]
-        return View(obs=g.view(bodies, 0), active=active, action_mask=mask, state=state, pos=pos)
+        return View(obs=g.view(bodies, 0) if obs is None else obs, active=active, action_mask=mask, state=state,
+                    pos=pos)
 

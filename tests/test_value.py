@@ -660,3 +660,33 @@ def test_dqn_learns_its_own_or_the_teams_summed_reward(team, want):
 def test_team_reward_is_for_dqn_only():
     with pytest.raises(ValueError, match="team_reward"):
         ValueConfig(algo="qmix", team_reward=True)
+
+
+@pytest.mark.parametrize("kernel,stride", [(2, 2), (2, 1), (3, 1), (3, 2)])
+def test_patch_conv_is_flaxs_same_convolution(kernel, stride):
+    """The im2col convolution gives ``nn.Conv(..., padding="SAME")``'s output with the same weights."""
+    import flax.linen as nn
+
+    from jaxmarl_lab.networks.torsos import PatchConv
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 7, 6, 4))
+    conv = PatchConv(8, kernel, stride)
+    p = conv.init(jax.random.PRNGKey(1), x)["params"]["Dense_0"]
+    ref = nn.Conv(8, (kernel, kernel), strides=stride, padding="SAME").apply(
+        {"params": {"kernel": p["kernel"].reshape(kernel, kernel, 4, 8), "bias": p["bias"]}}, x)
+    out = conv.apply({"params": {"Dense_0": p}}, x)
+    assert out.shape == ref.shape == (3, -(-7 // stride), -(-6 // stride), 8)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5)
+
+
+def test_conv_torso_specs_build_the_layers_they_name():
+    from jaxmarl_lab.networks.torsos import conv_layers, make_torso
+
+    assert conv_layers("cnn:16x2s2,32x2,32x2") == ((16, 2, 2), (32, 2, 1), (32, 2, 1))  # the hole paper's Table 2
+    params = make_torso("cnn:16x2s2,32x2,32x2", 128, (20, 20, 4)).init(jax.random.PRNGKey(0), jnp.zeros((20, 20, 4)))
+    assert params["params"]["Dense_0"]["kernel"].shape == (10 * 10 * 32, 128)
+    assert [params["params"][f"PatchConv_{i}"]["Dense_0"]["kernel"].shape for i in range(3)] == [(16, 16), (64, 32),
+                                                                                                  (128, 32)]
+    for bad in ("cnn:16", "cnn:16x0", "cnn:axb", "cnn:16x2s"):
+        with pytest.raises(ValueError, match="FxK"):
+            conv_layers(bad)

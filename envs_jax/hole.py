@@ -77,6 +77,7 @@ class HoleConfig:
     push_reward: float = 5.0
     move_reward: float = -0.1
     conflict_reward: float = -5.0
+    observe_load: bool = False  # True: a fifth channel, the balls the agent carries over capacity (not the paper's)
 
 
 @struct.dataclass
@@ -115,7 +116,7 @@ class Hole(GridAgentsEnv):
                       kinds=("ball",))
         self.num_actions = len(MOVES)
         self.noop = 0  # inactive slots have no body: any action does nothing
-        self.obs_channels = ("agent", "ball", "empty", "balls_left")
+        self.obs_channels = ("agent", "ball", "empty", "balls_left") + (("load",) if cfg.observe_load else ())
         self.obs_shape = (inner, inner, len(self.obs_channels))
         self.off_hole = np.ones((cfg.map_size, cfg.map_size), bool)
         self.off_hole[hole[1], hole[0]] = False
@@ -183,6 +184,10 @@ class Hole(GridAgentsEnv):
         left = (ball.sum() / jnp.maximum(state.n_balls, 1) * 255).astype(jnp.uint8)
         cells = jnp.stack([agent, ball, ~agent & ~ball], -1).astype(jnp.uint8) * 255  # [H, W, 3]
         seen = square_window(b.pos - 1, cfg.view, board.shape) & b.alive[:, None, None]  # [n, H, W]
-        count = jnp.where(b.alive[:, None, None, None], left, 0) * jnp.ones((*seen.shape, 1), jnp.uint8)
-        obs = jnp.concatenate([jnp.where(seen[..., None], cells, 0), count], -1)
+        planes = [jnp.broadcast_to(left, b.alive.shape)]
+        if cfg.observe_load:
+            planes.append((state.carrying * 255 // cfg.capacity).astype(jnp.uint8))
+        flat = jnp.where(b.alive[:, None], jnp.stack(planes, -1), 0).astype(jnp.uint8)  # [n, P]
+        obs = jnp.concatenate([jnp.where(seen[..., None], cells, 0),
+                               jnp.broadcast_to(flat[:, None, None, :], (*seen.shape, len(planes)))], -1)
         return self.agents_view(b, state.carrying / cfg.capacity, ball, obs=obs)

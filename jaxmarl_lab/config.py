@@ -72,6 +72,15 @@ PRESETS["queue"] = PRESETS["tiger"] = PRESETS["pursuit"]
 PRESETS["surround"] = PRESETS["find_water"] = {**PRESETS["pursuit"],
                                                 "udan": dict(PRESETS["pursuit"]["udan"], attn_radius=3)}
 
+# the hole paper's DDQN (its Tables 2-3): its CNN, RMSprop 2e-4, replay 2000, batch 128, gamma 0.95; one gradient
+# step per 8 env-steps (16 envs x 4 steps, 8 gradient steps per update), the target copied every 128 env-steps
+# (the paper's 100, rounded to whole updates), epsilon x0.9995 per episode from 1 (0.05 after ~6000 episodes).
+# Per-agent networks (share_params=False) are the experiment's: the option is DQN's only.
+PRESETS["hole"] = {"value": dict(num_envs=16, rollout_len=4, grad_steps=8, buffer_size=2_000, batch_size=128,
+                                 learning_starts=1_000, gamma=0.95, lr=2e-4, optimizer="rmsprop", target_update=2,
+                                 eps_start=1.0, eps_end=0.05, eps_schedule="exponential", eps_steps=2_995_000,
+                                 torso="cnn:16x2s2,32x2,32x2", hidden=128, double_q=True)}
+
 _CONSTANTS = {"true": True, "false": False, "none": None}
 
 

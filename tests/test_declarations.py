@@ -44,6 +44,11 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
     assert len(curves) > 1
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["choices"] == list(exp.choices)
+    if exp.curve_metrics:  # training curves per episode of world metrics beside the return's
+        ep = list(csv.DictReader((tmp_path / "episode_curves.csv").open()))
+        assert ep and set(exp.curve_metrics) <= set(ep[0]) and all(int(r["ended"]) > 0 for r in ep)
+        assert all(math.isfinite(float(r[n])) for r in ep for n in exp.curve_metrics)
+        assert all((tmp_path / f"curves_{n}.png").stat().st_size > 0 for n in exp.curve_metrics)
     for c in exp.cell_tables:  # a test split into cells: cells.csv, the tables, a heat map and the bars
         assert c.title in table and (tmp_path / f"heatmap_{c.name}.png").stat().st_size > 0
         assert (tmp_path / f"bars_{c.name}.png").stat().st_size > 0

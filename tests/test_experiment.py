@@ -475,3 +475,22 @@ def test_cell_metrics_are_checked_and_runs_saved_without_them_are_evaluated_agai
     old = [{k: v for k, v in r.items() if k != "metrics"} for r in rows]  # saved before metrics were recorded
     assert engine.missing_metrics(surround, old) == ["target_score"]
     assert engine.missing_metrics(EXP, old) == [] and engine.missing_metrics(surround, []) == []
+
+
+def test_a_test_of_the_runs_own_world_plays_each_training_setting():
+    hole = registry.get("hole")
+    smoke = hole.profiles["smoke"]
+    runs = engine.plan_runs(hole, ["dqn"], smoke, None, {"dqn": {}})
+    assert {r.train: engine.test_world(hole, r, smoke, "own view").cfg.view for r in runs} == {"V2": 2, "V4": 4}
+    assert all(engine.test_world(hole, r, smoke, "own view").cfg.map_size == 8 for r in runs)  # the profile's world
+
+
+def test_episode_curves_carry_the_last_update_with_an_ended_episode_forward():
+    run = dataclasses.make_dataclass("R", ["metrics"])({"episodes": np.array([[0, 2, 0, 1]]),
+                                                        "sum/conflicts": np.array([[0.0, 6.0, 0.0, 1.0]])})
+    values, ended = outputs.per_episode(run, "conflicts")
+    assert ended.tolist() == [[False, True, True, True]]
+    np.testing.assert_allclose(values, [[np.nan, 3.0, 3.0, 1.0]])
+    bad = dataclasses.replace(registry.get("hole"), curve_metrics={"nope": "?"})
+    with pytest.raises(ValueError, match="curve_metrics reads metric 'nope'.*conflicts"):
+        engine.check_metrics_known(bad, engine.world(bad, bad.profiles["smoke"], {}))

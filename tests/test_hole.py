@@ -165,3 +165,11 @@ def test_frames_draw_the_balls(env, make_bodies):
     img = frame(env, state, cell=4)
     assert img.shape == (40, 40, 3) and len({tuple(p) for p in img[26, 26:28]}) == 1
     assert tuple(img[26, 26]) != tuple(img[14, 14])  # a ball's cell differs from plain floor
+
+
+def test_observe_load_adds_the_agents_own_load_as_a_channel(make_bodies):
+    env = make("hole", map_size=10, n_agents=(1, 4), n_max=4, n_balls=(1, 6), observe_load=True)
+    state = craft(env, make_bodies, {0: (3, 3), 1: (7, 7)}, balls=[(4, 4)], carrying={1: 1})
+    obs = np.asarray(env.observe(state).obs)
+    assert env.obs_channels[-1] == "load" and obs.shape == (4, 8, 8, 5)
+    assert (obs[0, ..., -1] == 0).all() and (obs[1, ..., -1] == 255).all() and (obs[2:] == 0).all()

@@ -690,3 +690,17 @@ def test_conv_torso_specs_build_the_layers_they_name():
     for bad in ("cnn:16", "cnn:16x0", "cnn:axb", "cnn:16x2s"):
         with pytest.raises(ValueError, match="FxK"):
             conv_layers(bad)
+
+
+def test_training_reports_the_ended_episodes_sums_of_the_team_return_and_the_worlds_metrics():
+    """With a fixed agent count the team's return per episode is that count times the mean per-agent return;
+    the hole world's conflicts and balls in the hole are summed over the ended episodes too."""
+    env = envs_jax.make("hole", map_size=8, n_agents=3, n_max=3, n_balls=2, max_steps=5)
+    cfg = ValueConfig(algo="dqn", num_envs=4, rollout_len=5, total_steps=200, learning_starts=20, batch_size=8,
+                      torso="mlp", hidden=16)
+    _, m = jax.jit(make_train(cfg, env).train)(jax.random.key(0))
+    m = {k: np.asarray(v) for k, v in m.items()}
+    assert {"sum/team_return", "sum/conflicts", "sum/in_hole", "sum/ball_conflicts"} <= set(m)
+    assert (m["episodes"] == 4).all()  # every env ends one 5-step episode per 5-step rollout
+    np.testing.assert_allclose(m["sum/team_return"] / m["episodes"], 3 * m["return"], rtol=1e-5)
+    assert (m["sum/conflicts"] == m["sum/ball_conflicts"] + m["sum/hole_conflicts"]).all()

@@ -256,8 +256,10 @@ def schedule(r: Run) -> dict[str, float]:
 
 
 def test_world(exp: Experiment, r: Run, profile: Profile, name: str) -> Any:
-    """The world of test ``name`` for run ``r``: the test's, with at least the training world's slots."""
-    kwargs = dict(exp.test(name).world)
+    """The world of test ``name`` for run ``r``: the test's (over the run's training world for a test of its
+    ``own``), with at least the training world's slots."""
+    spec = exp.test(name)
+    kwargs = {**(r.world if spec.own else {}), **spec.world}
     if exp.slots_key in kwargs:
         kwargs[exp.slots_key] = max(int(kwargs[exp.slots_key]), int(r.env.n_max))
     return world(exp, profile, kwargs)
@@ -306,12 +308,14 @@ def missing_metrics(exp: Experiment, results: list[dict]) -> list[str]:
 
 
 def check_metrics_known(exp: Experiment, env: Any) -> None:
-    """Raise ``ValueError`` where a cell table reads a metric the world does not report."""
+    """Raise ``ValueError`` where a cell table or a curve reads a metric the world does not report."""
     known = {k for k, v in env.info_spec().items() if getattr(v, "ndim", None) == 0}
-    for c in exp.cell_tables:
-        if c.metric != "return" and c.metric not in known:
-            raise ValueError(f"experiment {exp.name!r}: cell table {c.name!r} reads metric {c.metric!r}, which "
-                             f"world {exp.world_name!r} does not report (its scalar metrics: "
+    wanted = [(f"cell table {c.name!r}", c.metric) for c in exp.cell_tables if c.metric != "return"]
+    wanted += [("curve_metrics", n) for n in exp.curve_metrics if n != "team_return"]
+    for where, name in wanted:
+        if name not in known:
+            raise ValueError(f"experiment {exp.name!r}: {where} reads metric {name!r}, which world "
+                             f"{exp.world_name!r} does not report (its scalar metrics: "
                              f"{', '.join(sorted(known)) or 'none'})")
 
 
@@ -853,6 +857,7 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
         outputs.plot_cells(out, exp, cells, profile)
     steps = episode_steps(runs[0].env) if runs else 1
     outputs.write_curves(out, exp, runs, profile, steps)
+    outputs.write_episode_curves(out, exp, runs, profile, steps)
     gif = _gif(exp, con, runs, results, profile, out, store) if opts.gif else None
 
     wall = time.perf_counter() - t_start

@@ -381,6 +381,82 @@ def curve_rows(r: Run, env_steps_per_episode: int) -> str:
                    for s in range(ret.shape[0]) for u in np.flatnonzero(ended[s]))
 
 
+def _band(ax: Any, exp: Experiment, r: Run, episodes: np.ndarray, values: np.ndarray, ended: np.ndarray) -> None:
+    """One run's curve on ``ax``: the mean ± std over seeds of ``values [S, U]`` from the first update where every
+    seed has ended an episode, as a moving average over 2% of the run."""
+    first = int(np.argmax(ended.all(0))) if ended.all(0).any() else values.shape[1]
+    values, episodes = values[:, first:], episodes[first:]
+    if values.shape[1] == 0:
+        return
+    w = max(1, values.shape[1] // 50)
+    kernel = np.ones(w) / w
+    smooth = np.stack([np.convolve(x, kernel, mode="valid") for x in values])
+    x = episodes[w - 1:]
+    mean, std = smooth.mean(0), smooth.std(0)
+    a = exp.algo(r.algo)
+    kw = dict(color=a.colour, linestyle=exp.line_styles.get(r.train, "-"), linewidth=2.2 if a.emphasis else 1.4)
+    ax.plot(x, mean, label=f"{a.label} ({r.train})", **kw)
+    ax.fill_between(x, mean - std, mean + std, color=a.colour, alpha=0.15, linewidth=0)
+
+
+def per_episode(r: Run, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(values [S, U], ended [S, U])``: a world metric's (or ``team_return``'s) mean over the episodes that ended
+    in each update, the last update's carried over where none did (as the return's curve)."""
+    sums, counts = np.asarray(r.metrics[f"sum/{name}"], np.float64), np.asarray(r.metrics["episodes"], np.float64)
+    ended = np.cumsum(counts, axis=1) > 0
+    last = np.maximum.accumulate(np.where(counts > 0, np.arange(counts.shape[1]), 0), axis=1)  # last update with one
+    mean = sums / np.maximum(counts, 1)
+    values = np.where(ended, np.take_along_axis(mean, last, 1), np.nan)
+    return values, ended
+
+
+def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: Profile,
+                         env_steps_per_episode: int) -> None:
+    """Per declared curve metric (:attr:`Experiment.curve_metrics`): ``curves_<name>.png``, its training curve per
+    episode as ``curves.png`` draws the return, and ``episode_curves.csv``: per run, seed and update with an ended
+    episode, the episodes that ended and their mean of every curve metric."""
+    if not exp.curve_metrics:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    done = [r for r in runs if r.status == "done"]
+    names = list(exp.curve_metrics)
+    rows = [["algo", "train", "seed", "update", "episodes", "ended", *names]]
+    curves = {r.name: {n: per_episode(r, n) for n in names} for r in done
+              if all(f"sum/{n}" in r.metrics for n in names)}  # runs saved before these metrics were kept: none
+    for r in done:
+        if r.name not in curves:
+            continue
+        _, episodes, _ = _curve(r, env_steps_per_episode)
+        counts = np.asarray(r.metrics["episodes"])
+        for sd in range(counts.shape[0]):
+            for u in np.flatnonzero(counts[sd] > 0):
+                rows.append([r.algo, r.train, sd, u + 1, f"{episodes[u]:.4f}", int(counts[sd, u]),
+                             *(f"{curves[r.name][n][0][sd, u]:.6g}" for n in names)])
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows(rows)
+    (out / "episode_curves.csv").write_text(buf.getvalue())
+    for n, label in exp.curve_metrics.items():
+        fig, ax = plt.subplots(figsize=(9, 5.5))
+        for r in done:
+            if r.name in curves:
+                _, episodes, _ = _curve(r, env_steps_per_episode)
+                _band(ax, exp, r, episodes, *curves[r.name][n])
+        ax.set_xlabel(f"episodes ({env_steps_per_episode} env-steps each)")
+        ax.set_ylabel(f"{label} (training, exploring)")
+        ax.set_title(f"{exp.title}, profile {profile.name}: {label}, mean ± std over {seeds_text(done, exp)} seeds "
+                     "(moving average over 2% of a run)", fontsize=9)
+        ax.grid(alpha=0.3)
+        if curves:
+            ax.legend(fontsize=8, ncol=2)
+        fig.tight_layout()
+        fig.savefig(out / f"curves_{n}.png", dpi=110)
+        plt.close(fig)
+
+
 def write_curves(out: Path, exp: Experiment, runs: list[Run], profile: Profile, env_steps_per_episode: int) -> None:
     """``curves.png`` (learning curves: mean ± std over seeds) and ``curves.csv`` (the numbers behind them)."""
     import matplotlib
@@ -395,19 +471,7 @@ def write_curves(out: Path, exp: Experiment, runs: list[Run], profile: Profile, 
     for r in done:
         ret, episodes, ended = _curve(r, env_steps_per_episode)
         buf.write(curve_rows(r, env_steps_per_episode))
-        first = int(np.argmax(ended.all(0))) if ended.all(0).any() else ret.shape[1]
-        ret, episodes = ret[:, first:], episodes[first:]
-        if ret.shape[1] == 0:
-            continue
-        w = max(1, ret.shape[1] // 50)
-        kernel = np.ones(w) / w
-        smooth = np.stack([np.convolve(x, kernel, mode="valid") for x in ret])
-        x = episodes[w - 1:]
-        mean, std = smooth.mean(0), smooth.std(0)
-        a = exp.algo(r.algo)
-        kw = dict(color=a.colour, linestyle=exp.line_styles.get(r.train, "-"), linewidth=2.2 if a.emphasis else 1.4)
-        ax.plot(x, mean, label=f"{a.label} ({r.train})", **kw)
-        ax.fill_between(x, mean - std, mean + std, color=a.colour, alpha=0.15, linewidth=0)
+        _band(ax, exp, r, episodes, ret, ended)
     ax.set_xlabel(f"episodes ({env_steps_per_episode} env-steps each)")
     ax.set_ylabel(f"{exp.metric} (training, exploring)")
     ax.set_title(f"{exp.title}, profile {profile.name}: mean ± std over {seeds_text(done, exp)} seeds "
@@ -439,7 +503,7 @@ def versions() -> dict[str, str]:
 
 
 # curves.csv (every seed's return per update, megabytes at the full budgets) stays with the saved runs
-PUBLISHED = ("table.md", "results.csv", "cells.csv", "curves.png", "config.json")
+PUBLISHED = ("table.md", "results.csv", "cells.csv", "curves.png", "episode_curves.csv", "config.json")
 GIF_LIMIT = 4 << 20  # bytes: a larger GIF stays in the results folder
 
 
@@ -463,7 +527,7 @@ def publish(exp: Experiment, out: Path, dest: Path, profile: str | None = None) 
         raise ValueError(f"{out}: not every run of profile {profile!r} has finished ({missing}); run it again")
     dest.mkdir(parents=True, exist_ok=True)
     names = [n for n in PUBLISHED if (out / n).is_file()]
-    names += sorted(p.name for p in out.glob("heatmap_*.png")) + sorted(p.name for p in out.glob("bars_*.png"))
+    names += sorted(p.name for pat in ("heatmap_*.png", "bars_*.png", "curves_*.png") for p in out.glob(pat))
     gif = out / exp.gif
     if gif.is_file() and gif.stat().st_size <= GIF_LIMIT:
         names.append(exp.gif)

@@ -62,6 +62,7 @@ class Test:
     # world state fields drawn per episode (e.g. "n_agents", "n_obstacles") that split the test's episodes into
     # cells: every model's return per cell goes to cells.csv and the experiment's cell tables
     cells: tuple[str, ...] = ()
+    own: bool = False  # play each run's own training world (its setting's overrides, then ``world``'s)
 
 
 @dataclass(frozen=True)
@@ -162,6 +163,9 @@ class Experiment:
     setting_world: Callable[[str, str, bool], dict | None]
     variants: tuple[Variant, ...] = ()
     cell_tables: tuple[CellTable, ...] = ()
+    # training curves per episode beside the return's: a world metric (or "team_return", every agent's return
+    # summed) -> its axis label ("conflicts per episode"); curves_<name>.png and episode_curves.csv
+    curve_metrics: Mapping[str, str] = field(default_factory=dict)
     unit: str = "agents"  # what a setting counts, for the console ("QMIX on 10 wolves")
     metric: str = "average per-agent episode return"
     gif: str = "episode.gif"

@@ -218,7 +218,7 @@ def extend_run(r: Run, params: Any, metrics: dict[str, np.ndarray], timing: dict
     """Put the seeds just trained (``base_seed`` on) after the saved run's: parameters, metrics and times."""
     saved = load_params(r, store / r.name, r.base_seed)
     r.params = jax.tree.map(lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)]), saved, params)
-    r.metrics = {k: np.concatenate([r.metrics[k], v]) for k, v in metrics.items()}
+    r.metrics = {k: np.concatenate([r.metrics[k], v]) for k, v in metrics.items() if k in r.metrics}
     t = r.timing
     t["extended"] = {"from_seeds": r.base_seed, "to_seeds": r.seeds, "saved_train_s": t.get("train_s", 0.0),
                      "new_train_s": timing["train_s"]}

@@ -219,10 +219,10 @@ class COMATrainer(TrainerBase):
             return jax.random.categorical(key, logp).astype(jnp.int32), carry, None
 
         key, k_roll, k_final = jax.random.split(s.key, 3)
-        s, tr, mean_ret, n_done = self.collect(s, k_roll, act)
+        s, tr, ended = self.collect(s, k_roll, act)
         tr["final_action"] = jax.random.categorical(
             k_final, self.policy(s.params, tr["final"].obs, tr["final"].action_mask, eps)).astype(jnp.int32)
-        return s.replace(key=key), tr, mean_ret, n_done
+        return s.replace(key=key), tr, ended
 
     def targets(self, params, target, tr: dict, gamma, eps=0.0) -> jax.Array:
         """TD(lambda) critic targets ``[T, E, n]`` of a rollout from the target critic (behaviour ``eps``)."""
@@ -254,7 +254,7 @@ class COMATrainer(TrainerBase):
         """
         cfg = self.config
         eps = self.epsilon(s.steps)
-        s, tr, mean_ret, n_done = self._rollout(s)
+        s, tr, ended = self._rollout(s)
         gamma = s.hp.get("gamma", cfg.gamma)
         targets = self.targets(s.params, s.target, tr, gamma, eps)
         # actor: advantages from the critic as it was before this update's critic steps
@@ -281,7 +281,7 @@ class COMATrainer(TrainerBase):
             (critic, opt_c), c_l = jax.lax.scan(c_step, (s.params["critic"], s.opt["critic"]), None, cfg.critic_steps)
         copy = (s.update + 1) % cfg.target_update == 0
         target = jax.tree.map(lambda t, p: jnp.where(copy, p, t), s.target, critic)
-        s, common = self.advance(s, mean_ret, n_done, params={"actor": actor, "critic": critic}, target=target,
+        s, common = self.advance(s, ended, params={"actor": actor, "critic": critic}, target=target,
                                  opt={"actor": opt_a, "critic": opt_c})
         metrics = {"loss": a_l + c_l.mean(), "actor_loss": a_l, "critic_loss": c_l.mean(), **aux,
                    "q": masked_mean(taken(q, tr["action"]), tr["active"]), "epsilon": eps, **common}

@@ -21,8 +21,8 @@ from envs_jax.core import Env
 from envs_jax.wrappers import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import evaluate
 
-__all__ = ["LoopState", "TrainerBase", "check_hp", "clipped_optimizer", "finished_return", "get_hyperparam",
-           "global_state", "run_updates", "set_hyperparam"]
+__all__ = ["LoopState", "TrainerBase", "check_hp", "clipped_optimizer", "ended_episodes", "finished_return",
+           "get_hyperparam", "global_state", "run_updates", "set_hyperparam"]
 
 
 def clipped_optimizer(name: str, lr: float, max_grad_norm: float, *, rmsprop_decay: float,
@@ -162,8 +162,8 @@ class TrainerBase:
         (``s.hidden``); ``keep(ts, action, aux, nxt, carry, first)`` is what the step stores (``nxt``: the
         next time step, whose ``info["final"]`` is the true last one at an episode end; ``carry``: after
         acting; ``first``: whether ``ts`` started an episode), by default :meth:`record` and the entries of
-        ``aux`` (a dict or None). Returns ``(s with the envs, carry and
-        first moved on, the kept steps [T, E, ...], the mean return of the episodes that ended, how many)``.
+        ``aux`` (a dict or None). Returns ``(s with the envs, carry and first moved on, the kept steps
+        [T, E, ...], ended)``, ``ended`` the episodes that ended in the rollout (:func:`ended_episodes`).
         """
         cfg = self.config
         if keep is None:
@@ -175,15 +175,13 @@ class TrainerBase:
             action, hidden, aux = act(ts, k_act, hidden, first)
             env_state, nxt = jax.vmap(self.env.step)(jax.random.split(k_env, cfg.num_envs), env_state,
                                                      self.env_action(action))
-            ep = nxt.info["episode"]
-            out = (keep(ts, action, aux, nxt, hidden, first), ep["done"], ep["mean_return"])
-            return (env_state, nxt, hidden, None if first is None else nxt.done), out
+            return (env_state, nxt, hidden, None if first is None else nxt.done), (
+                keep(ts, action, aux, nxt, hidden, first), nxt.info["episode"])
 
         init = (s.env_state, s.ts, s.hidden, s.first)
-        (env_state, ts, hidden, first), (kept, done, ret) = jax.lax.scan(step, init,
-                                                                         jax.random.split(key, cfg.rollout_len))
-        mean_ret, n_done = finished_return(done, ret, s.last_return)
-        return s.replace(env_state=env_state, ts=ts, hidden=hidden, first=first), kept, mean_ret, n_done
+        (env_state, ts, hidden, first), (kept, ep) = jax.lax.scan(step, init, jax.random.split(key, cfg.rollout_len))
+        return (s.replace(env_state=env_state, ts=ts, hidden=hidden, first=first), kept,
+                ended_episodes(ep, s.last_return))
 
     @staticmethod
     def record(ts: Any, action: Any, nxt: Any) -> dict:
@@ -201,12 +199,13 @@ class TrainerBase:
         frac = jnp.clip(1.0 - (s.update - self.update_offset).astype(jnp.float32) / self.num_updates, 0.0, 1.0)
         return s.replace(opt=set_hyperparam(s.opt, learning_rate=s.hp["lr"] * frac))
 
-    def advance(self, s: LoopState, mean_ret: jax.Array, n_done: jax.Array, **fields: Any
-                ) -> tuple[LoopState, dict]:
+    def advance(self, s: LoopState, ended: dict, **fields: Any) -> tuple[LoopState, dict]:
         """The end of an update: ``s`` one update and ``steps_per_update`` env-steps on, with ``fields`` set
-        and ``mean_ret`` as its last return; and the metrics every learner reports (``return``, ``episodes``)."""
-        s = s.replace(update=s.update + 1, steps=s.steps + self.steps_per_update, last_return=mean_ret, **fields)
-        return s, {"return": mean_ret, "episodes": n_done.astype(jnp.float32)}
+        and the rollout's return as its last; and the metrics every learner reports: ``ended``'s (``return``,
+        ``episodes``, the episodes' ``sum/...``, :func:`ended_episodes`)."""
+        s = s.replace(update=s.update + 1, steps=s.steps + self.steps_per_update, last_return=ended["return"],
+                      **fields)
+        return s, {k: jnp.asarray(v, jnp.float32) for k, v in ended.items()}
 
     def train(self, key: jax.Array, hp: dict | None = None) -> tuple[Any, dict]:
         """The whole run of one seed as one scan: ``(final state, metrics [num_updates])``."""
@@ -226,6 +225,20 @@ def global_state(flat_obs: jax.Array, state: jax.Array | None, active: jax.Array
         return state.reshape(*state.shape[: state.ndim - ndim], -1).astype(jnp.float32)
     w = active[..., None].astype(jnp.float32)
     return (flat_obs * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
+
+
+STANDARD = ("done", "return", "mean_return", "length", "n_agents")  # EpisodeStats' own entries
+
+
+def ended_episodes(ep: dict, last: jax.Array) -> dict:
+    """What a rollout's ended episodes report, from its per-step ``info["episode"]`` ``ep`` (``[T, E, ...]``):
+    ``return`` (their mean per-agent return; ``last`` when none ended), ``episodes`` (how many), and the sums
+    over them of the team's return (``sum/team_return``, every agent's together) and of every scalar metric of
+    the world (``sum/<name>``): a curve of ``sum / episodes`` over a window of updates is per episode."""
+    done = ep["done"]
+    ret, n = finished_return(done, ep["mean_return"], last)
+    sums = {"team_return": ep["return"].sum(-1), **{k: v for k, v in ep.items() if k not in STANDARD}}
+    return {"return": ret, "episodes": n, **{f"sum/{k}": (v * done).sum() for k, v in sums.items()}}
 
 
 def finished_return(done: jax.Array, ret: jax.Array, last: jax.Array) -> tuple[jax.Array, jax.Array]:

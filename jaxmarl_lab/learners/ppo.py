@@ -377,7 +377,7 @@ class PPOTrainer(TrainerBase):
 
         key, sub = jax.random.split(s.key)
         h0 = s.hidden
-        s, tr, mean_ret, n_done = self.collect(s, sub, act, keep)
+        s, tr, ended = self.collect(s, sub, act, keep)
         final = tr["final"]
         if self.recurrent:
             next_value = tr["next_value"]
@@ -391,7 +391,7 @@ class PPOTrainer(TrainerBase):
         batch = Rollout(obs=tr["obs"], state=tr["state"], action=tr["action"], mask=tr["mask"], logp=tr["logp"],
                         value=tr["value"], reward=reward, active=active, adv=adv, ret=ret,
                         first=tr.get("first"), h0=h0)
-        return s.replace(key=key), batch, mean_ret, n_done
+        return s.replace(key=key), batch, ended
 
     def _unroll(self, params, mb: Rollout):
         """Log-probabilities of the taken actions, entropies and raw values ``[T, B, n]`` of a recurrent
@@ -474,10 +474,10 @@ class PPOTrainer(TrainerBase):
     def update(self, s: PPOState) -> tuple[PPOState, dict]:
         """One update: rollout and GAE, ``epochs`` x ``minibatches`` gradient steps (the learning rate annealed
         with ``anneal_lr``)."""
-        s, batch, mean_ret, n_done = self._rollout(self.anneal(s))
+        s, batch, ended = self._rollout(self.anneal(s))
         key, sub = jax.random.split(s.key)
         params, opt, info = self.learn(s.params, s.opt, batch, sub)
-        s, common = self.advance(s, mean_ret, n_done, params=params, opt=opt, key=key)
+        s, common = self.advance(s, ended, params=params, opt=opt, key=key)
         return s, {**{k: v.mean() for k, v in info.items()}, **common}
 
     def act(self, params, ts, key: jax.Array, carry: Any = None, first: jax.Array | None = None, *,

@@ -347,12 +347,12 @@ class ValueTrainer(TrainerBase):
 
         key, sub = jax.random.split(s.key)
         h0 = s.hidden
-        s, trans, mean_ret, n_done = self.collect(s, sub, act, keep)
+        s, trans, ended = self.collect(s, sub, act, keep)
         if self.recurrent:
             items = Sequence(trans=jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trans), h0=h0)
         else:
             items = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), trans)
-        return s.replace(key=key), items, mean_ret, n_done
+        return s.replace(key=key), items, ended
 
     def _unroll(self, params, seq: Sequence, with_next: bool = True, shifted: bool = False):
         """Q of every step ``[B, T, n, A]`` and, without gradient, of every step's own next observation
@@ -416,7 +416,7 @@ class ValueTrainer(TrainerBase):
     def update(self, s: ValueState) -> tuple[ValueState, dict]:
         """One update: rollout, store, ``grad_steps`` gradient steps, target update."""
         cfg = self.config
-        s, trans, mean_ret, n_done = self._rollout(self.anneal(s))
+        s, trans, ended = self._rollout(self.anneal(s))
         buffer = self.buffer.add(s.buffer, trans)
         steps = s.steps + self.steps_per_update
         ready = self.buffer.can_sample(buffer) & (steps >= cfg.learning_starts)
@@ -442,7 +442,7 @@ class ValueTrainer(TrainerBase):
         else:
             tau = jnp.where(ready, cfg.target_update, 0.0)
             target = optax.incremental_update(params, s.target, tau)
-        s, common = self.advance(s, mean_ret, n_done, params=params, target=target, opt=opt, buffer=buffer, key=key)
+        s, common = self.advance(s, ended, params=params, target=target, opt=opt, buffer=buffer, key=key)
         metrics = {"loss": jnp.where(ready, loss.mean(), 0.0), "q": jnp.where(ready, qmean.mean(), 0.0), **common,
                    "epsilon": self.epsilon(steps).astype(jnp.float32)}
         return s, metrics

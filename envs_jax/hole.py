@@ -31,9 +31,11 @@ board in absolute coordinates, with channels ``agent`` (a body there), ``ball`` 
 (neither) on the cells within Chebyshev distance ``view`` (V = 2 or 4) of the agent and 0
 elsewhere, and ``balls_left``: the number of balls still on the board over ``n_balls``, the
 same on every cell (the paper gives the agent that count beside its view; a constant plane lets
-one CNN read both). Multiply by ``obs_scale`` = 1/255. Global state (``View.state``), flat
-``float32``: per slot ``(x, y, active)`` over ``map_size - 1``, then per slot the balls it carries
-over ``capacity``, then the board's ball cells row-major (``3 * n_max + n_max + 400``).
+one CNN read both); ``observe_load=True`` adds a fifth, ``load`` (the balls the agent carries
+over ``capacity``), which the paper's agents do not see. Multiply by ``obs_scale`` = 1/255.
+Global state (``View.state``), flat ``float32``: per slot ``(x, y, active)`` over ``map_size - 1``,
+then per slot the balls it carries over ``capacity``, then the board's ball cells row-major
+(``3 * n_max + n_max + 400``).
 
 Choices where the paper is silent (all configurable): ``n_balls`` = 10 (the paper does not give
 m); the hole at the board's centre; one ball per agent (``capacity``; the paper's "push all its

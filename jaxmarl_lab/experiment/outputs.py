@@ -445,16 +445,7 @@ def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: P
             if r.name in curves:
                 _, episodes, _ = _curve(r, env_steps_per_episode)
                 _band(ax, exp, r, episodes, *curves[r.name][n])
-        ax.set_xlabel(f"episodes ({env_steps_per_episode} env-steps each)")
-        ax.set_ylabel(f"{label} (training, exploring)")
-        ax.set_title(f"{exp.title}, profile {profile.name}: {label}, mean ± std over {seeds_text(done, exp)} seeds "
-                     "(moving average over 2% of a run)", fontsize=9)
-        ax.grid(alpha=0.3)
-        if curves:
-            ax.legend(fontsize=8, ncol=2)
-        fig.tight_layout()
-        fig.savefig(out / f"curves_{n}.png", dpi=110)
-        plt.close(fig)
+        _save_curves(fig, ax, out / f"curves_{n}.png", exp, profile, done, env_steps_per_episode, label, f"{label}, ")
 
 
 def write_curves(out: Path, exp: Experiment, runs: list[Run], profile: Profile, env_steps_per_episode: int) -> None:
@@ -472,17 +463,25 @@ def write_curves(out: Path, exp: Experiment, runs: list[Run], profile: Profile, 
         ret, episodes, ended = _curve(r, env_steps_per_episode)
         buf.write(curve_rows(r, env_steps_per_episode))
         _band(ax, exp, r, episodes, ret, ended)
-    ax.set_xlabel(f"episodes ({env_steps_per_episode} env-steps each)")
-    ax.set_ylabel(f"{exp.metric} (training, exploring)")
-    ax.set_title(f"{exp.title}, profile {profile.name}: mean ± std over {seeds_text(done, exp)} seeds "
+    _save_curves(fig, ax, out / "curves.png", exp, profile, done, env_steps_per_episode, exp.metric)
+    (out / "curves.csv").write_text(buf.getvalue())
+
+
+def _save_curves(fig: Any, ax: Any, path: Path, exp: Experiment, profile: Profile, done: list[Run], steps: int,
+                 ylabel: str, what: str = "") -> None:
+    """Label, title and save a figure of training curves (:func:`_band`), then close it."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel(f"episodes ({steps} env-steps each)")
+    ax.set_ylabel(f"{ylabel} (training, exploring)")
+    ax.set_title(f"{exp.title}, profile {profile.name}: {what}mean ± std over {seeds_text(done, exp)} seeds "
                  "(moving average over 2% of a run)", fontsize=9)
     ax.grid(alpha=0.3)
-    if done:
+    if ax.lines:
         ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
-    fig.savefig(out / "curves.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    (out / "curves.csv").write_text(buf.getvalue())
 
 
 def versions() -> dict[str, str]:

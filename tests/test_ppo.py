@@ -325,7 +325,7 @@ def test_the_recurrent_loss_replays_the_rollout():
     s = tr.init(jax.random.key(0))
     rollout = jax.jit(tr._rollout)
     for _ in range(2):
-        s, batch, _, _ = rollout(s)
+        s, batch, _ = rollout(s)
         logp, _, v = jax.jit(tr._unroll)(s.params, batch)
         act = np.asarray(batch.active)
         np.testing.assert_allclose(np.asarray(logp)[act], np.asarray(batch.logp)[act], atol=1e-5)

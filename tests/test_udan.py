@@ -211,7 +211,7 @@ def test_shifted_targets_give_the_exact_loss_where_no_time_limit_cuts_a_sequence
     buffer = s.buffer
     rollout = jax.jit(exact._rollout)
     for _ in range(4):  # 24 steps: episodes end at the last step of a sequence (12) or inside one (9)
-        s, trans, _, _ = rollout(s)
+        s, trans, _ = rollout(s)
         buffer = exact.buffer.add(buffer, trans)
     batch = exact.buffer.sample(buffer, jax.random.key(1)).experience
     loss = lambda tr: jax.jit(lambda b: tr.loss(s.params, s.target, b, 0.99)[0])(batch)  # noqa: E731  (one program)

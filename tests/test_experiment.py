@@ -481,8 +481,13 @@ def test_a_test_of_the_runs_own_world_plays_each_training_setting():
     hole = registry.get("hole")
     smoke = hole.profiles["smoke"]
     runs = engine.plan_runs(hole, ["dqn"], smoke, None, {"dqn": {}})
-    assert {r.train: engine.test_world(hole, r, smoke, "own view").cfg.view for r in runs} == {"V2": 2, "V4": 4}
+    worlds = {r.train: engine.test_world(hole, r, smoke, "own view").cfg for r in runs}
+    assert {k: (c.view, c.observe_load) for k, c in worlds.items()} == {"V2": (2, False), "V4L": (4, True)}
     assert all(engine.test_world(hole, r, smoke, "own view").cfg.map_size == 8 for r in runs)  # the profile's world
+    # each setting's own world gets its own evaluation program (one program for both would play V2's view)
+    assert len({engine._job_key(hole, r, "own view") for r in runs}) == 2
+    assert engine._job_key(EXP, engine.plan_runs(EXP, ["qmix"], SMOKE, None, {"qmix": {}})[0], SMOKE.tests[0])[3:] \
+        == (SMOKE.tests[0], json.dumps(dict(EXP.test(SMOKE.tests[0]).world), sort_keys=True, default=str))
 
 
 def test_episode_curves_carry_the_last_update_with_an_ended_episode_forward():

@@ -329,42 +329,52 @@ def _shape_skip(r: Run, test: str, env: Any) -> dict:
             "why": f"parameter shapes depend on the number of slots ({r.env.n_max} -> {env.n_max})"}
 
 
-def _eval_jobs(exp: Experiment, runs: list[Run], profile: Profile, episodes: int,
-               compiler: Compiler) -> dict[tuple[str, int, str], dict]:
-    """Submit one evaluation program of a run's seeds per (algorithm, train slots, test) of the runs to train.
+def _job_key(exp: Experiment, r: Run, test: str) -> tuple:
+    """What an evaluation program depends on: the algorithm, the training world's slots and observations, the
+    test and the test world's overrides (a test of the run's ``own`` world differs per training setting)."""
+    spec = exp.test(test)
+    world = {**(r.world if spec.own else {}), **spec.world}
+    return r.algo, r.env.n_max, tuple(r.env.obs_shape), test, json.dumps(world, sort_keys=True, default=str)
 
-    Every run of that algorithm and slot count is evaluated with it on its own, right after its
-    training (so that a finished run can be saved). Tests its parameters cannot act on go to ``skipped``.
+
+def _eval_jobs(exp: Experiment, runs: list[Run], profile: Profile, episodes: int,
+               compiler: Compiler) -> dict[tuple, dict]:
+    """Submit one evaluation program of a run's seeds per :func:`_job_key` of the runs to train and the tests.
+
+    Every run with that key is evaluated with it on its own, right after its training (so that a finished run
+    can be saved). Tests its parameters cannot act on go to ``skipped``.
     """
-    jobs: dict[tuple[str, int, str], dict] = {}
-    groups: dict[tuple[str, int], list[Run]] = {}
+    jobs: dict[tuple, dict] = {}
+    groups: dict[tuple, list[Run]] = {}
     for r in runs:
         if r.status == "planned":
-            groups.setdefault((r.algo, r.env.n_max), []).append(r)
+            for test in profile.tests:
+                groups.setdefault(_job_key(exp, r, test), []).append(r)
     order = exp.algo_names[::-1]  # the paper's method last in the table, first to compile: usually the longest
-    for (algo, n_max), members in sorted(groups.items(), key=lambda g: order.index(g[0][0])):
-        for test, env, trainer in eval_targets(exp, members[0], profile):
-            if trainer is None:
-                for r in members:
-                    r.skipped.append(_shape_skip(r, test, env))
-                continue
-            try:
-                fn, args = eval_program(trainer, env, episodes, members[0].seeds, bool(exp.test(test).cells))
-                future = compiler.submit(fn, *args)
-            except Exception as err:
-                for r in members:
-                    r.skipped.append({"algo": algo, "train": r.train, "test": test,
-                                      "why": f"evaluation failed to trace: {type(err).__name__}: {err}"})
-                continue
-            jobs[(algo, n_max, test)] = {"algo": algo, "test": test, "env": env, "members": members, "future": future}
+    for key, members in sorted(groups.items(), key=lambda g: order.index(g[0][0])):
+        algo, test = key[0], key[3]
+        env, trainer = next((e, t) for name, e, t in eval_targets(exp, members[0], profile) if name == test)
+        if trainer is None:
+            for r in members:
+                r.skipped.append(_shape_skip(r, test, env))
+            continue
+        try:
+            fn, args = eval_program(trainer, env, episodes, members[0].seeds, bool(exp.test(test).cells))
+            future = compiler.submit(fn, *args)
+        except Exception as err:
+            for r in members:
+                r.skipped.append({"algo": algo, "train": r.train, "test": test,
+                                  "why": f"evaluation failed to trace: {type(err).__name__}: {err}"})
+            continue
+        jobs[key] = {"algo": algo, "test": test, "env": env, "members": members, "future": future}
     return jobs
 
 
-def evaluate_run(exp: Experiment, r: Run, jobs: dict[tuple[str, int, str], dict], profile: Profile, episodes: int,
+def evaluate_run(exp: Experiment, r: Run, jobs: dict[tuple, dict], profile: Profile, episodes: int,
                  console: Console, prefix: str = "") -> None:
     """Every seed of a trained run on each test setting with the compiled programs of :func:`_eval_jobs`."""
     for test in profile.tests:
-        job = jobs.get((r.algo, r.env.n_max, test))
+        job = jobs.get(_job_key(exp, r, test))
         if job is None:  # skipped when the programs were traced
             continue
         if job.get("compiled") is None:
@@ -619,7 +629,7 @@ def _compile_all(exp: Experiment, runs: list[Run], profile: Profile, episodes: i
     compiler = Compiler(profile.fast_compile)
     t0 = time.perf_counter()
     futures, keys, compiled = {}, {}, {}
-    jobs: dict[tuple[str, int, str], dict] = {}
+    jobs: dict[tuple, dict] = {}
     todo = [i for i, r in enumerate(runs) if not r.reused]
     order = exp.algo_names[::-1]
     if todo:

@@ -58,7 +58,7 @@ EXPERIMENT = cells_experiment(
     caption="Paper: Table V of the GCTDE-UDAN paper (GCTDE-UDAN only; no row for 10 obstacles).",
     more_tables=(CellTable(
         name="target", title="Table V (lower half): the target's score by obstacles and agents", **CELL_AXES,
-        metric="target_score", label="target's episode score", paper={"udan": PAPER_TARGET},
+        metric="target_score", label="target's episode score", higher_is_better=False, paper={"udan": PAPER_TARGET},
         caption="The target loses 1 per step that ends with an agent beside it: the more negative, the longer "
                 "the agents held it. Paper: Table V's 'goal score' rows (GCTDE-UDAN only; no row for 10 obstacles), "
                 "whose scale no reading of the rules gives."),),

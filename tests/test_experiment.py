@@ -458,6 +458,7 @@ def test_a_cell_table_reads_its_metric_and_lists_every_metric_in_cells_csv():
     text = outputs.cell_markdown(surround, rows, surround.profiles["smoke"])
     lower = text.split("## Table V (lower half)")[1]
     assert "target's episode score" in lower and outputs.fmt_ci([-20.0, -22.0]) in lower and "-36.838" in lower
+    assert "Lowest mean at each n_agents" in lower and "Highest mean at each n_agents" in text.split("lower half")[0]
     head, *body = list(csv.reader(io.StringIO(outputs.cells_csv(surround, rows))))
     assert head == ["algo", "train", "seed", "test", "n_agents", "n_obstacles", "return", "adjacent", "target_score",
                     "episodes"] and len(body) == 4

@@ -298,15 +298,18 @@ def cell_markdown(exp: Experiment, cells: list[dict], profile: Profile) -> str:
 
 
 def _verdict(exp: Experiment, c: CellTable, grids: dict, cols: Sequence[int]) -> str:
-    """Which model varies least across the columns, and which scores highest at each column value."""
+    """Which model varies least across the columns, and which scores best (highest, or lowest for a table whose
+    lower numbers are better for the agents) at each column value."""
     means = {k: {col: float(np.mean(v)) for col, v in _by_column(g, cols).items()} for k, g in grids.items()}
     means = {k: m for k, m in means.items() if m}
     name = lambda k: f"{exp.label(k[0])} ({k[1]})"
     spread = {k: max(m.values()) - min(m.values()) for k, m in means.items()}
     least = min(spread, key=spread.get)
-    best = [f"{col}: {name(max(means, key=lambda k, col=col: means[k].get(col, -np.inf)))}" for col in cols]
-    return (f"Least spread across {c.columns}: {name(least)}, {spread[least]:.2f}. Highest mean at each "
-            f"{c.columns}: {'; '.join(best)}.")
+    sign = 1.0 if c.higher_is_better else -1.0
+    best = [f"{col}: {name(max(means, key=lambda k, col=col: sign * means[k].get(col, -sign * np.inf)))}"
+            for col in cols]
+    return (f"Least spread across {c.columns}: {name(least)}, {spread[least]:.2f}. "
+            f"{'Highest' if c.higher_is_better else 'Lowest'} mean at each {c.columns}: {'; '.join(best)}.")
 
 
 def plot_cells(out: Path, exp: Experiment, cells: list[dict], profile: Profile) -> None:

@@ -113,6 +113,7 @@ class CellTable:
     observations: tuple[str, ...] = ()
     metric: str = "return"
     label: str = ""  # what the numbers are (default: the experiment's metric, or the metric's name)
+    higher_is_better: bool = True  # for the agents (False: e.g. the target's score, the longer held the lower)
 
 
 @dataclass(frozen=True)

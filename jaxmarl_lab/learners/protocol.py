@@ -83,7 +83,10 @@ class Trainer(Protocol):
         ...
 
     def update(self, state: Any) -> tuple[Any, dict[str, jax.Array]]:
-        """One update: ``(new state, {name: float32 scalar})``."""
+        """One update: ``(new state, {name: float32 scalar})``. Every learner reports ``return`` (the mean
+        per-agent return of the episodes that ended in it, the last one's where none did), ``episodes`` (how
+        many ended) and ``sum/team_return`` and ``sum/<metric>`` (their sums of the team's return and of every
+        scalar metric of the world), beside its own (losses, epsilon, ...)."""
         ...
 
     def train(self, key: jax.Array, hp: dict | None = None) -> tuple[Any, dict[str, jax.Array]]:

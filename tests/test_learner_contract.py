@@ -115,7 +115,7 @@ def test_a_hyperparameter_it_does_not_trace_is_refused(learner):
 def test_training_gives_finite_metrics(learner):
     tr = learner["trainer"]
     for state, metrics in learner["runs"]:
-        assert hasattr(state, "params") and "return" in metrics
+        assert hasattr(state, "params") and {"return", "episodes", "sum/team_return"} <= set(metrics)
         for k, v in metrics.items():
             assert np.shape(v) == (tr.num_updates,), k
             assert np.isfinite(np.asarray(v)).all(), k

@@ -147,14 +147,17 @@ def table_markdown(exp: Experiment, runs: list[Run], results: list[dict], profil
     head = [f"# {exp.table.title}", ""]
     if profile.note:
         head += [f"**Profile `{profile.name}`: {profile.note}**", ""]
+    every = generalisation_rows(exp, runs, results, profile.tests)
+    na = any("n/a" in row for row in every)
     parts = head + [
         f"Ours: mean ± std over {seeds_text(done, exp)} seed(s) of the greedy policy's {exp.metric} on {episodes} "
         f"test episodes of setting {exp.table.test} (profile `{profile.name}`). {exp.table.caption} — : not run.", "",
         markdown(table_head(exp), table_rows(exp, results)), "",
         *([f"The paper's observations: {' '.join(exp.table.observations)}", ""] if exp.table.observations else []),
         "## Every test setting (same models)", "",
-        "n/a: the model's parameter shapes depend on the number of agent slots, so it cannot act on that world.", "",
-        markdown(generalisation_head(profile.tests), generalisation_rows(exp, runs, results, profile.tests)), "",
+        *(["n/a: the model's parameter shapes depend on the number of agent slots, so it cannot act on that "
+            "world.", ""] if na else []),
+        markdown(generalisation_head(profile.tests), every), "",
     ]
     for name, rows in variant_rows(exp, results).items():
         v = next(v for v in exp.variants if v.name == name)

@@ -500,3 +500,33 @@ def test_episode_curves_carry_the_last_update_with_an_ended_episode_forward():
     bad = dataclasses.replace(registry.get("hole"), curve_metrics={"nope": "?"})
     with pytest.raises(ValueError, match="curve_metrics reads metric 'nope'.*conflicts"):
         engine.check_metrics_known(bad, engine.world(bad, bad.profiles["smoke"], {}))
+
+
+def test_progress_is_shown_while_an_unsharded_program_runs():
+    """3 seeds do not split over the 2 host devices, so the program runs on one, where XLA may execute it inside
+    the dispatching call: the progress must still be shown while it runs, not only at the end."""
+    import time
+
+    from flax import struct
+
+    @struct.dataclass
+    class State:
+        params: jax.Array
+
+    class Slow:  # 100 updates of ~10 ms each (a host sleep)
+        num_updates, steps_per_update = 100, 1
+
+        def init(self, key):
+            return State(params=jax.numpy.zeros(()))
+
+        def update(self, s):
+            wait = jax.pure_callback(lambda x: (time.sleep(0.01), x)[1], jax.ShapeDtypeStruct((), np.float32),
+                                     s.params)
+            return State(params=wait + 1.0), {"return": wait}
+
+    progress, seen = programs.Progress(), []
+    fn, keys = programs.train_program(Slow(), 3, progress=progress)
+    compiled = fn.lower(keys).compile()
+    params, metrics, _ = programs.run_training(compiled, keys, Slow(), progress, lambda d, t: seen.append(d))
+    assert np.asarray(params).tolist() == [100.0] * 3 and metrics["return"].shape == (3, 100)
+    assert any(0 < d < 100 for d in seen)  # shown mid-run

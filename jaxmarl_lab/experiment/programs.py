@@ -129,13 +129,17 @@ def train_program(trainer: Any, seeds: int, base_seed: int = 0,
     return seed_jit(one, mesh), shard_seeds(seed_keys(seeds, base_seed), mesh)
 
 
-def _wait(out: Any, progress: Progress | None, total: int, show: Any) -> None:
-    """Block until ``out`` is computed, calling ``show(done, total)`` twice a second meanwhile."""
-    leaves = jax.tree.leaves(out)
-    while show is not None and progress is not None and not all(x.is_ready() for x in leaves):
-        show(progress.done, total)
-        time.sleep(0.5)
-    jax.block_until_ready(out)
+def _wait(run: Any, progress: Progress | None, total: int, show: Any) -> Any:
+    """``run()``'s computed result, calling ``show(done, total)`` twice a second meanwhile. The program runs on a
+    worker thread: on one CPU device XLA may run it inside the dispatching call, which returns only at the end."""
+    if show is None or progress is None:
+        return jax.block_until_ready(run())
+    with ThreadPoolExecutor(1) as pool:
+        future = pool.submit(lambda: jax.block_until_ready(run()))
+        while not future.done():
+            show(progress.done, total)
+            time.sleep(0.5)
+        return future.result()
 
 
 def run_training(compiled: Any, keys: jax.Array, trainer: Any, progress: Progress | None = None,
@@ -148,8 +152,7 @@ def run_training(compiled: Any, keys: jax.Array, trainer: Any, progress: Progres
     if progress is not None:
         progress.reset()
     t0 = time.perf_counter()
-    out = compiled(keys)
-    _wait(out, progress, int(trainer.num_updates), show)
+    out = _wait(lambda: compiled(keys), progress, int(trainer.num_updates), show)
     t_train = time.perf_counter() - t0
     params, metrics = jax.device_get(out)
     metrics = {k: np.asarray(v) for k, v in metrics.items()}

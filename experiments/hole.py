@@ -27,8 +27,8 @@ VIEWS = ("V2", "V4")  # the paper's observation
 LOADED = ("V2L", "V4L")  # the same with the agent's own load as a fifth channel (observe_load=True)
 EPISODE = 500  # steps
 DDQN = dict(share_params=False)  # every agent its own network
-# one gradient step per 64 env-steps (the paper: per 8), the rest the paper's: its per-step schedule costs ~0.15 s a
-# step on 2 cores, 13 hours per seed for its 5000 episodes
+# one gradient step per 64 env-steps (the paper: per 8), the rest the paper's. A gradient step takes 0.116 s on 2 cores,
+# so the paper's schedule runs at 68 env-steps/s (10 hours per seed for its 5,000 episodes) and this one at 526
 FULL = dict(DDQN, total_steps=1_000 * EPISODE, grad_steps=1)
 # the fast profile: 3 agents and 3 balls on a 6 x 6 board, 50-step episodes; Adam 1e-3 and 4 gradient steps of 64 per
 # update, a smaller CNN: the paper's settings learn nothing in minutes
@@ -43,7 +43,7 @@ CHOICES = (
     "the number of balls left rides as a fourth, constant channel of the 20 x 20 board (the paper gives it beside)",
     "epsilon decays x0.9995 per episode (the paper does not say per what; per step it would be 0 within an episode)",
     "one gradient step per 64 env-steps instead of 8 (16 envs x 4 steps per update): the paper's schedule would "
-    "take about 13 hours per seed here",
+    "take about 10 hours per seed here",
     "the full profile is the first 1,000 episodes of the paper's 5,000, the span its claims are about (Figs. 6-7)",
     "V2L and V4L (not the paper's): the agent also sees its own load; without it the greedy agents do worse than "
     "random ones here",

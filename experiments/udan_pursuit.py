@@ -1,7 +1,7 @@
 """Table II of the GCTDE-UDAN paper on Cooperative Pursuit: baselines on fixed wolf counts, UDAN on 8-20.
 
     python -m jaxmarl_lab exp run pursuit                    # full: the paper's budget, ~1400 episodes per run
-    python -m jaxmarl_lab exp run pursuit --profile fast     # a first look (10 wolves, a few hundred episodes)
+    python -m jaxmarl_lab exp run pursuit --profile fast     # a first look (10 wolves on a 30 x 30 map)
     python -m jaxmarl_lab exp run pursuit --profile smoke    # CI: tiny world and budget, checks the pipeline
     make exp-pursuit                                         # = full; FAST=1 make exp-pursuit = fast
 
@@ -68,8 +68,12 @@ def silenced(config: Any) -> Any | None:
 _VALUE_FULL = dict(total_steps=420_000, num_envs=8, rollout_len=30, target_update=67, grad_steps=4, batch_size=64)
 _UDAN_FULL = dict(total_steps=420_000, torso="mlp", num_envs=8, rollout_len=30, batch_size=8, target_update=67,
                   learning_starts=5_000, eps_steps=150_000, buffer_size=20_000, grad_steps=8)
-_VALUE_FAST = dict(total_steps=48_000, num_envs=8, rollout_len=30, target_update=20, learning_starts=2_400,
-                   eps_steps=18_000)
+_VALUE_FAST = dict(total_steps=144_000, num_envs=8, rollout_len=30, target_update=20, learning_starts=2_400,
+                   eps_steps=54_000)
+
+
+# a 30 x 30 map and 100-step episodes: on the paper's 100 x 100 map the wolves rarely meet a sheep within minutes
+FAST_WORLD = dict(map_size=30, max_steps=100)
 
 
 def _on(counts: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
@@ -84,12 +88,12 @@ PROFILES = {
                  "coma": dict(total_steps=420_000, critic_hidden=32), "udan": _UDAN_FULL},
     ),
     "fast": Profile(
-        name="fast", seeds=2, settings=_on(("10",)), eval_episodes=16, budget_s=180, gif_steps=100,
-        tests=("8-20",), variants=False,
+        name="fast", seeds=2, settings=_on(("10",)), eval_episodes=16, budget_s=300, gif_steps=100,
+        tests=("8-20",), variants=False, world=FAST_WORLD,
         learner={"dqn": _VALUE_FAST, "vdn": _VALUE_FAST, "qmix": _VALUE_FAST,
-                 "coma": dict(total_steps=24_000, critic_hidden=64),
-                 "udan": dict(_UDAN_FULL, grad_steps=4, total_steps=9_600, target_update=5, learning_starts=960,
-                              eps_steps=4_800)},
+                 "coma": dict(total_steps=72_000, critic_hidden=64),
+                 "udan": dict(_UDAN_FULL, grad_steps=4, total_steps=24_000, target_update=5, learning_starts=960,
+                              eps_steps=12_000)},
         note=FAST_NOTE,
     ),
     "smoke": Profile(

@@ -2,7 +2,9 @@
 
 Each adapter imports its library lazily, so ``envs_jax`` itself never needs them:
 
-* :class:`JaxMARLEnv` wraps a JaxMARL ``MultiAgentEnv`` (``pip install -e ".[bench]"``).
+* :class:`JaxMARLEnv` wraps a JaxMARL ``MultiAgentEnv`` (``pip install -e ".[bench]"``);
+* ``envs_jax.adapters.pettingzoo.parallel_env(name, **overrides)`` goes the other way: any registered world
+  as a PettingZoo ``ParallelEnv`` (``pip install -e ".[pettingzoo]"``; import that module to use it).
 """
 
 from envs_jax.adapters.jaxmarl import JaxMARLEnv

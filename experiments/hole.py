@@ -14,9 +14,10 @@ policy's mean per-agent return on test episodes of each run's own view. The pape
 total reward grows over the first 1000 episodes with V = 2 and does not with V = 4.
 
 The paper's observation does not tell an agent whether it carries a ball, and one that does walks over
-the others (one ball each): a reactive Q-network cannot tell "fetch" from "deliver" and, in our runs,
-learns a greedy policy worse than random moves. The settings ``V2L`` and ``V4L`` add the agent's own
-load as a channel (``observe_load=True``) and learn; the fast profile trains ``V2`` against ``V2L``.
+the others (one ball each): a reactive Q-network cannot tell "fetch" from "deliver", and its greedy
+policy ends up worse than random moves (the README's hole section has the figures). The settings
+``V2L`` and ``V4L`` add the agent's own load as a channel (``observe_load=True``) and learn; the fast
+profile trains ``V2`` against ``V2L``.
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ VIEWS = ("V2", "V4")  # the paper's observation
 LOADED = ("V2L", "V4L")  # the same with the agent's own load as a fifth channel (observe_load=True)
 EPISODE = 500  # steps
 DDQN = dict(share_params=False)  # every agent its own network
-# one gradient step per 64 env-steps (the paper: per 8), the rest the paper's. A gradient step takes 0.116 s on 2 cores,
-# so the paper's schedule runs at 68 env-steps/s (10 hours per seed for its 5,000 episodes) and this one at 526
+# one gradient step per 64 env-steps (the paper: per 8), the rest the paper's: on 2 cores the paper's schedule takes
+# about 10 hours per seed for its 5,000 episodes (the measured step time: README, hole section)
 FULL = dict(DDQN, total_steps=1_000 * EPISODE, grad_steps=1)
 # the fast profile: 3 agents and 3 balls on a 6 x 6 board, 50-step episodes; Adam 1e-3 and 4 gradient steps of 64 per
 # update, a smaller CNN: the paper's settings learn nothing in minutes

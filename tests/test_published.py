@@ -1,0 +1,53 @@
+"""The README's tables of published full profiles come from the committed files: every number of its Tables V and
+VI table (score per agent count) is the one in ``experiments/published/<experiment>/table.md``."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+WORLDS = {"Surrounded": "udan_surround", "Find-water": "udan_findwater"}
+ALGOS = ("DQN", "VDN", "QMIX", "GCTDE-UDAN")
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip().strip("*").strip() for c in line.strip().strip("|").split("|")]
+
+
+def _readme_scores() -> dict[str, dict[int, list[str]]]:
+    """``{world: {agents: [DQN, VDN, QMIX, GCTDE-UDAN]}}`` of the README's full-profile table."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("| full profile | agents |"))
+    out: dict[str, dict[int, list[str]]] = {}
+    world = ""
+    for ln in lines[start + 2:]:
+        if not ln.startswith("|"):
+            break
+        cells = _cells(ln)
+        world = cells[0] or world
+        if cells[1].isdigit():
+            out.setdefault(world, {})[int(cells[1])] = cells[2:6]
+    return out
+
+
+def _published_scores(folder: str) -> dict[int, list[str]]:
+    """``{agents: [per algorithm]}`` of the score table's "By n_agents" rows in a published ``table.md``."""
+    text = (ROOT / "experiments" / "published" / folder / "table.md").read_text()
+    section = text.split("### By n_agents", 1)[1].split("\n\n", 2)[1]
+    rows = [_cells(ln) for ln in section.splitlines()]
+    head, body = rows[0], rows[2:]
+    counts = [int(re.search(r"\d+", h).group()) for h in head[2:-1]]
+    by_algo = {r[0]: r[2:-1] for r in body}
+    return {n: [by_algo[a][j] for a in ALGOS] for j, n in enumerate(counts)}
+
+
+@pytest.mark.parametrize("world", sorted(WORLDS))
+def test_the_readmes_tables_v_and_vi_are_the_published_ones(world):
+    readme = _readme_scores()[world]
+    published = _published_scores(WORLDS[world])
+    assert sorted(readme) == sorted(published) and len(readme) >= 4
+    for n, values in readme.items():
+        assert values == published[n], (world, n)

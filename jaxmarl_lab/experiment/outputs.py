@@ -433,10 +433,11 @@ def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: P
     rows = [["algo", "train", "seed", "update", "episodes", "ended", *names]]
     curves = {r.name: {n: per_episode(r, n) for n in names} for r in done
               if all(f"sum/{n}" in r.metrics for n in names)}  # runs saved before these metrics were kept: none
+    x = {r.name: _curve(r, env_steps_per_episode)[1] for r in done if r.name in curves}  # episodes at each update
     for r in done:
         if r.name not in curves:
             continue
-        _, episodes, _ = _curve(r, env_steps_per_episode)
+        episodes = x[r.name]
         counts = np.asarray(r.metrics["episodes"])
         for sd in range(counts.shape[0]):
             for u in np.flatnonzero(counts[sd] > 0):
@@ -449,8 +450,7 @@ def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: P
         fig, ax = plt.subplots(figsize=(9, 5.5))
         for r in done:
             if r.name in curves:
-                _, episodes, _ = _curve(r, env_steps_per_episode)
-                _band(ax, exp, r, episodes, *curves[r.name][n])
+                _band(ax, exp, r, x[r.name], *curves[r.name][n])
         _save_curves(fig, ax, out / f"curves_{n}.png", exp, profile, done, env_steps_per_episode, label, f"{label}, ")
 
 

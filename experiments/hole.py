@@ -1,6 +1,6 @@
 """Figs. 4-7 of the hole paper: per-agent Double DQN in the limited-resource hole world, view V = 2 against V = 4.
 
-    python -m jaxmarl_lab exp run hole                    # full: 1,000 episodes of 500 steps per run, 4 seeds
+    python -m jaxmarl_lab exp run hole                    # full: 1,000 episodes of 500 steps per run, 2 seeds
     python -m jaxmarl_lab exp run hole --profile fast     # a first look on a 6 x 6 board
     python -m jaxmarl_lab exp run hole --profile smoke    # CI: tiny budget, checks the pipeline
     make exp-hole                                         # = full; FAST=1 make exp-hole = fast
@@ -46,6 +46,7 @@ CHOICES = (
     "one gradient step per 64 env-steps instead of 8 (16 envs x 4 steps per update): the paper's schedule would "
     "take about 10 hours per seed here",
     "the full profile is the first 1,000 episodes of the paper's 5,000, the span its claims are about (Figs. 6-7)",
+    "2 seeds in the full profile: a run takes about 16 minutes on 2 cores, so 4 seeds x 4 settings would take 4 hours",
     "V2L and V4L (not the paper's): the agent also sees its own load; without it the greedy agents do worse than "
     "random ones here",
 )
@@ -77,8 +78,8 @@ EXPERIMENT = Experiment(
                       "1200; with V = 4 there is no explicit growth in 1000 episodes; conflicts per episode show",
                       "periodic spikes that the agents then learn to avoid (Fig. 5).")),
     profiles={
-        "full": Profile(name="full", seeds=4, settings={"dqn": (*VIEWS, *LOADED)}, eval_episodes=64,
-                        budget_s=16 * 3600,
+        "full": Profile(name="full", seeds=2, settings={"dqn": (*VIEWS, *LOADED)}, eval_episodes=64,
+                        budget_s=3 * 3600,
                         tests=("own view",), gif_steps=EPISODE, learner={"dqn": FULL}),
         "fast": Profile(name="fast", seeds=2, settings={"dqn": ("V2", "V2L")}, eval_episodes=64, budget_s=300,
                         tests=("own view",), world=FAST_WORLD, learner={"dqn": FAST},

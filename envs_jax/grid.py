@@ -43,6 +43,17 @@ by ``tests/test_magent_parity.py`` against the magent2 package):
   first, onto a random cell among those where they fit, and a body that fits nowhere is
   left off the map (``place`` reports it). A ``Grid`` whose bodies cannot all fit its
   interior (or with a body wider than the interior) is refused at construction.
+* **Capacity** (``Grid.capacity``, default 1): at most ``capacity`` bodies on one cell.
+  With ``capacity > 1`` (1x1 bodies only) bodies stack: a move is legal when its cell is
+  in the map and not a wall, and it succeeds while the cell has room, counting the
+  bodies on it *before anyone moves* (one leaving it does not make room in the same
+  step, as a cell being vacated blocks with capacity 1); the claimants of one cell are
+  served in slot order, the lowest ``capacity - occupants`` win and the others stay.
+  Spawns stack by the same rule (onto cells free in the map given to ``place``; the
+  fallback after the rounds still uses empty cells only). The id map keeps one code per
+  cell, the *lowest* slot id among its occupants, so a view shows a stacked cell as that
+  slot's group (and hp), and an attack on it hits that slot. ``erase`` clears a whole
+  cell (repaint the co-occupants with ``paint``; ``step`` does so itself).
 
 Observations (``view``) are ``uint8`` with channels ``[wall, (presence, hp) for each
 group starting with the observer's own, the others in cyclic order]``, as MAgent's
@@ -217,10 +228,12 @@ class Grid:
     """Static description of a grid world's geometry and bodies; methods are pure.
 
     ``can_attack[g][h]`` says whether group ``g`` may hit group ``h`` (defaults to
-    "every other group"); ``kinds`` names the cell kinds (module docstring). Every slot may be active at once,
-    so the bodies of all slots
-    must fit the interior: a body wider than it, or a total body area above its cell
-    count, is a ``ValueError``.
+    "every other group"); ``kinds`` names the cell kinds (module docstring); ``capacity``
+    is the most bodies one cell holds (module docstring; above 1 every body must be 1x1,
+    and the id map shows a shared cell's lowest slot). Every slot may be active at once,
+    so the bodies of all slots must fit the interior: a body wider than it, a total body
+    area above its cell count times ``capacity``, or a ``capacity`` that is not an int
+    ``>= 1`` is a ``ValueError``.
     """
 
     height: int
@@ -228,11 +241,20 @@ class Grid:
     groups: tuple[Group, ...]
     can_attack: tuple[tuple[bool, ...], ...] | None = None
     kinds: tuple[str, ...] = ()
+    capacity: int = 1
     pad: int = field(init=False)
 
     def __post_init__(self) -> None:
         if self.height < 3 or self.width < 3:
             raise ValueError(f"map_size must be >= 3, got {self.height}x{self.width}")
+        cap = self.capacity
+        if not isinstance(cap, int) or isinstance(cap, bool) or cap < 1:
+            raise ValueError(f"capacity must be an int >= 1, got {cap!r}")
+        if cap > 1:
+            for g in self.groups:
+                if g.body.width != 1:
+                    raise ValueError(f"capacity {cap} needs 1x1 bodies, but group {g.body.name!r} (slots {g.start}-"
+                                     f"{g.stop - 1}) has {g.body.width}x{g.body.width} bodies")
         reach = 1
         for g in self.groups:
             b = g.body
@@ -245,9 +267,10 @@ class Grid:
                 raise ValueError(f"{g.body.name} bodies are {g.body.width}x{g.body.width} cells, larger than the"
                                  f" {inner_w}x{inner_h} interior of a {self.width}x{self.height} map")
         area = sum(g.size * g.body.width ** 2 for g in self.groups)
-        if area > inner_h * inner_w:
+        if area > inner_h * inner_w * cap:
+            per = f" x capacity {cap} = {inner_h * inner_w * cap} places" if cap > 1 else ""
             raise ValueError(f"{self.n} bodies cover {area} cells, more than the {inner_h * inner_w} interior cells"
-                             f" of a {self.width}x{self.height} map")
+                             f"{per} of a {self.width}x{self.height} map")
         if len(set(self.kinds)) != len(self.kinds) or len(self.kinds) > 254:
             raise ValueError(f"cell kinds must be distinct names (at most 254), got {self.kinds!r}")
         if self.can_attack is None:
@@ -452,11 +475,13 @@ class Grid:
         return m.at[self.cells].set(jnp.max(x).astype(m.dtype), mode="drop")
 
     def paint(self, m: Array, pos: Array, alive: Array) -> Array:
-        """Write every live body's slot id into the map."""
-        return self._scatter(m, pos, alive, jnp.arange(self.n))
+        """Write every live body's slot id into the map (with ``capacity > 1`` a scatter-min: a shared cell
+        gets its lowest slot)."""
+        return self._scatter(m, pos, alive, jnp.arange(self.n), "min" if self.capacity > 1 else "set")
 
     def erase(self, m: Array, pos: Array, mask: Array) -> Array:
-        """Clear the cells of the bodies in ``mask``."""
+        """Clear the cells of the bodies in ``mask`` (with ``capacity > 1`` the whole cell: ``paint`` the
+        co-occupants that stay)."""
         return self._scatter(m, pos, mask, self.empty)
 
     def _claim(self, m: Array, pos: Array, want: Array, vacate: Array | None = None) -> tuple[Array, Array]:
@@ -508,6 +533,34 @@ class Grid:
         m = m.at[clear].set(jnp.asarray(self.empty, m.dtype), mode="drop")
         return m, won
 
+    def _claim_stacked(self, m: Array, dest: Array, want: Array, pos: Array, present: Array) -> tuple[Array, Array]:
+        """``_claim`` for ``capacity > 1`` (1x1 bodies): move the ``want`` slots to ``dest [N, 2]`` where there is room.
+
+        A claim is legal when ``dest`` is in the map and not a wall. The room of a cell is
+        ``capacity`` less the ``present`` bodies on it at ``pos`` (before anyone moves:
+        one leaving still counts), and its legal claimants are served in slot order, so
+        the lowest ``room`` of them win. The map is rebuilt where it changed: the cells
+        that the ``present`` winners leave are cleared, then every ``present`` body and
+        winner scatter-mins its slot id into its cell (``EMPTY`` is the largest code, so
+        this also restores the co-occupants of a cleared cell, and those of the bodies
+        ``step`` erased on death). Claimants that are not ``present`` (``place``) have no
+        old cell. Ranks come from a pairwise ``[N, N]`` comparison. Returns ``(map, won)``.
+        """
+        n = self.n
+        slot = jnp.arange(n)
+        inside = ((dest >= 0) & (dest < jnp.array([self.width, self.height]))).all(-1)
+        cell = jnp.where(inside, self.flat(dest), 0)  # flat index 0 is a padding wall
+        ok = want & inside & (m[cell] != self.wall)
+        here = self.flat(pos)
+        occupied = jnp.zeros(self.cells, jnp.int32).at[jnp.where(present, here, self.cells)].add(1, mode="drop")
+        room = self.capacity - occupied[cell]
+        ahead = (cell[:, None] == cell[None, :]) & ok[None, :] & (slot[None, :] < slot[:, None])  # [claimant, rival]
+        won = ok & (ahead.sum(1) < room)
+        m = m.at[jnp.where(won & present, here, self.cells)].set(jnp.asarray(self.empty, m.dtype), mode="drop")
+        new = jnp.where(won, cell, here)
+        m = m.at[jnp.where(present | won, new, self.cells)].min(slot.astype(m.dtype), mode="drop")
+        return m, won
+
     def place(self, key: Array, m: Array, active: Array, max_rounds: int = SPAWN_ROUNDS,
               region: np.ndarray | None = None) -> tuple[Array, Array, Array]:
         """Place the ``active`` bodies on random free cells without overlap; always ends.
@@ -521,7 +574,9 @@ class Grid:
         left. A spawn that ends within the rounds draws nothing more.
         Returns ``(map with bodies, pos, placed)``; inactive slots get ``pos = (0, 0)`` and
         ``placed`` false, so ``(active & ~placed).sum()`` counts the bodies left out. With ``region``
-        (a static ``bool [height, width]``) bodies are placed inside it only.
+        (a static ``bool [height, width]``) bodies are placed inside it only. With ``capacity > 1`` the
+        rounds stack bodies (``_claim_stacked``, room counted from the bodies placed so far) on the cells
+        that are empty in ``m`` as given; the fallback puts a body on an empty cell only.
         """
         if not isinstance(max_rounds, int) or isinstance(max_rounds, bool) or max_rounds < 0:
             raise ValueError(f"max_rounds must be an int >= 0, got {max_rounds!r}")
@@ -536,11 +591,18 @@ class Grid:
         width = jnp.asarray(self.tables["width"])
         span = jnp.stack([self.width - 1 - width, self.height - 1 - width], -1)
 
+        if self.capacity > 1:
+            free = m == self.empty  # cells that already hold bodies (of slots not placed here) count as full
+            active = jnp.asarray(active)
+
         def round_(carry):
             key, m, pos, placed, r = carry
             key, sub = jax.random.split(key)
             cand = (jax.random.uniform(sub, (self.n, 2)) * span).astype(jnp.int32) + 1
-            m, won = self._claim(m, cand, ~placed)
+            if self.capacity > 1:  # inactive slots are done at (0, 0): not present, so never counted
+                m, won = self._claim_stacked(m, cand, ~placed & free[self.flat(cand)], pos, placed & active)
+            else:
+                m, won = self._claim(m, cand, ~placed)
             return key, m, jnp.where(won[:, None], cand, pos), placed | won, r + 1
 
         pos, done = jnp.zeros((self.n, 2), jnp.int32), ~active
@@ -623,10 +685,13 @@ class Grid:
             alive = alive & ~killed
             m = self.erase(m, state.pos, killed)
 
-        # moves (simultaneous; the lowest slot wins a contested cell)
+        # moves (simultaneous; the lowest slot wins a contested cell, the lowest ``room`` when bodies stack)
         dest = state.pos + act[:, :2]
         mover = is_move & alive
-        m, won = self._claim(m, dest, mover, vacate=state.pos)
+        if self.capacity > 1:  # also repaints the co-occupants of the bodies erased above
+            m, won = self._claim_stacked(m, dest, mover, state.pos, alive)
+        else:
+            m, won = self._claim(m, dest, mover, vacate=state.pos)
         pos = jnp.where(won[:, None], dest, state.pos)
 
         out = Outcome(attacked=is_att, target=target, hits=hits, killed=killed, kills=kills,
@@ -705,8 +770,9 @@ class Grid:
         (the same y, contiguous columns): a single segment with no gap. Fewer than two live
         bodies always form a line, as in MAgent. Dead and inactive slots are ignored.
         Bodies never overlap, so a shared column whose top-left cells span ``(k - 1) * width``
-        rows holds ``k`` bodies edge to edge. Deviation: MAgent compares the top-left cells'
-        span with ``k - 1`` whatever the width, so wider bodies never line up there.
+        rows holds ``k`` bodies edge to edge (with ``capacity > 1`` a stack of bodies is no
+        line). Deviation: MAgent compares the top-left cells' span with ``k - 1`` whatever
+        the width, so wider bodies never line up there.
         """
         g = self.groups[gi]
         pos = state.pos[g.start: g.stop]

@@ -14,6 +14,7 @@ from envs_jax.queue import Queue
 from envs_jax.reach import Reach
 from envs_jax.signal import Signal
 from envs_jax.surround import Surround
+from envs_jax.takeout import Takeout
 from envs_jax.tiger import Tiger
 
 _REGISTRY: dict[str, Callable[..., Env]] = {
@@ -28,6 +29,7 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "surround": Surround,
     "find_water": FindWater,
     "hole": Hole,
+    "takeout": Takeout,
 }
 
 

@@ -397,11 +397,12 @@ class GridAgentsEnv(Env):
     ``observe`` on :meth:`agents_view`. The config has ``map_size``, ``n_max`` and ``max_steps``.
     """
 
-    def set_grid(self, cfg: Any, body: BodyType, state_extra: int = 0, kinds: tuple[str, ...] = ()) -> None:
-        """The grid of ``n_max`` bodies of type ``body`` and the spaces: views of the engine's channels, a global
-        state of ``(x, y, active)`` per slot and ``state_extra`` entries more."""
+    def set_grid(self, cfg: Any, body: BodyType, state_extra: int = 0, kinds: tuple[str, ...] = (),
+                 capacity: int = 1) -> None:
+        """The grid of ``n_max`` bodies of type ``body`` (at most ``capacity`` per cell) and the spaces: views of
+        the engine's channels, a global state of ``(x, y, active)`` per slot and ``state_extra`` entries more."""
         self.cfg = cfg
-        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(body, 0, cfg.n_max),), kinds=kinds)
+        self.grid = Grid(cfg.map_size, cfg.map_size, (Group(body, 0, cfg.n_max),), kinds=kinds, capacity=capacity)
         self.n_max = cfg.n_max
         self.num_actions = body.num_actions
         self.noop = body.noop

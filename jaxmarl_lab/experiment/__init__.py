@@ -15,6 +15,7 @@ from jaxmarl_lab.experiment.spec import (
                                          Algo,
                                          CellTable,
                                          Experiment,
+                                         MetricTable,
                                          Profile,
                                          TableSpec,
                                          Test,
@@ -23,5 +24,5 @@ from jaxmarl_lab.experiment.spec import (
                                          parse_count,
 )
 
-__all__ = ["Algo", "CellTable", "Experiment", "Options", "Profile", "TableSpec", "Test", "Variant", "count_settings",
-           "execute", "experiments", "get", "parse_count", "plan_runs", "reevaluate"]
+__all__ = ["Algo", "CellTable", "Experiment", "MetricTable", "Options", "Profile", "TableSpec", "Test", "Variant",
+           "count_settings", "execute", "experiments", "get", "parse_count", "plan_runs", "reevaluate"]

@@ -277,16 +277,35 @@ def eval_targets(exp: Experiment, r: Run, profile: Profile) -> list[tuple[str, A
     return out
 
 
-def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: int) -> list[dict]:
-    """``results`` rows of a run's seeds on ``test`` from the evaluation's returns: ``[seeds]``, or for a
-    test with cells the per-episode ``{"return": [seeds, episodes], metric: [seeds, episodes], ...}``, whose
-    rows are the test's means plus one per seed and cell (``"cell": {field: value}``, ``episodes``: that
-    cell's episodes, ``"metrics"``: the cell's mean of every world metric), the cells read from the draws."""
-    spec = exp.test(test)
-    if not spec.cells:
-        return seed_rows(r.algo, r.train, test, np.asarray(ret), env.n_max, episodes)
+def wants_metrics(exp: Experiment, test: str) -> bool:
+    """Whether the evaluation of ``test`` (a test or a variant's name) keeps every episode's return and world
+    metrics (``per_episode``): the test has cells, or the main table reads a world metric on it, or a metric
+    table reads it."""
+    return (bool(exp.test(test).cells) or (exp.table.metric != "return" and test == exp.table.test)
+            or any(m.test == test for m in exp.metric_tables))
+
+
+def episode_rows(algo: str, train: str, test: str, ret: Any, n_max: int, episodes: int) -> list[dict]:
+    """A row per seed from an evaluation's returns ``[seeds]``, or from its per-episode dict (the seed's mean
+    return, and its mean of every world metric as ``"metrics"``)."""
+    if not isinstance(ret, dict):
+        return seed_rows(algo, train, test, np.asarray(ret), n_max, episodes)
     per = {k: np.asarray(v) for k, v in ret.items()}
-    rows = seed_rows(r.algo, r.train, test, per["return"].mean(1), env.n_max, episodes)
+    return seed_rows(algo, train, test, per["return"].mean(1), n_max, episodes,
+                     {k: v.mean(1) for k, v in per.items() if k != "return"})
+
+
+def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: int) -> list[dict]:
+    """``results`` rows of a run's seeds on ``test`` from the evaluation's returns: ``[seeds]``, or (where
+    :func:`wants_metrics`) the per-episode ``{"return": [seeds, episodes], metric: [seeds, episodes], ...}``,
+    whose rows are the test's per-seed means (``"metrics"``: every world metric's), for a test with cells plus
+    one per seed and cell (``"cell": {field: value}``, ``episodes``: that cell's episodes, ``"metrics"``: the
+    cell's mean of every world metric), the cells read from the draws."""
+    rows = episode_rows(r.algo, r.train, test, ret, env.n_max, episodes)
+    spec = exp.test(test)
+    if not spec.cells or not isinstance(ret, dict):
+        return rows
+    per = {k: np.asarray(v) for k, v in ret.items()}
     draws = {k: np.asarray(v) for k, v in episode_draws(env, jax.random.key(spec.seed), episodes, spec.cells).items()}
     keys = np.stack([draws[f] for f in spec.cells], -1)
     for cell in sorted({tuple(int(v) for v in k) for k in keys}):
@@ -300,17 +319,30 @@ def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: 
     return rows
 
 
+def _metric_readers(exp: Experiment) -> list[tuple[str, str, str, bool]]:
+    """``(what, metric, test, on cell rows)`` of every table that reads a world metric."""
+    out = [(f"cell table {c.name!r}", c.metric, c.test, True) for c in exp.cell_tables if c.metric != "return"]
+    if exp.table.metric != "return":
+        out.append(("the main table (TableSpec.metric)", exp.table.metric, exp.table.test, False))
+    out += [(f"metric table {m.name!r}", metric, m.test, False) for m in exp.metric_tables for _, metric in m.rows]
+    return out
+
+
 def missing_metrics(exp: Experiment, results: list[dict]) -> list[str]:
-    """The world metrics that the experiment's cell tables read and a run's cell rows lack."""
-    need = {c.metric for c in exp.cell_tables if c.metric != "return"}
-    cells = [set(x.get("metrics", {})) for x in results if "cell" in x]
-    return sorted(need - set.intersection(*cells)) if cells else []
+    """The world metrics that the experiment's tables read and some of a run's rows they read lack: cell tables
+    the cell rows, the main and metric tables their test's rows."""
+    lacking = set()
+    for _, metric, test, cell in _metric_readers(exp):
+        rows = [x for x in results if ("cell" in x) == cell and x["test"] == test]
+        if any(metric not in x.get("metrics", {}) for x in rows):
+            lacking.add(metric)
+    return sorted(lacking)
 
 
 def check_metrics_known(exp: Experiment, env: Any) -> None:
-    """Raise ``ValueError`` where a cell table or a curve reads a metric the world does not report."""
+    """Raise ``ValueError`` where a table or a curve reads a metric the world does not report."""
     known = {k for k, v in env.info_spec().items() if getattr(v, "ndim", None) == 0}
-    wanted = [(f"cell table {c.name!r}", c.metric) for c in exp.cell_tables if c.metric != "return"]
+    wanted = [(what, metric) for what, metric, _, _ in _metric_readers(exp)]
     wanted += [("curve_metrics", n) for n in exp.curve_metrics if n != "team_return"]
     for where, name in wanted:
         if name not in known:
@@ -361,7 +393,7 @@ def _eval_jobs(exp: Experiment, runs: list[Run], profile: Profile, episodes: int
                 r.skipped.append(_shape_skip(r, test, env))
             continue
         try:
-            fn, args = eval_program(trainer, env, episodes, members[0].seeds, bool(exp.test(test).cells))
+            fn, args = eval_program(trainer, env, episodes, members[0].seeds, wants_metrics(exp, test))
             future = compiler.submit(fn, *args)
         except Exception as err:
             for r in members:
@@ -408,7 +440,7 @@ def add_variants(exp: Experiment, r: Run, profile: Profile, episodes: int, store
         env = test_world(exp, r, profile, v.test)
         with console.status(f"evaluating {r.label} on test {v.name} ..."):
             ret, _ = evaluate(make_train(cfg, env), _params(r, store), env, episodes, exp.test(v.test).seed,
-                              profile.fast_compile, bool(exp.test(v.test).cells))
+                              profile.fast_compile, wants_metrics(exp, v.name))
         r.results.extend(test_rows(exp, r, v.name, ret, env, episodes))
 
 
@@ -425,7 +457,7 @@ def retest_run(exp: Experiment, r: Run, profile: Profile, episodes: int, store: 
             continue
         with console.status(f"evaluating {r.label} again on test {test} ({episodes} episodes) ..."):
             ret, tm = evaluate(trainer, params, env, episodes, exp.test(test).seed, profile.fast_compile,
-                               bool(exp.test(test).cells))
+                               wants_metrics(exp, test))
         r.evals.append({"algo": r.algo, "train": r.train, "test": test, "n_max": env.n_max, "models": _models(ret),
                         **tm})
         r.results.extend(test_rows(exp, r, test, ret, env, episodes))
@@ -545,9 +577,9 @@ def estimate(exp: Experiment, runs: list[Run], profile: Profile, episodes: int, 
             short = make_train(cfg, r.env)
             fn, keys = train_program(short, r.seeds)
             job = {"k": k, "trainer": short, "keys": keys, "train": compiler.submit(fn, keys), "evals": []}
-            for _, env, trainer in eval_targets(exp, r, profile):
+            for test, env, trainer in eval_targets(exp, r, profile):
                 if trainer is not None:
-                    fn_e, args = eval_program(trainer, env, episodes, len(group) * r.seeds)
+                    fn_e, args = eval_program(trainer, env, episodes, len(group) * r.seeds, wants_metrics(exp, test))
                     job["evals"].append(compiler.submit(fn_e, *args))
             jobs[algo] = job
         for job in jobs.values():
@@ -863,7 +895,10 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
     done = [r for r in runs if r.status == "done"]
     (out / "results.csv").write_text(outputs.results_csv(results))
     (out / "table.md").write_text(outputs.table_markdown(exp, runs, results, profile, episodes)
+                                  + outputs.metric_markdown(exp, results, profile)
                                   + outputs.cell_markdown(exp, cells, profile))
+    for m in exp.metric_tables:
+        (out / f"metrics_{m.name}.csv").write_text(outputs.metrics_csv(m, results))
     if cells:
         (out / "cells.csv").write_text(outputs.cells_csv(exp, cells))
         outputs.plot_cells(out, exp, cells, profile)
@@ -945,16 +980,18 @@ def reevaluate(exp: Experiment, out: Path, profile: str | None = None, episodes:
                 continue
             tr = arg if test == exp.table.test else make_train(arg, env)
             with con.status(f"{r.label}: {episodes} episodes of test {test}"):
-                ret, _ = evaluate(tr, params, env, episodes, seed, prof.fast_compile)
-            rows.extend(seed_rows(algo, train, test, ret, env.n_max, episodes))
+                ret, _ = evaluate(tr, params, env, episodes, seed, prof.fast_compile, exp.table.metric != "return")
+            rows.extend(episode_rows(algo, train, test, ret, env.n_max, episodes))
     return rows
 
 
 def reevaluation_table(exp: Experiment, rows: list[dict], episodes: int, seed: int) -> Table:
-    """The re-evaluation's table: per run, the table's test and each variant (mean ± std over seeds)."""
-    s = summary(rows)
+    """The re-evaluation's table: per run, the table's test and each variant (mean ± std over seeds of the main
+    table's metric)."""
+    s = summary(rows, exp.table.metric)
     names = [v.name for v in exp.variants if v.test == exp.table.test]
-    t = Table(title=f"test {exp.table.test}, {episodes} episodes (seed {seed}): mean ± std over seeds")
+    what = "" if exp.table.metric == "return" else f" of {exp.table.metric}"
+    t = Table(title=f"test {exp.table.test}, {episodes} episodes (seed {seed}): mean ± std over seeds{what}")
     for c in ("algorithm", "trained on", f"test {exp.table.test}", *names):
         t.add_column(c, justify="right")
     for (algo, train, test), v in s.items():

@@ -1,7 +1,8 @@
 """What an experiment writes: ``results.csv``, ``table.md`` (ours beside the paper's), ``curves.png``/``.csv``.
 
 Every table is built from result rows ``{algo, train, seed, test, return, n_max, episodes}``
-(one per model seed and test setting), so a saved run and a fresh one give the same files.
+(one per model seed and test setting; ``"metrics": {name: mean episode sum}`` where the test's world
+metrics were asked for), so a saved run and a fresh one give the same files.
 """
 
 from __future__ import annotations
@@ -19,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from jaxmarl_lab.experiment.spec import CellTable, Experiment, Profile
+from jaxmarl_lab.experiment.spec import CellTable, Experiment, MetricTable, Profile, TableSpec
 from jaxmarl_lab.experiment.store import Run
 
 __all__ = ["CURVES_HEAD", "RESULT_COLUMNS", "cell_markdown", "cells_csv", "ci95", "console_rows", "curve_rows",
-           "generalisation_rows", "plot_cells", "publish", "results_csv", "seeds_text", "summary", "table_markdown",
-           "table_rows", "variant_rows", "versions", "write_curves"]
+           "generalisation_rows", "metric_markdown", "metrics_csv", "plot_cells", "publish", "results_csv",
+           "seeds_text", "summary", "table_markdown", "table_rows", "variant_rows", "versions", "write_curves"]
 
 RESULT_COLUMNS = ("algo", "train", "seed", "test", "return", "n_max", "episodes")
 CURVES_HEAD = "algo,train,seed,update,episodes,return\n"
@@ -44,18 +45,29 @@ def hms(s: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
 
 
-def summary(results: list[dict]) -> dict[tuple[str, str, str], list[float]]:
-    """``{(algo, train, test): [return of every seed]}``."""
+def value(row: dict, metric: str = "return") -> float | None:
+    """A result row's return, or its mean episode sum of the world metric ``metric`` (None where it lacks it)."""
+    return row["return"] if metric == "return" else row.get("metrics", {}).get(metric)
+
+
+def summary(results: list[dict], metric: str = "return") -> dict[tuple[str, str, str], list[float]]:
+    """``{(algo, train, test): [return (or ``metric``) of every seed]}``; rows without that metric left out."""
     out: dict[tuple[str, str, str], list[float]] = {}
     for r in results:
-        out.setdefault((r["algo"], r["train"], r["test"]), []).append(r["return"])
+        v = value(r, metric)
+        if v is not None:
+            out.setdefault((r["algo"], r["train"], r["test"]), []).append(v)
     return out
 
 
-def seed_rows(algo: str, train: str, test: str, returns: Any, n_max: int, episodes: int) -> list[dict]:
-    """``results.csv`` rows of one model's seeds on one test: ``returns [seeds]``."""
+def seed_rows(algo: str, train: str, test: str, returns: Any, n_max: int, episodes: int,
+              metrics: dict[str, Any] | None = None) -> list[dict]:
+    """``results.csv`` rows of one model's seeds on one test: ``returns [seeds]`` (and ``metrics``: ``{name:
+    [seeds]}``, each seed's mean episode sum of a world metric, as the rows' ``"metrics"``)."""
+    per = {k: np.asarray(v) for k, v in (metrics or {}).items()}
     return [{"algo": algo, "train": train, "seed": sd, "test": test, "return": float(ret), "n_max": n_max,
-             "episodes": episodes} for sd, ret in enumerate(np.asarray(returns))]
+             "episodes": episodes, **({"metrics": {k: float(v[sd]) for k, v in per.items()}} if metrics else {})}
+            for sd, ret in enumerate(np.asarray(returns))]
 
 
 def common_seeds(runs: Sequence[Run]) -> int:
@@ -74,7 +86,7 @@ def seeds_text(runs: Sequence[Run], exp: Experiment) -> str:
 
 def _rows(exp: Experiment, results: list[dict], cells) -> list[list[str]]:
     """The paper table's rows: per algorithm, ``cells(ours, paper)`` for every training column."""
-    s = summary(results)
+    s = summary(results, exp.table.metric)
     rows = []
     for a in exp.algos:
         row = [a.label]
@@ -150,11 +162,14 @@ def table_markdown(exp: Experiment, runs: list[Run], results: list[dict], profil
     every = generalisation_rows(exp, runs, results, profile.tests)
     na = any("n/a" in row for row in every)
     parts = head + [
-        f"Ours: mean ± std over {seeds_text(done, exp)} seed(s) of the greedy policy's {exp.metric} on {episodes} "
+        f"Ours: mean ± std over {seeds_text(done, exp)} seed(s) of the greedy policy's {_label(exp, exp.table)} on "
+        f"{episodes} "
         f"test episodes of setting {exp.table.test} (profile `{profile.name}`). {exp.table.caption} — : not run.", "",
         markdown(table_head(exp), table_rows(exp, results)), "",
         *([f"The paper's observations: {' '.join(exp.table.observations)}", ""] if exp.table.observations else []),
         "## Every test setting (same models)", "",
+        *([f"Numbers: the greedy policy's {exp.metric} (mean ± std over seeds).", ""]
+          if exp.table.metric != "return" else []),
         *(["n/a: the model's parameter shapes depend on the number of agent slots, so it cannot act on that "
             "world.", ""] if na else []),
         markdown(generalisation_head(profile.tests), every), "",
@@ -166,13 +181,69 @@ def table_markdown(exp: Experiment, runs: list[Run], results: list[dict], profil
 
 
 def results_csv(results: list[dict]) -> str:
-    """``results.csv``: one row per algorithm, training setting, seed and test setting."""
+    """``results.csv``: one row per algorithm, training setting, seed and test setting, with a column per world
+    metric of the rows that have them (empty in the others)."""
+    rows = [r for r in results if "cell" not in r]  # a test's cells go to cells.csv
+    metrics = sorted({m for r in rows for m in r.get("metrics", {})})
     buf = io.StringIO()
-    w = csv.DictWriter(buf, RESULT_COLUMNS, lineterminator="\r\n")
+    w = csv.DictWriter(buf, [*RESULT_COLUMNS, *metrics], restval="", lineterminator="\r\n")
     w.writeheader()
+    for r in rows:
+        w.writerow({**{k: r[k] for k in RESULT_COLUMNS}, **r.get("metrics", {})})
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------- metric tables
+
+
+def _metric_columns(exp: Experiment, m: MetricTable, results: list[dict]) -> list[tuple[str, str]]:
+    """``(algo, train)`` of every model with results on table ``m``'s test: the algorithms in the experiment's
+    order, each one's training settings in the main table's column order (others after)."""
+    cols = exp.table.columns
+    have = {(r["algo"], r["train"]) for r in results if r["test"] == m.test and "cell" not in r}
+    return sorted(have, key=lambda k: (exp.algo_names.index(k[0]), cols.index(k[1]) if k[1] in cols else len(cols),
+                                       k[1]))
+
+
+def metric_markdown(exp: Experiment, results: list[dict], profile: Profile) -> str:
+    """The metric tables for ``table.md``: a row per metric, per model ours (mean ± std over seeds) and the
+    paper's number beside it where the paper has that algorithm and training setting."""
+    parts: list[str] = []
+    for m in exp.metric_tables:
+        models = _metric_columns(exp, m, results)
+        if not models:
+            continue
+        head, body = [""], [[label] for label, _ in m.rows]
+        per = {metric: summary(results, metric) for _, metric in m.rows}
+        for algo, train in models:
+            paper = m.paper.get(algo, {}).get(train)
+            head += [f"{exp.label(algo)} {train}"] + (["paper"] if paper is not None else [])
+            for i, (_, metric) in enumerate(m.rows):
+                body[i].append(fmt(per[metric].get((algo, train, m.test))))
+                if paper is not None:
+                    body[i].append(paper_text(paper[i]) if i < len(paper) else "—")
+        seeds = sorted({len(v) for k, v in summary(results).items() if k[2] == m.test and k[:2] in models})
+        parts += ["", f"## {m.title}", "",
+                  f"Ours: mean ± std over {'/'.join(map(str, seeds))} seed(s) of each row's episode sum under the "
+                  f"greedy policy, over the test {m.test}'s episodes (profile `{profile.name}`). {m.caption} "
+                  f"— : not reported.", "", markdown(head, body), ""]
+        if m.observations:
+            parts += [f"The paper's observations: {' '.join(m.observations)}", ""]
+    return "\n".join(parts)
+
+
+def metrics_csv(m: MetricTable, results: list[dict]) -> str:
+    """``metrics_<name>.csv``: per algorithm, training setting, seed and row of table ``m``, the seed's mean
+    episode sum of the row's metric on the table's test (rows without that metric left out)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\r\n")
+    w.writerow(["algo", "train", "seed", "test", "row", "metric", "value"])
     for r in results:
-        if "cell" not in r:  # a test's cells go to cells.csv
-            w.writerow({k: r[k] for k in RESULT_COLUMNS})
+        if r["test"] == m.test and "cell" not in r:
+            for label, metric in m.rows:
+                v = value(r, metric)
+                if v is not None:
+                    w.writerow([r["algo"], r["train"], r["seed"], r["test"], label, metric, float(v)])
     return buf.getvalue()
 
 
@@ -232,8 +303,8 @@ def _grid(c: CellTable, cells: list[dict]) -> dict[tuple[str, str], dict[tuple[i
     return out
 
 
-def _label(exp: Experiment, c: CellTable) -> str:
-    """What table ``c``'s numbers are."""
+def _label(exp: Experiment, c: CellTable | TableSpec) -> str:
+    """What table ``c``'s numbers are (a cell table's or the main table's)."""
     return c.label or (exp.metric if c.metric == "return" else f"episode sum of {c.metric}")
 
 
@@ -532,7 +603,8 @@ def publish(exp: Experiment, out: Path, dest: Path, profile: str | None = None) 
         raise ValueError(f"{out}: not every run of profile {profile!r} has finished ({missing}); run it again")
     dest.mkdir(parents=True, exist_ok=True)
     names = [n for n in PUBLISHED if (out / n).is_file()]
-    names += sorted(p.name for pat in ("heatmap_*.png", "bars_*.png", "curves_*.png") for p in out.glob(pat))
+    names += sorted(p.name for pat in ("heatmap_*.png", "bars_*.png", "curves_*.png", "metrics_*.csv")
+                    for p in out.glob(pat))
     gif = out / exp.gif
     if gif.is_file() and gif.stat().st_size <= GIF_LIMIT:
         names.append(exp.gif)

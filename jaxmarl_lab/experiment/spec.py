@@ -13,8 +13,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Algo", "CellTable", "Experiment", "Profile", "TableSpec", "Test", "Variant", "count_settings",
-           "parse_count"]
+__all__ = ["Algo", "CellTable", "Experiment", "MetricTable", "Profile", "TableSpec", "Test", "Variant",
+           "count_settings", "parse_count"]
 
 
 def parse_count(setting: str, n_max: int, unit: str = "agent") -> tuple[int, int]:
@@ -82,7 +82,8 @@ class Variant:
 
 @dataclass(frozen=True)
 class TableSpec:
-    """The paper's table: rows are algorithms, columns training settings, cells the return on one test.
+    """The paper's table: rows are algorithms, columns training settings, cells the return on one test (or with
+    ``metric`` the per-seed mean episode sum of that scalar metric of the world's ``info``, described by ``label``).
 
     Where the paper shows a figure rather than a table, its cells are words (what the figure shows of
     that algorithm) and ``observations`` say what the paper reads from the figure."""
@@ -93,6 +94,24 @@ class TableSpec:
     paper: Mapping[str, Mapping[str, float | str]]  # algo -> column -> the paper's number (or words)
     caption: str = ""  # what the numbers are (markdown)
     observations: tuple[str, ...] = ()  # the paper's statements about the results, said under the table
+    metric: str = "return"
+    label: str = ""  # what the numbers are (default: the experiment's metric, or the metric's name)
+
+
+@dataclass(frozen=True)
+class MetricTable:
+    """A paper table of world metrics on one test: a row per ``(row label, metric name)`` of ``rows`` (the metric:
+    a scalar of the world's ``info`` summed over each episode), a column per algorithm and training setting with
+    ours (the greedy policy's per-seed mean over the test's episodes) beside ``paper`` (algo -> training setting ->
+    one number per row) where the paper has that pair; ``metrics_<name>.csv`` holds every seed's numbers."""
+
+    name: str  # the file's stem: metrics_<name>.csv
+    title: str
+    test: str
+    rows: tuple[tuple[str, str], ...]  # (row label, metric name)
+    paper: Mapping[str, Mapping[str, tuple[float, ...]]] = field(default_factory=dict)
+    caption: str = ""
+    observations: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -164,6 +183,7 @@ class Experiment:
     setting_world: Callable[[str, str, bool], dict | None]
     variants: tuple[Variant, ...] = ()
     cell_tables: tuple[CellTable, ...] = ()
+    metric_tables: tuple[MetricTable, ...] = ()  # tables of world metrics (a row per metric) on one test each
     # training curves per episode beside the return's: a world metric (or "team_return", every agent's return
     # summed) -> its axis label ("conflicts per episode"); curves_<name>.png and episode_curves.csv
     curve_metrics: Mapping[str, str] = field(default_factory=dict)
@@ -192,6 +212,11 @@ class Experiment:
             if t is None or {c.rows, c.columns} - set(t.cells):
                 raise ValueError(f"experiment {self.name!r}: cell table {c.name!r} needs a test {c.test!r} whose "
                                  f"cells include {c.rows!r} and {c.columns!r}")
+        tables = [m.name for m in self.metric_tables]
+        for m in self.metric_tables:
+            if m.test not in tests or tables.count(m.name) > 1:
+                raise ValueError(f"experiment {self.name!r}: metric table {m.name!r} needs a test of the experiment "
+                                 f"(got {m.test!r}; tests: {', '.join(tests)}) and a name no other metric table has")
         for p in self.profiles.values():
             bad = [t for t in p.tests if t not in tests] + [a for a in p.settings if a not in names]
             if bad:

@@ -2,7 +2,8 @@
 
 A 20 x 20 board (the interior of a walled ``map_size`` = 22 map, as in every grid world) holds
 ``n_agents`` (12) delivery agents and 10 restaurants at fixed cells (``restaurants``; cell kind
-``"restaurant"``, floor). Up to ``capacity`` (5) agents may stand on one cell: the engine's
+``"restaurant"``, floor; by default :data:`RESTAURANTS`, scaled to a smaller board). Up to
+``capacity`` (5) agents may stand on one cell: the engine's
 multi-occupancy option (``Grid(capacity=...)``), under which moves are simultaneous, a move into
 a full cell fails and the lowest slots win a contested one. Actions: up, right, down, left (0-3,
 the paper's order; there is no "stay"). Agents start on random cells each episode.
@@ -44,7 +45,8 @@ restaurant over 5.
 Metrics (``info``, per step): ``ordered``, ``delivered``, ``picked`` (counts), ``completion``
 (100 / the episode's orders per delivery: its episode sum is the % of the episode's orders
 delivered), ``completion_r1`` ... ``completion_rK`` (the same per restaurant, over that
-restaurant's orders: Table 2), ``order_steps`` (the steps from arrival to delivery, summed over
+restaurant's orders: Table 2), ``completion_mean`` (their mean: Table 2's "average"),
+``order_steps`` (the steps from arrival to delivery, summed over
 the step's deliveries) and ``locations`` (``int32 [20, 20]``: active agents per board cell after the
 step's moves, the heat maps of Fig. 6).
 
@@ -79,6 +81,12 @@ CHANNELS = ("wall", "agents", "restaurant", "orders", "customer", "target_right"
             "target_up", "guided", "carrying")
 
 
+def scaled_layout(map_size: int) -> tuple[tuple[int, int], ...]:
+    """:data:`RESTAURANTS` (the 20 x 20 board's) scaled to the board of a ``map_size`` map."""
+    b = map_size - 2
+    return tuple((round((x - 1) * (b - 1) / 19) + 1, round((y - 1) * (b - 1) / 19) + 1) for x, y in RESTAURANTS)
+
+
 @dataclass(frozen=True)
 class TakeoutConfig:
     """Parameters of the takeout platform; the defaults are the paper's where it gives them (its Table 1)."""
@@ -87,7 +95,7 @@ class TakeoutConfig:
     n_agents: int | tuple[int, int] = 12
     n_max: int = 12
     capacity: int = 5  # agents per cell
-    restaurants: tuple[tuple[int, int], ...] = RESTAURANTS  # (x, y) map cells
+    restaurants: tuple[tuple[int, int], ...] | None = None  # (x, y) map cells; None: RESTAURANTS, scaled to the board
     broadcast: int = 5  # M: the side of a restaurant's broadcast area (odd)
     n_orders: int = 344  # per episode
     order_window: int | None = None  # orders arrive over the first steps; None: max_steps - max_steps // 15
@@ -133,12 +141,15 @@ class Takeout(GridAgentsEnv):
         check_int("order_window", self.window, 1)
         if self.window > cfg.max_steps:
             raise ValueError(f"order_window={self.window} exceeds max_steps={cfg.max_steps}")
-        rest = np.asarray(cfg.restaurants, np.int32).reshape(-1, 2)
-        if len(rest) == 0 or len(rest) != len(cfg.restaurants):
+        rest = np.asarray(scaled_layout(cfg.map_size) if cfg.restaurants is None else cfg.restaurants,
+                          np.int32).reshape(-1, 2)
+        if cfg.restaurants is not None and (len(rest) == 0 or len(rest) != len(cfg.restaurants)):
             raise ValueError(f"restaurants must be a non-empty tuple of (x, y) cells, got {cfg.restaurants!r}")
         if ((rest < 1) | (rest > cfg.map_size - 2)).any() or len({tuple(r) for r in rest.tolist()}) != len(rest):
             raise ValueError(f"restaurants must be distinct cells on the board (1..{cfg.map_size - 2}), got "
-                             f"{cfg.restaurants!r}")
+                             f"{tuple(map(tuple, rest.tolist()))!r}" + (" (the paper's layout scaled to this board: "
+                                                                    "give restaurants)" if cfg.restaurants is None
+                                                                    else ""))
         self.restaurants = rest
         self.set_grid(cfg, BodyType("agent", view_range=1.0, speed=1.0), state_extra=cfg.n_max + len(rest),
                       kinds=("restaurant",), capacity=cfg.capacity)
@@ -146,7 +157,7 @@ class Takeout(GridAgentsEnv):
         self.noop = 0  # inactive slots have no body: any action does nothing
         self.obs_channels = CHANNELS
         self.obs_shape = (2 * cfg.view + 1, 2 * cfg.view + 1, len(CHANNELS))
-        self.metric_names = ("ordered", "delivered", "picked", "completion",
+        self.metric_names = ("ordered", "delivered", "picked", "completion", "completion_mean",
                              *(f"completion_r{k + 1}" for k in range(len(rest))), "order_steps")
 
     # ----- episode ----------------------------------------------------------------
@@ -231,7 +242,8 @@ class Takeout(GridAgentsEnv):
         rate = 100 * per / jnp.maximum(state.per_restaurant, 1)
         info = {"ordered": (state.arrival == state.t).sum().astype(jnp.int32),
                 "delivered": delivered.sum().astype(jnp.int32), "picked": picked.sum().astype(jnp.int32),
-                "completion": (100 * per.sum() / cfg.n_orders).astype(jnp.float32)}
+                "completion": (100 * per.sum() / cfg.n_orders).astype(jnp.float32),
+                "completion_mean": rate.mean().astype(jnp.float32)}
         info.update({f"completion_r{k + 1}": rate[k] for k in range(len(self.restaurants))})
         info["order_steps"] = jnp.where(delivered, state.t + 1 - state.arrival[job], 0).sum().astype(jnp.int32)
         return info
@@ -242,6 +254,10 @@ class Takeout(GridAgentsEnv):
         count = jnp.zeros(g.cells, jnp.int32).at[jnp.where(bodies.alive, g.flat(bodies.pos), g.cells)].add(
             1, mode="drop")
         return g.unpad(count)
+
+    def landmarks(self) -> list[tuple[int, int, str]]:
+        """The restaurants ``(x, y, "r<k>")`` in the cells of the ``locations`` map (the board's)."""
+        return [(int(x) - 1, int(y) - 1, f"r{k + 1}") for k, (x, y) in enumerate(self.restaurants.tolist())]
 
     def info_spec(self) -> dict:
         z, f = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)

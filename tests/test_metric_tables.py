@@ -131,3 +131,45 @@ def test_a_run_reports_its_world_metrics_in_both_tables(tmp_path, monkeypatch):
         assert values == pytest.approx([float(r[metric]) for r in rows])
         assert f"| {label} | {outputs.fmt(values)} |" in section
         assert np.mean(values) == pytest.approx(np.mean([float(r[metric]) for r in rows]))
+
+
+def test_curves_of_a_ratio_and_of_a_trainer_metric():
+    from types import SimpleNamespace
+
+    from jaxmarl_lab.experiment.outputs import curve_sources, curve_stem, per_episode
+
+    # one seed, four updates: no episode ends in the first, two in the second, none in the third, one in the fourth
+    metrics = {"episodes": np.array([[0, 2, 0, 1]]), "sum/order_steps": np.array([[0.0, 30.0, 0.0, 8.0]]),
+               "sum/delivered": np.array([[0.0, 3.0, 0.0, 4.0]]), "loss": np.array([[0.0, 0.5, 0.25, 0.125]])}
+    r = SimpleNamespace(metrics=metrics)
+    assert curve_sources("order_steps/delivered") == ("sum/order_steps", "sum/delivered")
+    assert curve_sources("train/loss") == ("loss",) and curve_sources("delivered") == ("sum/delivered",)
+    assert curve_stem("order_steps/delivered") == "order_steps_per_delivered"
+    assert curve_stem("train/loss") == "train_loss"
+    ratio, ended = per_episode(r, "order_steps/delivered")
+    np.testing.assert_allclose(ratio[0, 1:], [10.0, 10.0, 2.0])  # the quotient of the sums, carried over
+    assert np.isnan(ratio[0, 0]) and ended[0].tolist() == [False, True, True, True]
+    mean, _ = per_episode(r, "delivered")
+    np.testing.assert_allclose(mean[0, 1:], [1.5, 1.5, 4.0])  # per episode
+    loss, ended = per_episode(r, "train/loss")
+    np.testing.assert_allclose(loss[0], [0.0, 0.5, 0.25, 0.125])
+    assert ended.all()
+
+
+def test_maps_average_over_episodes_then_seeds_in_the_experiments_order():
+    exp = dataclasses.replace(registry.get("takeout"))
+    rows = [{"algo": "dqn", "train": "V6", "seed": s, "test": "own view", "return": 0.0, "episodes": 2,
+             "maps": {"locations": [[2.0 * (s + 1), 0.0], [0.0, 4.0]]}} for s in range(2)]
+    rows.append({"algo": "manager", "train": "V9", "seed": 0, "test": "own view", "return": 0.0, "episodes": 4,
+                 "maps": {"locations": [[4.0, 4.0], [0.0, 0.0]]}})
+    rows.append({"algo": "manager", "train": "V9", "seed": 0, "test": "other", "return": 0.0, "episodes": 4,
+                 "maps": {"locations": [[9.0, 9.0], [9.0, 9.0]]}})  # not the main table's test: left out
+    maps = outputs.model_maps(exp, "locations", rows)
+    assert list(maps) == [("manager", "V9"), ("dqn", "V6")]
+    np.testing.assert_allclose(maps[("dqn", "V6")], [[1.5, 0.0], [0.0, 2.0]])
+    np.testing.assert_allclose(maps[("manager", "V9")], [[1.0, 1.0], [0.0, 0.0]])
+    lines = outputs.maps_csv(exp, "locations", rows).splitlines()
+    assert lines[0] == "algo,train,seed,y,x,value" and len(lines) == 1 + 3 * 4
+    assert "dqn,V6,1,0,0,2" in lines
+    missing = engine.missing_metrics(exp, [{**rows[0], "maps": {}}])
+    assert "locations" in missing

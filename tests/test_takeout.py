@@ -170,6 +170,7 @@ def test_delivery_rewards_and_frees_the_agent(env, transition):
     assert float(out.info["completion"]) == pytest.approx(100 / 6)
     assert float(out.info["completion_r3"]) == pytest.approx(100 / 2)
     assert float(out.info["completion_r1"]) == 0.0
+    assert float(out.info["completion_mean"]) == pytest.approx(100 / 2 / 3)
 
 
 def test_bumping_the_border_costs_and_a_full_cell_refuses(env, transition):
@@ -217,3 +218,18 @@ def test_random_episodes_count_every_order(env):
     inactive = ~np.asarray(active)
     assert (np.asarray(reward)[inactive] == 0).all()
     assert ((np.asarray(state.status) == 3).sum(-1) == totals["delivered"]).all()
+
+
+def test_greedy_episodes_sum_the_location_map_until_each_episode_ends():
+    from jaxmarl_lab.learners.evaluate import greedy_episodes
+
+    env = make("takeout", map_size=8, n_agents=3, n_max=4, view=2, n_orders=5, max_steps=12)
+
+    def act(ts, key, carry, first):
+        return jax.random.categorical(key, jnp.where(ts.action_mask, 0.0, -jnp.inf)).astype(jnp.int32), carry
+
+    out = jax.jit(lambda k: greedy_episodes(env, act, k, 5))(jax.random.PRNGKey(0))
+    assert out["map/locations"].shape == (6, 6)
+    assert float(out["map/locations"].sum()) == 5 * 3 * 12  # every agent on some cell at every step, no more
+    assert out["completion"].shape == (5,)
+    assert "map/locations" not in jax.jit(lambda k: greedy_episodes(env, act, k, 5, maps=False))(jax.random.PRNGKey(0))

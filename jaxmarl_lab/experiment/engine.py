@@ -280,19 +280,30 @@ def eval_targets(exp: Experiment, r: Run, profile: Profile) -> list[tuple[str, A
 def wants_metrics(exp: Experiment, test: str) -> bool:
     """Whether the evaluation of ``test`` (a test or a variant's name) keeps every episode's return and world
     metrics (``per_episode``): the test has cells, or the main table reads a world metric on it, or a metric
-    table reads it."""
+    table reads it, or it is the main table's test and the experiment draws maps (:attr:`Experiment.maps`)."""
     return (bool(exp.test(test).cells) or (exp.table.metric != "return" and test == exp.table.test)
-            or any(m.test == test for m in exp.metric_tables))
+            or any(m.test == test for m in exp.metric_tables) or (bool(exp.maps) and test == exp.table.test))
 
 
 def episode_rows(algo: str, train: str, test: str, ret: Any, n_max: int, episodes: int) -> list[dict]:
     """A row per seed from an evaluation's returns ``[seeds]``, or from its per-episode dict (the seed's mean
-    return, and its mean of every world metric as ``"metrics"``)."""
+    return, its mean of every world metric as ``"metrics"`` and its sum over the episodes of every map of the
+    world's ``info`` as ``"maps"``, ``{name: [H][W]}``)."""
     if not isinstance(ret, dict):
         return seed_rows(algo, train, test, np.asarray(ret), n_max, episodes)
-    per = {k: np.asarray(v) for k, v in ret.items()}
-    return seed_rows(algo, train, test, per["return"].mean(1), n_max, episodes,
+    per = per_episode_part(ret)
+    rows = seed_rows(algo, train, test, per["return"].mean(1), n_max, episodes,
                      {k: v.mean(1) for k, v in per.items() if k != "return"})
+    maps = {k[len("map/"):]: np.asarray(v) for k, v in ret.items() if k.startswith("map/")}
+    for sd, row in enumerate(rows):
+        if maps:
+            row["maps"] = {k: v[sd].tolist() for k, v in maps.items()}
+    return rows
+
+
+def per_episode_part(ret: dict) -> dict[str, np.ndarray]:
+    """The per-episode entries ``[seeds, episodes]`` of an evaluation's dict (its maps left out)."""
+    return {k: np.asarray(v) for k, v in ret.items() if not k.startswith("map/")}
 
 
 def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: int) -> list[dict]:
@@ -305,7 +316,7 @@ def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: 
     spec = exp.test(test)
     if not spec.cells or not isinstance(ret, dict):
         return rows
-    per = {k: np.asarray(v) for k, v in ret.items()}
+    per = per_episode_part(ret)
     draws = {k: np.asarray(v) for k, v in episode_draws(env, jax.random.key(spec.seed), episodes, spec.cells).items()}
     keys = np.stack([draws[f] for f in spec.cells], -1)
     for cell in sorted({tuple(int(v) for v in k) for k in keys}):
@@ -336,14 +347,24 @@ def missing_metrics(exp: Experiment, results: list[dict]) -> list[str]:
         rows = [x for x in results if ("cell" in x) == cell and x["test"] == test]
         if any(metric not in x.get("metrics", {}) for x in rows):
             lacking.add(metric)
+    for name in exp.maps:  # the maps: on the main table's test rows
+        if any(name not in x.get("maps", {}) for x in results if "cell" not in x and x["test"] == exp.table.test):
+            lacking.add(name)
     return sorted(lacking)
 
 
 def check_metrics_known(exp: Experiment, env: Any) -> None:
-    """Raise ``ValueError`` where a table or a curve reads a metric the world does not report."""
+    """Raise ``ValueError`` where a table or a curve reads a metric the world does not report, or the experiment
+    draws a map that is not one of the world's."""
+    maps = {k for k, v in env.info_spec().items() if getattr(v, "ndim", None) == 2}
+    for name in exp.maps:
+        if name not in maps:
+            raise ValueError(f"experiment {exp.name!r}: maps names {name!r}, which world {exp.world_name!r} does not "
+                             f"report as a 2-D info entry (its maps: {', '.join(sorted(maps)) or 'none'})")
     known = {k for k, v in env.info_spec().items() if getattr(v, "ndim", None) == 0}
     wanted = [(what, metric) for what, metric, _, _ in _metric_readers(exp)]
-    wanted += [("curve_metrics", n) for n in exp.curve_metrics if n != "team_return"]
+    wanted += [("curve_metrics", part) for n in exp.curve_metrics if not n.startswith("train/")
+               for part in n.split("/") if part != "team_return"]
     for where, name in wanted:
         if name not in known:
             raise ValueError(f"experiment {exp.name!r}: {where} reads metric {name!r}, which world "
@@ -902,6 +923,8 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
     if cells:
         (out / "cells.csv").write_text(outputs.cells_csv(exp, cells))
         outputs.plot_cells(out, exp, cells, profile)
+    if runs:
+        outputs.write_maps(out, exp, results, runs[0].env)
     steps = episode_steps(runs[0].env) if runs else 1
     outputs.write_curves(out, exp, runs, profile, steps)
     outputs.write_episode_curves(out, exp, runs, profile, steps)

@@ -386,6 +386,63 @@ def _verdict(exp: Experiment, c: CellTable, grids: dict, cols: Sequence[int]) ->
             f"{'Highest' if c.higher_is_better else 'Lowest'} mean at each {c.columns}: {'; '.join(best)}.")
 
 
+def model_maps(exp: Experiment, name: str, results: list[dict]) -> dict[tuple[str, str], np.ndarray]:
+    """``{(algo, train): [H, W]}``: map ``name`` per test episode (the seeds' sums over the main table's test
+    episodes over those episodes, averaged over the seeds), the models in the experiment's order."""
+    rows = [r for r in results if r["test"] == exp.table.test and "cell" not in r and name in r.get("maps", {})]
+    per: dict[tuple[str, str], list[np.ndarray]] = {}
+    for r in rows:
+        per.setdefault((r["algo"], r["train"]), []).append(np.asarray(r["maps"][name], np.float64) / r["episodes"])
+    cols = exp.table.columns
+    order = sorted(per, key=lambda k: (exp.algo_names.index(k[0]), cols.index(k[1]) if k[1] in cols else len(cols)))
+    return {k: np.mean(per[k], axis=0) for k in order}
+
+
+def maps_csv(exp: Experiment, name: str, results: list[dict]) -> str:
+    """``maps_<name>.csv``: per algorithm, training setting, seed and cell (row ``y``, column ``x`` of the map), the
+    map's value per test episode."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\r\n")
+    w.writerow(["algo", "train", "seed", "y", "x", "value"])
+    for r in results:
+        if r["test"] == exp.table.test and "cell" not in r and name in r.get("maps", {}):
+            m = np.asarray(r["maps"][name], np.float64) / r["episodes"]
+            for (y, x), v in np.ndenumerate(m):
+                w.writerow([r["algo"], r["train"], r["seed"], y, x, f"{v:.6g}"])
+    return buf.getvalue()
+
+
+def write_maps(out: Path, exp: Experiment, results: list[dict], env: Any) -> None:
+    """Per declared map (:attr:`Experiment.maps`): ``maps_<name>.png``, one heat map per model on a shared scale
+    (darker: more), with the world's ``landmarks()`` (``[(x, y, label)]`` in the map's cells) where it has them, and
+    ``maps_<name>.csv``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    marks = env.landmarks() if hasattr(env, "landmarks") else []
+    for name, title in exp.maps.items():
+        maps = model_maps(exp, name, results)
+        if not maps:
+            continue
+        hi = max(float(m.max()) for m in maps.values()) or 1.0
+        fig, axes = plt.subplots(1, len(maps), figsize=(3.4 * len(maps) + 0.8, 3.6), squeeze=False)
+        for ax, ((algo, train), m) in zip(axes[0], maps.items(), strict=True):
+            im = ax.imshow(m, cmap="Greys", vmin=0, vmax=hi)
+            for x, y, label in marks:
+                ax.plot(x, y, marker="^", color="tab:red", markersize=6)
+                ax.annotate(label, (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6, color="tab:red")
+            ax.set_title(f"{exp.label(algo)} ({train})", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="per test episode")
+        fig.suptitle(f"{title} ({exp.table.test}, greedy)", fontsize=9)
+        fig.savefig(out / f"maps_{name}.png", dpi=120, bbox_inches="tight")
+        plt.close(fig)
+        (out / f"maps_{name}.csv").write_text(maps_csv(exp, name, results))
+
+
 def plot_cells(out: Path, exp: Experiment, cells: list[dict], profile: Profile) -> None:
     """Per cell table: ``heatmap_<name>.png`` (one panel per model, the paper's beside) and ``bars_<name>.png``
     (per column value, every model's score averaged over the rows, with 95% confidence intervals)."""
@@ -476,15 +533,36 @@ def _band(ax: Any, exp: Experiment, r: Run, episodes: np.ndarray, values: np.nda
     ax.fill_between(x, mean - std, mean + std, color=a.colour, alpha=0.15, linewidth=0)
 
 
+def curve_sources(name: str) -> tuple[str, ...]:
+    """The keys of a run's metrics that curve ``name`` reads: ``sum/<name>`` for a world metric (or
+    ``team_return``), both sums for a ratio ``"<a>/<b>"`` (``order_steps/delivered``: steps per order), the
+    trainer's own metric for ``"train/<name>"`` (``train/loss``)."""
+    if name.startswith("train/"):
+        return (name[len("train/"):],)
+    return tuple(f"sum/{part}" for part in name.split("/"))
+
+
 def per_episode(r: Run, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(values [S, U], ended [S, U])``: a world metric's (or ``team_return``'s) mean over the episodes that ended
-    in each update, the last update's carried over where none did (as the return's curve)."""
-    sums, counts = np.asarray(r.metrics[f"sum/{name}"], np.float64), np.asarray(r.metrics["episodes"], np.float64)
+    """``(values [S, U], ended [S, U])`` of curve ``name`` (:func:`curve_sources`): a world metric's mean over the
+    episodes that ended in each update, the last update's carried over where none did (as the return's curve); a
+    ratio's quotient of the two sums over those episodes (where the divisor's sum is positive); a trainer metric
+    as it is at each update."""
+    if name.startswith("train/"):
+        values = np.asarray(r.metrics[curve_sources(name)[0]], np.float64)
+        return values, np.ones(values.shape, bool)
+    sources = curve_sources(name)
+    sums = np.asarray(r.metrics[sources[0]], np.float64)
+    counts = np.asarray(r.metrics[sources[1] if len(sources) > 1 else "episodes"], np.float64)
     ended = np.cumsum(counts, axis=1) > 0
     last = np.maximum.accumulate(np.where(counts > 0, np.arange(counts.shape[1]), 0), axis=1)  # last update with one
-    mean = sums / np.maximum(counts, 1)
+    mean = sums / np.maximum(counts, 1e-12 if len(sources) > 1 else 1)
     values = np.where(ended, np.take_along_axis(mean, last, 1), np.nan)
     return values, ended
+
+
+def curve_stem(name: str) -> str:
+    """The file stem of curve ``name``'s plot: ``curves_<stem>.png`` (``order_steps_per_delivered``)."""
+    return name.replace("train/", "train_").replace("/", "_per_")
 
 
 def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: Profile,
@@ -503,7 +581,7 @@ def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: P
     names = list(exp.curve_metrics)
     rows = [["algo", "train", "seed", "update", "episodes", "ended", *names]]
     curves = {r.name: {n: per_episode(r, n) for n in names} for r in done
-              if all(f"sum/{n}" in r.metrics for n in names)}  # runs saved before these metrics were kept: none
+              if all(k in r.metrics for n in names for k in curve_sources(n))}  # runs saved before they were kept
     x = {r.name: _curve(r, env_steps_per_episode)[1] for r in done if r.name in curves}  # episodes at each update
     for r in done:
         if r.name not in curves:
@@ -522,7 +600,8 @@ def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: P
         for r in done:
             if r.name in curves:
                 _band(ax, exp, r, x[r.name], *curves[r.name][n])
-        _save_curves(fig, ax, out / f"curves_{n}.png", exp, profile, done, env_steps_per_episode, label, f"{label}, ")
+        _save_curves(fig, ax, out / f"curves_{curve_stem(n)}.png", exp, profile, done, env_steps_per_episode, label,
+                     f"{label}, ")
 
 
 def write_curves(out: Path, exp: Experiment, runs: list[Run], profile: Profile, env_steps_per_episode: int) -> None:

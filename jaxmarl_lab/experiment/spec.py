@@ -185,8 +185,12 @@ class Experiment:
     cell_tables: tuple[CellTable, ...] = ()
     metric_tables: tuple[MetricTable, ...] = ()  # tables of world metrics (a row per metric) on one test each
     # training curves per episode beside the return's: a world metric (or "team_return", every agent's return
-    # summed) -> its axis label ("conflicts per episode"); curves_<name>.png and episode_curves.csv
+    # summed), a ratio of two ("order_steps/delivered": their episode sums' quotient) or a trainer metric
+    # ("train/loss") -> its axis label ("conflicts per episode"); curves_<stem>.png and episode_curves.csv
     curve_metrics: Mapping[str, str] = field(default_factory=dict)
+    # maps of the world's info (2-D entries, e.g. "locations") -> a title: their sums over the main table's test
+    # episodes drawn per model as heat maps, maps_<name>.png and maps_<name>.csv
+    maps: Mapping[str, str] = field(default_factory=dict)
     unit: str = "agents"  # what a setting counts, for the console ("QMIX on 10 wolves")
     metric: str = "average per-agent episode return"
     gif: str = "episode.gif"

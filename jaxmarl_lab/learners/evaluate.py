@@ -48,18 +48,21 @@ def greedy_returns(env: Env, act: Act, key: jax.Array, episodes: int, carry: Any
     recurrent policy resets. Each step draws ``key, sub = split(key)``; ``act`` gets ``sub`` and the
     envs ``split(sub, episodes)``.
     """
-    return greedy_episodes(env, act, key, episodes, carry, cap)["return"]
+    return greedy_episodes(env, act, key, episodes, carry, cap, maps=False)["return"]
 
 
 def greedy_episodes(env: Env, act: Act, key: jax.Array, episodes: int, carry: Any = None,
-                    cap: int | None = None) -> dict[str, jax.Array]:
+                    cap: int | None = None, maps: bool = True) -> dict[str, jax.Array]:
     """The episodes of :func:`greedy_returns` with the world's metrics: ``{"return": [episodes], name:
     [episodes], ...}``, ``name`` every scalar metric of the world's ``info`` summed over the episode
-    (:class:`~envs_jax.wrappers.EpisodeStats`; e.g. Surrounded's ``target_score``), 0 where unfinished."""
+    (:class:`~envs_jax.wrappers.EpisodeStats`; e.g. Surrounded's ``target_score``), 0 where unfinished;
+    and ``"map/<name>"`` for every 2-D entry of the world's ``info`` (a map, e.g. the takeout platform's
+    ``locations``), summed over every step of every episode until it ends (unless ``maps`` is False)."""
     world = EpisodeStats(AutoReset(env))
     state, ts = jax.vmap(world.reset)(jax.random.split(key, episodes))
     limit = default_cap(world) if cap is None else cap
     names = list(state.metrics)
+    maps = {k: v for k, v in env.info_spec().items() if maps and getattr(v, "ndim", None) == 2}
 
     def pick(ep: dict) -> dict:
         return {"return": ep["mean_return"], **{k: ep[k] for k in names}}
@@ -74,10 +77,13 @@ def greedy_episodes(env: Env, act: Act, key: jax.Array, episodes: int, carry: An
         state, ts = jax.vmap(world.step)(jax.random.split(sub, episodes), state, action)
         ep = ts.info["episode"]
         newly = ep["done"] & ~done
-        stats = jax.tree.map(lambda new, old: jnp.where(newly, new, old), pick(ep), stats)
+        stats = {**jax.tree.map(lambda new, old: jnp.where(newly, new, old), pick(ep), {k: stats[k] for k in pick(ep)}),
+                 **{f"map/{m}": stats[f"map/{m}"] + jnp.where(done[:, None, None], 0, ts.info[m]).sum(0)
+                    for m in maps}}
         return state, ts, done | ep["done"], t + 1, stats, k, carry, ts.done
 
     zeros = {k: jnp.zeros(episodes) for k in ("return", *names)}
+    zeros.update({f"map/{m}": jnp.zeros(v.shape, jnp.float32) for m, v in maps.items()})
     init = (state, ts, jnp.zeros(episodes, bool), 0, zeros, key, carry, jnp.ones(episodes, bool))
     return jax.lax.while_loop(cond, body, init)[4]
 

@@ -233,3 +233,17 @@ def test_greedy_episodes_sum_the_location_map_until_each_episode_ends():
     assert float(out["map/locations"].sum()) == 5 * 3 * 12  # every agent on some cell at every step, no more
     assert out["completion"].shape == (5,)
     assert "map/locations" not in jax.jit(lambda k: greedy_episodes(env, act, k, 5, maps=False))(jax.random.PRNGKey(0))
+
+
+def test_the_papers_world_holds_five_agents_per_cell():
+    env = make("takeout")
+    assert env.grid.capacity == 5 and env.obs_shape == (13, 13, 11) and len(env.restaurants) == 10
+    # four agents on (10, 10) step right onto (11, 10) (one agent there: room for four); slots 4 and 5 step onto
+    # (10, 10) from (10, 11) and (11, 10): the four leavers still count this step, so only the lower slot fits
+    state = craft(env, {0: (10, 10), 1: (10, 10), 2: (10, 10), 3: (10, 10), 4: (10, 11), 5: (11, 10), 6: (1, 1)})
+    a = np.zeros(12, np.int32)
+    a[:4], a[4], a[5], a[6] = RIGHT, UP, LEFT, UP
+    state, out = jax.jit(env.transition)(jax.random.PRNGKey(0), state, jnp.asarray(a))
+    pos = np.asarray(state.bodies.pos)
+    assert pos[:4].tolist() == [[11, 10]] * 4 and pos[4].tolist() == [10, 10] and pos[5].tolist() == [11, 10]
+    assert pos[6].tolist() == [1, 1] and float(out.reward[6]) == pytest.approx(STEP - 0.1)

@@ -1,4 +1,5 @@
-"""``python -m jaxmarl_lab``: ``train``/``eval`` (see jaxmarl_lab.cli) and ``exp`` (jaxmarl_lab.experiment.cli)."""
+"""``python -m jaxmarl_lab``: ``train``/``eval`` (see jaxmarl_lab.cli), ``exp`` (jaxmarl_lab.experiment.cli)
+and ``results`` (jaxmarl_lab.results, without importing jax)."""
 
 import sys
 
@@ -6,6 +7,10 @@ if sys.argv[1:2] == ["exp"]:
     from jaxmarl_lab.experiment.cli import main, setup_xla
 
     setup_xla()
+    main(sys.argv[2:])
+elif sys.argv[1:2] == ["results"]:
+    from jaxmarl_lab.results import main
+
     main(sys.argv[2:])
 else:
     import os

@@ -2,13 +2,16 @@
 
     python -m jaxmarl_lab train --env pursuit --algo qmix --seeds 4 --set lr=5e-4
     python -m jaxmarl_lab eval --checkpoint runs/pursuit_qmix --episodes 64 --gif wolves.gif
+    python -m jaxmarl_lab results [PATH ...] [--json]
 
-``train`` shows a progress bar, writes per-seed metrics (CSV and JSONL), orbax
-checkpoints and ``results.json`` under ``--out`` (default ``runs/<env>_<algo>``);
+``train`` shows a progress bar, writes per-seed metrics (CSV and JSONL, and TensorBoard event
+files under ``tb/seed<i>/`` unless ``--no-tensorboard``), orbax checkpoints and ``results.json``
+under ``--out`` (default ``runs/<env>_<algo>``);
 ``--resume`` continues a killed run from its last checkpoint with the same result.
 ``eval`` restores the last checkpoint of a run and reports the greedy per-agent return
 of every seed, optionally on other world settings (``--env-set n_wolves=(8,20)``), and
 can render a GIF of seed 0's greedy policy (recurrent agents carry their state through it).
+``results`` lists train runs and experiment results with their summaries (:mod:`jaxmarl_lab.results`).
 Every learner is driven through the learner protocol (:mod:`jaxmarl_lab.learners.protocol`).
 """
 
@@ -29,11 +32,11 @@ from rich.console import Console
 from rich.table import Table
 
 import envs_jax
-from jaxmarl_lab import checkpoint
+from jaxmarl_lab import checkpoint, results
 from jaxmarl_lab.config import learner_config, parse_overrides
 from jaxmarl_lab.learners import algorithms, make_train
 from jaxmarl_lab.learners.protocol import Trainer
-from jaxmarl_lab.logging import write_json
+from jaxmarl_lab.logging import TensorBoardWriter, write_json
 from jaxmarl_lab.runner import run
 from jaxmarl_lab.sweep import seed_keys
 
@@ -96,6 +99,15 @@ def _check_out(out: Path, resume: bool) -> None:
                          "or choose another --out directory")
 
 
+def _tensorboard(out: Path, seeds: int, steps_per_update: int, con: Console) -> TensorBoardWriter | None:
+    """The run's TensorBoard writer (``out/tb/seed<i>/``), or None (with a note) without tensorboardX."""
+    try:
+        return TensorBoardWriter(out / "tb", out, seeds, steps_per_update)
+    except ImportError:
+        con.print("[yellow]tensorboardX is not installed: no TensorBoard event files (pip install tensorboardX)[/]")
+        return None
+
+
 def train(args: argparse.Namespace) -> dict:
     con = Console()
     out = Path(args.out or f"runs/{args.env}_{args.algo}")
@@ -109,9 +121,14 @@ def train(args: argparse.Namespace) -> dict:
     chunk = args.chunk or max(1, trainer.num_updates // 20)
     con.print(f"[bold]{args.algo}[/] on [bold]{args.env}[/] {env!r}: {trainer.num_updates} updates of "
               f"{trainer.steps_per_update} env-steps, {args.seeds} seed(s), chunks of {chunk} -> {out}")
-    state, metrics = run(trainer, seed_keys(args.seeds, args.seed), chunk=chunk, out_dir=out,
-                         checkpoint_every=args.checkpoint_every, resume=args.resume, progress=not args.no_progress,
-                         config=meta)
+    tb = None if args.no_tensorboard else _tensorboard(out, args.seeds, trainer.steps_per_update, con)
+    try:
+        state, metrics = run(trainer, seed_keys(args.seeds, args.seed), chunk=chunk, out_dir=out,
+                             checkpoint_every=args.checkpoint_every, resume=args.resume,
+                             progress=not args.no_progress, config=meta, callback=None if tb is None else tb.callback)
+    finally:
+        if tb is not None:
+            tb.close()
     greedy: dict = {"greedy_return": None, "greedy_return_mean": None}  # --eval-episodes 0: no evaluation
     if args.eval_episodes:
         returns = _evaluate(trainer, state, args.eval_episodes, env, args.seeds)
@@ -168,6 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
     t.add_argument("--checkpoint-every", type=int, default=5, help="chunks between checkpoints")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard event files (<out>/tb/)")
     t.add_argument("--eval-episodes", type=_non_negative, default=32,
                    help="greedy episodes per seed after training (0: none)")
     e = sub.add_parser("eval", help="evaluate the last checkpoint of a run")
@@ -178,10 +196,13 @@ def main(argv: list[str] | None = None) -> dict:
     e.add_argument("--steps", type=int, default=100, help="GIF length")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--cell", type=int, default=4)
+    results.add_arguments(sub.add_parser("results", help="list train runs and experiments with their summaries"))
     args = p.parse_args(argv)
     try:
+        if args.command == "results":
+            return results.run(args)
         return train(args) if args.command == "train" else evaluate(args)
-    except UsageError as err:
+    except (UsageError, results.NotFound) as err:
         print(f"{p.prog} {args.command}: error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     except ValueError as err:

@@ -2,7 +2,8 @@
 
 Use: ``w = MetricsWriter(dir, num_seeds, steps_per_update); w.append(first_update, {name: [S, K]})``;
 ``read_metrics(dir, num_seeds)`` reads the history back; ``truncate(dir, n)`` drops rows after the n-th;
-``write_json(path, obj)`` writes a whole results file atomically.
+``write_json(path, obj)`` writes a whole results file atomically. ``TensorBoardWriter(dir / "tb", dir, S, spu)``
+mirrors the rows as TensorBoard event files (its ``callback`` is :func:`jaxmarl_lab.runner.run`'s).
 
 Each seed ``i`` gets ``metrics_seed{i}.csv`` and ``metrics_seed{i}.jsonl`` with one row per update:
 ``update`` (1-based: the row written after the update-th update), ``env_steps`` (that seed's
@@ -16,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -23,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["MetricsWriter", "read_metrics", "truncate", "write_json", "write_text", "metrics_paths"]
+__all__ = ["MetricsWriter", "read_metrics", "truncate", "write_json", "write_text", "metrics_paths",
+           "TensorBoardWriter"]
 
 _FIXED = ("update", "env_steps")
 
@@ -169,3 +172,54 @@ def read_metrics(directory: str | Path, num_seeds: int) -> dict[str, np.ndarray]
         return {}
     names = [n for n in per_seed[0][0] if n not in _FIXED]
     return {n: np.asarray([[row[n] for row in rows] for rows in per_seed], np.float32) for n in sorted(names)}
+
+
+class TensorBoardWriter:
+    """Every seed's metrics as TensorBoard scalars in ``directory/seed{i}/``, one tag per metric, at the step
+    ``env_steps`` of the metrics files (``update * steps_per_update``).
+
+    The first :meth:`append` replaces the event files by the rows that ``metrics_dir``'s metrics files hold
+    before it (a resumed run's earlier rows, once each: the files are truncated to the checkpoint), so the
+    event files always hold the metrics files' rows; later appends add rows. Needs ``tensorboardX``.
+    """
+
+    def __init__(self, directory: str | Path, metrics_dir: str | Path, num_seeds: int, steps_per_update: int) -> None:
+        from tensorboardX import FileWriter  # ImportError when it is not installed
+
+        self._file_writer = FileWriter
+        self.directory, self.metrics_dir = Path(directory), Path(metrics_dir)
+        self.num_seeds, self.steps_per_update = num_seeds, steps_per_update
+        self.writers: list[Any] | None = None
+
+    def _open(self, rows: int) -> None:
+        """Start new event files holding the first ``rows`` rows of the metrics files."""
+        for s in range(self.num_seeds):
+            shutil.rmtree(self.directory / f"seed{s}", ignore_errors=True)
+        self.writers = [self._file_writer(self.directory / f"seed{s}") for s in range(self.num_seeds)]
+        if rows:
+            self.append(1, {n: a[:, :rows] for n, a in read_metrics(self.metrics_dir, self.num_seeds).items()})
+
+    def append(self, first_update: int, metrics: Mapping[str, np.ndarray]) -> None:
+        """Add updates ``first_update, ...`` (1-based) from ``{name: [S, K]}`` arrays and flush."""
+        from tensorboardX.proto.summary_pb2 import Summary
+
+        if self.writers is None:
+            self._open(first_update - 1)
+        names = sorted(metrics)
+        arrays = {n: np.asarray(metrics[n], np.float64) for n in names}
+        k = next(iter(arrays.values())).shape[1] if arrays else 0
+        for s, w in enumerate(self.writers):
+            for j in range(k):
+                values = [Summary.Value(tag=n, simple_value=float(arrays[n][s, j])) for n in names]
+                w.add_summary(Summary(value=values), (first_update + j) * self.steps_per_update)
+            w.flush()
+
+    def callback(self, updates_done: int, metrics: Mapping[str, np.ndarray], state: Any = None) -> None:
+        """:func:`jaxmarl_lab.runner.run`'s callback: the chunk that ends after update ``updates_done``."""
+        k = next(iter(metrics.values())).shape[1] if metrics else 0
+        self.append(updates_done - k + 1, metrics)
+
+    def close(self) -> None:
+        """Flush and close the event files."""
+        for w in self.writers or []:
+            w.close()

@@ -40,7 +40,7 @@ FULL = dict(total_steps=6_000 * EPISODE)
 FAST_WORLD = dict(map_size=12, n_agents=4, n_max=4, n_orders=48, max_steps=120)
 FAST = dict(total_steps=192_000, eps_steps=120_000, eps_schedule="linear", grad_steps=2)
 SMOKE = dict(total_steps=640, num_envs=4, rollout_len=8, grad_steps=1, batch_size=8, buffer_size=256,
-             learning_starts=64, eps_steps=320, torso="cnn:4x3s2", hidden=8)
+             learning_starts=64, eps_steps=320, hidden=8)
 CHOICES = (
     "the restaurants' cells, the order arrivals (uniform over restaurants and the first 672 steps) and the "
     "contract rule (the nearest free agent in the 5 x 5 area, one contract per restaurant per step): "
@@ -49,8 +49,9 @@ CHOICES = (
     "plus the distance to its target and its phase as constant planes (the paper's Input2 as planes)",
     "epsilon decays exponentially from 1 to 0.1 over 1.75M env-steps (0.15 at 2,000 episodes, the paper's "
     "Sec. 5.4); the paper's phi = 0.9999995 per step contradicts that (reference/paper_details.md item 9)",
-    "replay 5,000, batch 64, Adam 5e-4, one gradient step per 128 env-steps and a two-layer CNN with stride 2 "
-    "(the paper does not give them; Fig. 2 shows conv, max-pool and dense layers)",
+    "replay 5,000, batch 64, Adam 5e-4 and one gradient step per 128 env-steps (the paper does not give them)",
+    "an MLP torso (128 units), not the paper's CNN (its Fig. 2: conv, max-pool, dense): on the fast profile a CNN "
+    "(cnn:16x3s2,32x3) learned as well at a quarter of the speed on 2 cores; --set torso=cnn:16x3s2,32x3 for it",
     "tested greedy (the paper tests with epsilon 0.1)",
 )
 

@@ -84,11 +84,12 @@ PRESETS["hole"] = {"value": dict(num_envs=16, rollout_len=4, grad_steps=8, buffe
 # the takeout paper's DQNs (its Table 1; replay, batch, optimiser and network sizes it does not give): gamma 0.95, the
 # target copied every 7,200 env-steps (56 updates of 16 envs x 8 steps), epsilon exponential from 1 to 0.1 over
 # 1.75M env-steps (0.15 at 2,000 episodes of 720 steps, as its Sec. 5.4 says; its phi = 0.9999995 per step would give
-# 0.49 there); a small CNN (stride 2 for the paper's max-pool), Adam 5e-4, replay 5,000, batch 64
+# 0.49 there); Adam 5e-4, replay 5,000, batch 64. An MLP torso, not the paper's CNN (Fig. 2): on the fast profile the
+# CNN "cnn:16x3s2,32x3" learned as well (README, takeout section) at a quarter of the MLP's speed on 2 cores
 PRESETS["takeout"] = {"value": dict(num_envs=16, rollout_len=8, grad_steps=1, buffer_size=5_000, batch_size=64,
                                     learning_starts=1_024, gamma=0.95, lr=5e-4, optimizer="adam", target_update=56,
                                     eps_start=1.0, eps_end=0.1, eps_schedule="exponential", eps_steps=1_750_000,
-                                    torso="cnn:16x3s2,32x3", hidden=128, double_q=True)}
+                                    torso="mlp", hidden=128, double_q=True)}
 
 _CONSTANTS = {"true": True, "false": False, "none": None}
 

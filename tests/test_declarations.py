@@ -13,7 +13,7 @@ import math
 import pytest
 from rich.console import Console
 
-from jaxmarl_lab.experiment import cli, engine, registry
+from jaxmarl_lab.experiment import cli, engine, outputs, registry
 
 
 def _cheapest(exp) -> str:
@@ -47,8 +47,17 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
     if exp.curve_metrics:  # training curves per episode of world metrics beside the return's
         ep = list(csv.DictReader((tmp_path / "episode_curves.csv").open()))
         assert ep and set(exp.curve_metrics) <= set(ep[0]) and all(int(r["ended"]) > 0 for r in ep)
-        assert all(math.isfinite(float(r[n])) for r in ep for n in exp.curve_metrics)
-        assert all((tmp_path / f"curves_{n}.png").stat().st_size > 0 for n in exp.curve_metrics)
+        ratios = [n for n in exp.curve_metrics if "/" in n and not n.startswith("train/")]  # undefined before a divisor
+        assert all(math.isfinite(float(r[n])) for r in ep for n in exp.curve_metrics if n not in ratios)
+        assert all((tmp_path / f"curves_{outputs.curve_stem(n)}.png").stat().st_size > 0 for n in exp.curve_metrics)
+    for name in exp.maps:  # heat maps of a 2-D world metric over the test episodes
+        assert (tmp_path / f"maps_{name}.png").stat().st_size > 0
+        cells = list(csv.DictReader((tmp_path / f"maps_{name}.csv").open()))
+        assert cells and {r["algo"] for r in cells} == {algo} and all(float(r["value"]) >= 0 for r in cells)
+    for m in exp.metric_tables:  # a row per world metric
+        assert m.title in table
+        got = list(csv.DictReader((tmp_path / f"metrics_{m.name}.csv").open()))
+        assert {r["row"] for r in got} == {label for label, _ in m.rows}
     for c in exp.cell_tables:  # a test split into cells: cells.csv, the tables, a heat map and the bars
         assert c.title in table and (tmp_path / f"heatmap_{c.name}.png").stat().st_size > 0
         assert (tmp_path / f"bars_{c.name}.png").stat().st_size > 0

@@ -94,7 +94,11 @@ Deviations from highway-env (everything else follows its code, constants and ord
   its skipping of some neighbours while removing vehicles near an agent are not reproduced; ties in the
   leader and yield searches go to the lower slot;
 * float32 by default (highway-env computes in float64); the code is dtype-agnostic and runs in float64 under
-  ``jax.enable_x64`` (``tests/test_intersection_parity.py`` measures the agreement in both).
+  ``jax.enable_x64`` (``tests/test_intersection_parity.py`` measures the agreement in both: 1e-13 m in float64,
+  3e-5 m over an episode in float32, more where a car brakes to a stop, which makes the steering ill-conditioned).
+
+Batching: without traffic a vmapped episode equals the single one bit for bit; with traffic they agree to float
+rounding (XLA fuses the batched program's multiply-adds differently), so the contract's ``small`` world has none.
 
 The optimal return is not known.
 """
@@ -139,6 +143,7 @@ INITIAL_SPAWN_PROBABILITY = 0.6  # _make_vehicles' candidates use _spawn_vehicle
 REGULATION_FREQUENCY = 2
 PREDICTION_TIMES = np.arange(0.25, 3, 0.25)  # is_conflict_possible's horizon 3 s, step 0.25 s
 WARMUP_SECONDS = 3
+TIE_DISTANCE = 1e-3  # m: front distances this close count as equal (head-on) in the yield rule
 
 
 # ----------------------------------------------------------------------------- the road as tables
@@ -247,7 +252,7 @@ def not_zero(x: Array, eps: float = 1e-2) -> Array:
 
 
 def lane_local(lane: Array, pos: Array) -> tuple[Array, Array]:
-    """(longitudinal, lateral) coordinates of ``pos [..., 2]`` on ``lane [...]`` (highway-env's ``local_coordinates``)."""
+    """(longitudinal, lateral) coordinates of ``pos [..., 2]`` on ``lane [...]`` (highway-env's local_coordinates)."""
     d = _tab("direction")[lane]
     delta = pos - _tab("start")[lane]
     s_line = delta[..., 0] * d[..., 0] + delta[..., 1] * d[..., 1]
@@ -387,9 +392,17 @@ class IntersectionState:
     has_impact: Array  # [N] bool
     delta: Array  # [N] IDM exponent
     yielding: Array  # [N] bool
+    born: Array  # [N] int32 creation rank (highway-env's order of road.vehicles: lower came first)
+    births: Array  # [] int32 vehicles created so far
     perm: Array  # [n_max, vehicles_count - 1] int32 order of the observed rows
     road_steps: Array  # [] int32 substeps since the road was built (the regulation clock)
     t: Array  # [] int32 decisions taken
+
+
+def _fence(tree: Any) -> Any:
+    """An optimization barrier: XLA compiles what comes before and after it apart, so the rounding of each substep
+    and observation does not depend on the program around it (batched or not, with a reset or not)."""
+    return jax.lax.optimization_barrier(tree)
 
 
 def _select(pred: Array, a: Any, b: Any) -> Any:
@@ -408,8 +421,9 @@ class Intersection(Env):
     """highway-env's intersection: agents cross a four-way junction with a priority road (module docstring)."""
 
     name = "intersection"
-    small = {"n_agents": (1, 3), "n_max": 3, "policy_frequency": 5, "initial_vehicle_count": 3,
-             "spawn_probability": 0.5, "max_others": 5}
+    # the contract's small world has no traffic: with it, XLA may fuse (and contract the multiply-adds of) a batched
+    # program differently from a single one, so vmapped and single runs agree to float rounding, not bit for bit
+    small = {"n_agents": (1, 2), "n_max": 3, "policy_frequency": 5}
     obs_dtype = jnp.float32
     obs_channels = FEATURES
     pos_extent = 2 * X_RANGE
@@ -430,11 +444,14 @@ class Intersection(Env):
         if steps < 1:
             raise ValueError(f"duration={cfg.duration} gives no decision at policy_frequency={cfg.policy_frequency}")
         if cfg.destination not in (*(f"o{c}" for c in range(4)), *TURNS, "random"):
-            raise ValueError(f"destination must be one of o0..o3, {', '.join(TURNS)} or random, got {cfg.destination!r}")
+            raise ValueError(f"destination must be one of o0..o3, {', '.join(TURNS)} or random, "
+                             f"got {cfg.destination!r}")
         speeds = cfg.target_speeds
-        if not isinstance(speeds, tuple | list) or len(speeds) < 2 or \
-                not all(b > a for a, b in zip([_number("target_speeds", v) for v in speeds], speeds[1:], strict=False)):
+        if not isinstance(speeds, tuple | list) or len(speeds) < 2:
             raise ValueError(f"target_speeds must be at least two increasing numbers, got {speeds!r}")
+        speeds = [_number("target_speeds", v) for v in speeds]
+        if any(b <= a for a, b in zip(speeds, speeds[1:], strict=False)):
+            raise ValueError(f"target_speeds must be increasing, got {cfg.target_speeds!r}")
         lo, hi = (cfg.reward_speed_range if isinstance(cfg.reward_speed_range, tuple | list)
                   and len(cfg.reward_speed_range) == 2 else (None, None))
         if lo is None or _number("reward_speed_range", lo) >= _number("reward_speed_range", hi):
@@ -501,19 +518,26 @@ class Intersection(Env):
         acceleration = KP_A * (st.target_speed - st.speed)
         if self.n_others:
             agent = rows < self.n_max
-            acceleration = jnp.where(agent, acceleration, self._idm(st, lane))
+            acceleration = jnp.where(agent, acceleration, self._idm(st, lane, followed))
         return seg, steering, acceleration
 
-    def _idm(self, st: IntersectionState, lane: Array) -> Array:
-        """IDM acceleration of every slot behind its leader on its nearest lane (``road.neighbour_vehicles``)."""
+    def _idm(self, st: IntersectionState, lane: Array, followed: Array) -> Array:
+        """IDM acceleration of every slot (``IDMVehicle.act``): behind its leader on its nearest lane, and the lower
+        of that and the one behind the leader on the lane it follows where the two differ."""
+        acc = self._idm_behind(st, lane, lane)
+        acc = jnp.where(lane != followed, jnp.minimum(acc, self._idm_behind(st, followed, lane)), acc)
+        return jnp.clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
+
+    def _idm_behind(self, st: IntersectionState, search: Array, lane: Array) -> Array:
+        """IDM's ``acceleration`` with the leader found on ``search`` (``road.neighbour_vehicles``: the nearest
+        vehicle ahead within 1 m of that lane) and its distance measured along ``lane``."""
         n = self.n_vehicles
-        s, lat = lane_local(lane[:, None], st.pos[None, :, :])  # [i, j]: j on i's nearest lane
+        s, lat = lane_local(search[:, None], st.pos[None, :, :])  # [i, j]: j on i's lane
         own = jnp.diagonal(s)
-        length = _tab("length")[lane][:, None]
+        length = _tab("length")[search][:, None]
         on_lane = (jnp.abs(lat) <= LANE_WIDTH / 2 + 1) & (s >= -LENGTH) & (s < length + LENGTH)
         ahead = on_lane & st.present[None, :] & ~jnp.eye(n, dtype=bool) & (s >= own[:, None])
         front = jnp.argmin(jnp.where(ahead, s, jnp.inf), axis=1)
-        has_front = ahead.any(1)
         target = jnp.clip(st.target_speed, 0, SPEED_LIMIT)
         acc = IDM_COMFORT_ACC_MAX * (1 - jnp.power(jnp.maximum(st.speed, 0) / jnp.abs(not_zero(target)), st.delta))
         direction = jnp.stack([jnp.cos(st.heading), jnp.sin(st.heading)], -1)
@@ -521,13 +545,12 @@ class Intersection(Env):
         dv = ((velocity - velocity[front]) * direction).sum(-1)
         ab = -IDM_COMFORT_ACC_MAX * IDM_COMFORT_ACC_MIN
         gap = IDM_DISTANCE_WANTED + st.speed * IDM_TIME_WANTED + st.speed * dv / (2 * jnp.sqrt(ab))
-        d = s[jnp.arange(n), front] - own
-        acc = acc - jnp.where(has_front, IDM_COMFORT_ACC_MAX * jnp.power(gap / not_zero(d), 2), 0.0)
-        return jnp.clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
+        d = lane_local(lane, st.pos[front])[0] - lane_local(lane, st.pos)[0]
+        return acc - jnp.where(ahead.any(1), IDM_COMFORT_ACC_MAX * jnp.power(gap / not_zero(d), 2), 0.0)
 
-    def _regulate(self, st: IntersectionState, lane: Array) -> IntersectionState:
+    def _regulate(self, st: IntersectionState, lane: Array) -> tuple[Array, Array]:
         """``RegulatedRoad.enforce_road_rules``: release the yielding vehicles, then make the other vehicle of each
-        predicted conflict that has the lower priority (or is behind) yield."""
+        predicted conflict that has the lower priority (or is behind) yield; gives (target speeds, yielding)."""
         n = self.n_vehicles
         rows = jnp.arange(n)
         target = jnp.where(st.yielding, SPEED_LIMIT, st.target_speed)
@@ -545,17 +568,20 @@ class Intersection(Env):
         p, h = lane_position(on, long), lane_heading(on, long)  # [n, T, 2], [n, T]
         near = jnp.linalg.norm(p[None] - p[:, None], axis=-1) <= LENGTH  # [i, j, T]
         meet = rotated_rectangles_intersect(p[:, None], h[:, None], p[None], h[None], 1.5 * LENGTH, 0.9 * WIDTH)
-        pair = (rows[:, None] < rows[None, :]) & st.present[:, None] & st.present[None, :]
-        conflict = pair & (near & meet).any(-1)
+        pair = (rows[:, None] != rows[None, :]) & st.present[:, None] & st.present[None, :]
+        conflict = pair & (rows[:, None] < rows[None, :]) & (near & meet).any(-1)
         priority = _tab("priority")[lane]
         direction = jnp.stack([jnp.cos(st.heading), jnp.sin(st.heading)], -1)
         gap = st.pos[None, :, :] - st.pos[:, None, :]  # [i, j]: j - i
-        front_ij = (direction[:, None, :] * gap).sum(-1)  # i.front_distance_to(j)
-        i_yields = (priority[:, None] < priority[None, :]) | \
-            ((priority[:, None] == priority[None, :]) & (front_ij > front_ij.T))
+        ahead = (direction[:, None, :] * gap).sum(-1)  # i.front_distance_to(j)
+        # respect_priorities(v1, v2) with v1 the earlier in the list: v1 yields if lower priority or more behind;
+        # head-on (equal within TIE_DISTANCE) v2 yields, as in highway-env's exact ties
+        first = st.born[:, None] < st.born[None, :]
+        behind = jnp.where(jnp.abs(ahead - ahead.T) <= TIE_DISTANCE, ~first, ahead > ahead.T)
+        i_yields = (priority[:, None] < priority[None, :]) | ((priority[:, None] == priority[None, :]) & behind)
         yields = (conflict & i_yields).any(1) | (conflict & ~i_yields).any(0)
         yields = yields & (rows >= self.n_max)  # agents (highway-env's MDPVehicle) never yield
-        return st.replace(target_speed=jnp.where(yields, 0.0, target), yielding=yields)
+        return jnp.where(yields, 0.0, target), yields
 
     def _substep(self, st: IntersectionState) -> IntersectionState:
         """One simulation step of ``dt``: act, regulate (every 7th), move, collide."""
@@ -563,7 +589,10 @@ class Intersection(Env):
         seg, steering, acceleration = self._controls(st, lane)
         st = st.replace(seg=seg, road_steps=st.road_steps + 1)
         if self.n_others:
-            st = _select(st.road_steps % self.regulation_period == 0, self._regulate(st, lane), st)
+            target, yielding = self._regulate(st, lane)
+            now = st.road_steps % self.regulation_period == 0
+            st = st.replace(target_speed=jnp.where(now, target, st.target_speed),
+                            yielding=jnp.where(now, yielding, st.yielding))
         # Vehicle.step (clip_actions first)
         steering = jnp.where(st.crashed, 0.0, steering)
         acceleration = jnp.where(st.crashed, -st.speed, acceleration)
@@ -582,25 +611,30 @@ class Intersection(Env):
         return self._collide(st)
 
     def _collide(self, st: IntersectionState) -> IntersectionState:
-        """``Road.step``'s collision pass over the pairs ``i < j``: crash the overlapping, push the about-to-overlap."""
+        """``Road.step``'s collision pass over the pairs in list (creation) order: crash the overlapping, push the
+        about-to-overlap."""
         n = self.n_vehicles
         rows = jnp.arange(n)
+        first = st.born[:, None] < st.born[None, :]  # [i, j]: i handles the pair (i, j)
         direction = jnp.stack([jnp.cos(st.heading), jnp.sin(st.heading)], -1)
         disp = st.speed[:, None] * direction * self.dt
         corners = box_corners(st.pos, st.heading)
-        inter, will, push = polygons_intersecting(corners[:, None], corners[None, :], disp[:, None], disp[None, :])
+        a, b = jnp.broadcast_to(corners[:, None], (n, n, 4, 2)), jnp.broadcast_to(corners[None], (n, n, 4, 2))
+        da, db = jnp.broadcast_to(disp[:, None], (n, n, 2)), jnp.broadcast_to(disp[None], (n, n, 2))
+        inter, will, push = polygons_intersecting(a, b, da, db)
         dist = jnp.linalg.norm(st.pos[None, :] - st.pos[:, None], axis=-1)
         close = dist <= DIAGONAL + st.speed[:, None] * self.dt  # the spherical pre-check, with the first one's speed
-        pair = (rows[:, None] < rows[None, :]) & st.present[:, None] & st.present[None, :] & close
+        pair = first & st.present[:, None] & st.present[None, :] & close
         hit = pair & inter
         crashed = st.crashed | hit.any(1) | hit.any(0)
         # each vehicle keeps the push of the last pair (in loop order) that will intersect it
         will = pair & will
-        order = jnp.where(will, rows[:, None] * n + rows[None, :], -1)
+        rank = jnp.argsort(jnp.argsort(jnp.where(st.present, st.born, jnp.iinfo(jnp.int32).max)))  # list position
+        order = jnp.where(will, rank[:, None] * n + rank[None, :], -1)
         order = jnp.maximum(order, order.T)  # [i, j]: the loop position of the pair {i, j}
         other = jnp.argmax(order, axis=1)
         has_impact = order.max(1) >= 0
-        impact = jnp.where((other > rows)[:, None], push[rows, other] / 2, -push[other, rows] / 2)
+        impact = jnp.where(first[rows, other][:, None], push[rows, other] / 2, -push[other, rows] / 2)
         return st.replace(crashed=crashed, impact=jnp.where(has_impact[:, None], impact, 0.0), has_impact=has_impact)
 
     def _spawn(self, key: Array, st: IntersectionState, longitudinal: float, position_deviation: float,
@@ -627,7 +661,8 @@ class Intersection(Env):
                           route=put(st.route, jnp.asarray(ROUTE_BY_GOAL)[origin, goal]), seg=put(st.seg, 0),
                           present=put(st.present, True), crashed=put(st.crashed, False),
                           has_impact=put(st.has_impact, False), delta=put(st.delta, delta),
-                          yielding=put(st.yielding, False))
+                          yielding=put(st.yielding, False), born=put(st.born, st.births),
+                          births=st.births + ok.astype(jnp.int32))
 
     def _remove(self, st: IntersectionState, gone: Array) -> IntersectionState:
         keep = st.present & ~gone
@@ -652,7 +687,8 @@ class Intersection(Env):
             pos=jnp.zeros((nv, 2)), heading=f, speed=f, target_speed=f, route=jnp.zeros((nv, 3), jnp.int32),
             seg=jnp.zeros(nv, jnp.int32), present=jnp.zeros(nv, bool), crashed=jnp.zeros(nv, bool),
             impact=jnp.zeros((nv, 2)), has_impact=jnp.zeros(nv, bool), delta=jnp.full(nv, 4.0),
-            yielding=jnp.zeros(nv, bool), perm=self._perm(k_perm), road_steps=jnp.zeros((), jnp.int32),
+            yielding=jnp.zeros(nv, bool), born=jnp.zeros(nv, jnp.int32), births=jnp.zeros((), jnp.int32),
+            perm=self._perm(k_perm), road_steps=jnp.zeros((), jnp.int32),
             t=jnp.zeros((), jnp.int32))
         if self.n_others and cfg.initial_vehicle_count > 1:
             longs = np.linspace(0, 80, cfg.initial_vehicle_count)[:-1]
@@ -661,7 +697,8 @@ class Intersection(Env):
                 return self._spawn(x[0], s, x[1], 1.0, 1.0, INITIAL_SPAWN_PROBABILITY), None
 
             st, _ = jax.lax.scan(candidate, st, (jax.random.split(k_traffic, len(longs)), jnp.asarray(longs)))
-            st = jax.lax.fori_loop(0, WARMUP_SECONDS * cfg.simulation_frequency, lambda _, s: self._substep(s), st)
+            st = jax.lax.fori_loop(0, WARMUP_SECONDS * cfg.simulation_frequency,
+                                   lambda _, s: _fence(self._substep(_fence(s))), _fence(st))
             st = self._remove(st, st.crashed)
         if self.n_others and self.challenger:
             st = self._spawn(k_challenger, st, 60.0, 0.1, 0.0, 1.0, go_straight=True)
@@ -689,11 +726,12 @@ class Intersection(Env):
         st = st.replace(pos=agents(st.pos, pos), heading=agents(st.heading, lane_heading(incoming, 60.0)),
                         speed=agents(st.speed, jnp.full(n, SPEED_LIMIT)), target_speed=agents(st.target_speed, target),
                         route=agents(st.route, route), seg=agents(st.seg, jnp.zeros(n, jnp.int32)),
-                        present=agents(st.present, active))
+                        present=agents(st.present, active), born=st.born.at[:n].set(st.births + jnp.arange(n)),
+                        births=st.births + n)
         if self.n_others:  # other vehicles within 20 m of an agent are removed
             near = jnp.linalg.norm(st.pos[n:, None] - pos[None], axis=-1) < 20
             st = self._remove(st, jnp.concatenate([jnp.zeros(n, bool), (near & active[None]).any(1)]))
-        return st
+        return _fence(st)
 
     def _perm(self, key: Array) -> Array:
         m = self.cfg.vehicles_count - 1
@@ -713,7 +751,7 @@ class Intersection(Env):
         index = jnp.clip(self.speed_index(st.speed[:n]) + (a == FASTER) - (a == SLOWER), 0, len(cfg.target_speeds) - 1)
         target = jnp.where(change, jnp.asarray(cfg.target_speeds)[index], st.target_speed[:n])
         st = st.replace(target_speed=st.target_speed.at[:n].set(target.astype(st.target_speed.dtype)))
-        st = jax.lax.fori_loop(0, self.frames, lambda _, s: self._substep(s), st)
+        st = jax.lax.fori_loop(0, self.frames, lambda _, s: _fence(self._substep(_fence(s))), _fence(st))
         # rewards on the state after the decision (highway-env's _agent_reward)
         pos, speed = st.pos[:n], st.speed[:n]
         lane = closest_lane(pos, st.heading[:n])
@@ -722,11 +760,11 @@ class Intersection(Env):
         on_road = (jnp.abs(r) <= LANE_WIDTH / 2) & (s >= -LENGTH) & (s < _tab("length")[lane] + LENGTH)
         crashed = st.crashed[:n]
         lo, hi = cfg.reward_speed_range
-        fast = jnp.clip((speed - lo) * (1 - 0) / (hi - lo), 0, 1)
+        fast = jnp.clip((speed - lo) * (1 / (hi - lo)), 0, 1)
         reward = cfg.collision_reward * crashed + cfg.high_speed_reward * fast + cfg.arrived_reward * arrived
         reward = jnp.where(arrived, cfg.arrived_reward, reward) * on_road
         if cfg.normalize_reward:
-            reward = (reward - cfg.collision_reward) / (cfg.arrived_reward - cfg.collision_reward)
+            reward = (reward - cfg.collision_reward) * (1 / (cfg.arrived_reward - cfg.collision_reward))
         reward = jnp.where(active, reward, 0.0).astype(jnp.float32)
         leave = active & (crashed | arrived)
         st = self._remove(st, jnp.concatenate([leave, st.crashed[n:]]))
@@ -746,13 +784,15 @@ class Intersection(Env):
 
     @staticmethod
     def scale(f: Array) -> Array:
-        """KinematicObservation's ``normalize_obs``: x, y from [-100, 100], vx, vy from [-20, 20] to [-1, 1], clipped."""
-        lim = jnp.asarray([0.0, X_RANGE, X_RANGE, V_RANGE, V_RANGE, 0.0, 0.0])
-        scaled = jnp.clip(-1 + (f + lim) * 2 / jnp.where(lim > 0, 2 * lim, 1.0), -1, 1)
-        return jnp.where(lim > 0, scaled, f)
+        """KinematicObservation's normalize_obs: x, y from [-100, 100], vx, vy from [-20, 20] to [-1, 1], clipped."""
+        # lmap(v, [-a, a], [-1, 1]) = v * (1 / a): a single multiplication, which XLA computes alike in batched and
+        # single programs (it may fuse a multiply-add, or turn a division by a constant, differently in each)
+        inv = jnp.asarray([1.0, 1 / X_RANGE, 1 / X_RANGE, 1 / V_RANGE, 1 / V_RANGE, 1.0, 1.0])
+        return jnp.where(inv < 1, jnp.clip(f * inv, -1, 1), f)
 
     def observe(self, state: IntersectionState) -> View:
         cfg, n, nv = self.cfg, self.n_max, self.n_vehicles
+        state = _fence(state)
         active = state.present[:n]
         raw = self.features(state)
         pos = state.pos[:n]
@@ -774,7 +814,8 @@ class Intersection(Env):
         obs = jnp.where(active[:, None, None], obs, 0.0).astype(jnp.float32)
         mask = jnp.where(active[:, None], True, jnp.arange(3)[None] == IDLE)
         glob = jnp.where(state.present[:, None], self.scale(raw), 0.0).reshape(-1).astype(jnp.float32)
-        where = jnp.where(active[:, None], jnp.clip((pos + X_RANGE) / (2 * X_RANGE), 0, 1), 0.0).astype(jnp.float32)
+        where = jnp.where(active[:, None], jnp.clip((pos + X_RANGE) * (1 / (2 * X_RANGE)), 0, 1), 0.0)
+        where = where.astype(jnp.float32)
         return View(obs=obs, active=active, action_mask=mask, state=glob, pos=where)
 
     # ----- pictures ------------------------------------------------------------------

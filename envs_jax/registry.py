@@ -8,6 +8,7 @@ from envs_jax.core import Env
 from envs_jax.find_water import FindWater
 from envs_jax.goal import Goal
 from envs_jax.hole import Hole
+from envs_jax.intersection import Intersection
 from envs_jax.matrix import MatrixGame, TwoStepGame
 from envs_jax.pursuit import Pursuit
 from envs_jax.queue import Queue
@@ -30,6 +31,7 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "find_water": FindWater,
     "hole": Hole,
     "takeout": Takeout,
+    "intersection": Intersection,
 }
 
 

@@ -1,10 +1,11 @@
-"""Pictures and GIFs of the grid worlds.
+"""Pictures and GIFs of the worlds.
 
 :func:`frame` draws any grid-world state as an RGB image from the engine's id map: walls dark grey,
 empty cells light, cells of the grid's kinds (water, balls, ...) pale tints of their own, every live
 body a filled square of its ``width`` cells in its group's colour (group 0, the wolves, red; group 1,
 the sheep, blue; further groups further colours), each body outlined so that touching bodies stay
-apart. Dead and inactive slots are not drawn. :func:`rollout` plays an episode under
+apart. Dead and inactive slots are not drawn. A world without a grid draws itself: its ``draw(state) -> uint8
+[H, W, 3]`` (the continuous intersection: roads and vehicles). :func:`rollout` plays an episode under
 ``jax.jit`` (random legal actions by default) and :func:`save_gif` writes the frames with pillow.
 
     python -m envs_jax.render pursuit --out pursuit.gif [--steps 100] [--seed 0] [--cell 4] [--set n_wolves=20]
@@ -91,14 +92,31 @@ def _lut(grid: Grid, alive: np.ndarray) -> np.ndarray:
     return lut
 
 
+def _inner(state: Any) -> Any:
+    """The world state inside wrapper states (``EpisodeStats``' ``.inner``)."""
+    while hasattr(state, "inner"):
+        state = state.inner
+    return state
+
+
 def frame(env: Any, state: Any, cell: int = 6, outline: bool = True) -> np.ndarray:
     """RGB ``uint8 [H*cell, W*cell, 3]`` picture of a grid-world state (``env.grid`` gives the geometry).
 
     ``state`` may be the world state, a ``Match``, a wrapper's state or a bare :class:`Bodies`. With
-    ``outline`` (and ``cell >= 3``) each body's border pixels are darkened.
+    ``outline`` (and ``cell >= 3``) each body's border pixels are darkened. A world without ``grid`` draws
+    itself with its ``draw(state)`` (``cell`` and ``outline`` are then unused); a world with neither raises
+    ``NotImplementedError``.
     """
     if cell < 1:
         raise ValueError(f"cell must be >= 1, got {cell}")
+    if not hasattr(env, "grid"):
+        draw = getattr(env, "draw", None)
+        if draw is None:
+            raise NotImplementedError(f"{env.name} is not a grid world and has no draw(state): no frames to render")
+        img = np.asarray(draw(_inner(state)))
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"{env.name}.draw must give uint8 [H, W, 3], got {img.dtype} {img.shape}")
+        return img
     g: Grid = env.grid
     b = _bodies(state)
     flat = np.asarray(b.map)

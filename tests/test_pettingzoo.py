@@ -72,6 +72,10 @@ def test_state_frames_and_errors():
     assert surround.state().shape == surround.world.state_shape
     with pytest.raises(ValueError, match="render_mode"):
         parallel_env("goal", render_mode="human")
+    crossing = parallel_env("intersection", render_mode="rgb_array")
+    crossing.reset(seed=0)
+    picture = crossing.render()  # a world without a grid draws itself
+    assert picture.dtype == np.uint8 and picture.ndim == 3 and picture.shape[-1] == 3
     with pytest.raises(NotImplementedError, match="not a grid world"):
         e = parallel_env("matrix", render_mode="rgb_array")
         e.reset(seed=0)

@@ -5,7 +5,7 @@
     while env.agents:
         actions = {a: env.action_space(a).sample(infos[a]["action_mask"]) for a in env.agents}
         obs, rewards, terminations, truncations, infos = env.step(actions)
-    frame = env.render()                                       # RGB of a grid world (render_mode="rgb_array")
+    frame = env.render()                                       # RGB of the world (render_mode="rgb_array")
 
 How our protocol maps onto PettingZoo's:
 
@@ -144,9 +144,7 @@ class ParallelWorld(ParallelEnv):
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             return None
-        if not hasattr(self.world, "grid"):
-            raise NotImplementedError(f"{self.world.name} is not a grid world: no frames to render")
-        from envs_jax.render import frame
+        from envs_jax.render import frame  # a grid world's picture, or the world's own draw(); else NotImplementedError
 
         return frame(self.world, self._state)
 

@@ -1,6 +1,7 @@
 """Figs. 4-7 of the hole paper: per-agent Double DQN in the limited-resource hole world, view V = 2 against V = 4.
 
     python -m jaxmarl_lab exp run hole                    # full: 1,000 episodes of 500 steps per run, 2 seeds
+    python -m jaxmarl_lab exp run hole --profile full_load  # the same with the agent's load observed (V2L, V4L)
     python -m jaxmarl_lab exp run hole --profile fast     # a first look on a 6 x 6 board
     python -m jaxmarl_lab exp run hole --profile smoke    # CI: tiny budget, checks the pipeline
     make exp-hole                                         # = full; FAST=1 make exp-hole = fast
@@ -46,7 +47,8 @@ CHOICES = (
     "one gradient step per 64 env-steps instead of 8 (16 envs x 4 steps per update): the paper's schedule would "
     "take about 10 hours per seed here",
     "the full profile is the first 1,000 episodes of the paper's 5,000, the span its claims are about (Figs. 6-7)",
-    "2 seeds in the full profile: a run takes about 16 minutes on 2 cores, so 4 seeds x 4 settings would take 4 hours",
+    "2 seeds in the full profile: a run of 2 seeds takes about 30 minutes on 2 cores when quiet (51-68 measured with "
+    "other work sharing them); the settings with the load observed are a profile of their own (full_load)",
     "V2L and V4L (not the paper's): the agent also sees its own load; without it the greedy agents do worse than "
     "random ones here",
 )
@@ -78,9 +80,11 @@ EXPERIMENT = Experiment(
                       "1200; with V = 4 there is no explicit growth in 1000 episodes; conflicts per episode show",
                       "periodic spikes that the agents then learn to avoid (Fig. 5).")),
     profiles={
-        "full": Profile(name="full", seeds=2, settings={"dqn": (*VIEWS, *LOADED)}, eval_episodes=64,
-                        budget_s=3 * 3600,
+        "full": Profile(name="full", seeds=2, settings={"dqn": VIEWS}, eval_episodes=64, budget_s=3 * 3600,
                         tests=("own view",), gif_steps=EPISODE, learner={"dqn": FULL}),
+        "full_load": Profile(name="full_load", seeds=2, settings={"dqn": LOADED}, eval_episodes=64,
+                             budget_s=3 * 3600, tests=("own view",), gif_steps=EPISODE, learner={"dqn": FULL},
+                             note="the full profile's budget with the agent's own load observed (not the paper's)"),
         "fast": Profile(name="fast", seeds=2, settings={"dqn": ("V2", "V2L")}, eval_episodes=64, budget_s=300,
                         tests=("own view",), world=FAST_WORLD, learner={"dqn": FAST},
                         note="3 agents and 3 balls on a 6 x 6 board, 50-step episodes, 3,200 episodes per run, Adam: "
@@ -92,5 +96,5 @@ EXPERIMENT = Experiment(
     },
     setting_world=view_world, unit="view", metric="average per-agent episode reward",
     curve_metrics={"team_return": "total reward per episode", "conflicts": "conflicts per episode"},
-    gif="hole.gif", choices=CHOICES,
+    gif="hole.gif", choices=CHOICES, line_styles={"V4": "--", "V4L": "--"},
 )

@@ -106,4 +106,5 @@ EXPERIMENT = Experiment(
                    "order_steps/delivered": "steps from an order's arrival to its delivery",
                    "train/loss": "training loss"},
     maps={"locations": "Fig. 6: agents per cell"}, gif="takeout.gif", choices=CHOICES,
+    line_styles={"V7": "--", "V9": ":"},
 )

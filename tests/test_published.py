@@ -1,5 +1,6 @@
 """The README's tables of published full profiles come from the committed files: every number of its Tables V and
-VI table (score per agent count) is the one in ``experiments/published/<experiment>/table.md``."""
+VI table (score per agent count) and of its hole table (greedy score per view) is the one in
+``experiments/published/<experiment>/table.md``."""
 
 from __future__ import annotations
 
@@ -51,3 +52,19 @@ def test_the_readmes_tables_v_and_vi_are_the_published_ones(world):
     assert sorted(readme) == sorted(published) and len(readme) >= 4
     for n, values in readme.items():
         assert values == published[n], (world, n)
+
+
+def test_the_readmes_hole_table_is_the_published_one():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("| full profile (20 x 20 board, 6 agents) |"))
+    readme = {}
+    for ln in lines[start + 2:]:
+        if not ln.startswith("|"):
+            break
+        cells = _cells(ln)
+        readme[cells[0].split()[0]] = cells[-1]
+    table = (ROOT / "experiments" / "published" / "hole" / "table.md").read_text().splitlines()
+    head = _cells(next(ln for ln in table if ln.startswith("| algorithm |")))
+    row = _cells(next(ln for ln in table if ln.startswith("| per-agent DDQN |")))
+    published = {h.split(":")[0]: v for h, v in zip(head, row, strict=True) if h.endswith(": ours") and v != "—"}
+    assert readme == published and sorted(readme) == ["V2", "V4"]

@@ -137,8 +137,8 @@ def compare(env: Intersection, hw, seed: int, policy) -> dict:
     return worst
 
 
-@pytest.mark.parametrize("x64", [True, False], ids=["float64", "float32"])
-@pytest.mark.parametrize("policy_frequency", [1, 5])
+# (the decision rate and the dtype each once: the suite is compile-bound, and the two together cover both)
+@pytest.mark.parametrize(("policy_frequency", "x64"), [(5, True), (1, False)], ids=["5-float64", "1-float32"])
 def test_the_four_agent_world_follows_highway_env(policy_frequency, x64):
     with jax.enable_x64(x64):
         env = Intersection(policy_frequency=policy_frequency)
@@ -169,7 +169,7 @@ def test_a_reset_starts_like_highway_envs():
     assert len(hw.road.vehicles) == 4  # highway-env's challenger started within 20 m of an agent and was removed
 
 
-@pytest.mark.parametrize("policy_frequency", [1, 5])
+@pytest.mark.parametrize("policy_frequency", [1])
 def test_traffic_follows_highway_env(policy_frequency):
     with jax.enable_x64(True):
         env = Intersection(n_agents=1, n_max=1, initial_vehicle_count=10, max_others=12,

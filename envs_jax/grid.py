@@ -533,6 +533,10 @@ class Grid:
         m = m.at[clear].set(jnp.asarray(self.empty, m.dtype), mode="drop")
         return m, won
 
+    def occupancy(self, pos: Array, present: Array) -> Array:
+        """``int32 [cells]``: the ``present`` 1x1 bodies at ``pos`` per cell of the flat padded map."""
+        return jnp.zeros(self.cells, jnp.int32).at[jnp.where(present, self.flat(pos), self.cells)].add(1, mode="drop")
+
     def _claim_stacked(self, m: Array, dest: Array, want: Array, pos: Array, present: Array) -> tuple[Array, Array]:
         """``_claim`` for ``capacity > 1`` (1x1 bodies): move the ``want`` slots to ``dest [N, 2]`` where there is room.
 
@@ -552,8 +556,7 @@ class Grid:
         cell = jnp.where(inside, self.flat(dest), 0)  # flat index 0 is a padding wall
         ok = want & inside & (m[cell] != self.wall)
         here = self.flat(pos)
-        occupied = jnp.zeros(self.cells, jnp.int32).at[jnp.where(present, here, self.cells)].add(1, mode="drop")
-        room = self.capacity - occupied[cell]
+        room = self.capacity - self.occupancy(pos, present)[cell]
         ahead = (cell[:, None] == cell[None, :]) & ok[None, :] & (slot[None, :] < slot[:, None])  # [claimant, rival]
         won = ok & (ahead.sum(1) < room)
         m = m.at[jnp.where(won & present, here, self.cells)].set(jnp.asarray(self.empty, m.dtype), mode="drop")

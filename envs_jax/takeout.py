@@ -250,10 +250,7 @@ class Takeout(GridAgentsEnv):
 
     def occupancy(self, bodies: Bodies) -> Array:
         """``int32 [map_size, map_size]``: active agents per map cell."""
-        g = self.grid
-        count = jnp.zeros(g.cells, jnp.int32).at[jnp.where(bodies.alive, g.flat(bodies.pos), g.cells)].add(
-            1, mode="drop")
-        return g.unpad(count)
+        return self.grid.unpad(self.grid.occupancy(bodies.pos, bodies.alive))
 
     def landmarks(self) -> list[tuple[int, int, str]]:
         """The restaurants ``(x, y, "r<k>")`` in the cells of the ``locations`` map (the board's)."""

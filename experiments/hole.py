@@ -47,8 +47,8 @@ CHOICES = (
     "one gradient step per 64 env-steps instead of 8 (16 envs x 4 steps per update): the paper's schedule would "
     "take about 10 hours per seed here",
     "the full profile is the first 1,000 episodes of the paper's 5,000, the span its claims are about (Figs. 6-7)",
-    "2 seeds in the full profile: a run of 2 seeds takes about 30 minutes on 2 cores when quiet (51-68 measured with "
-    "other work sharing them); the settings with the load observed are a profile of their own (full_load)",
+    "2 seeds in the full profile (its wall times: README, hole section); the settings with the load observed are a "
+    "profile of their own (full_load)",
     "V2L and V4L (not the paper's): the agent also sees its own load; without it the greedy agents do worse than "
     "random ones here",
 )

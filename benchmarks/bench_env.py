@@ -11,8 +11,11 @@ All in one run on this machine:
 * PettingZoo SISL ``pursuit_v6`` (``pursuit_v5`` before PettingZoo 1.28; numpy), random actions.
 
 Then Cooperative Tiger (map 50, 20 tigers + 20 deer, 4% walls) the same way against MAgent2's
-tiger-deer game at the same settings (``peers.magent2_tiger``), and Cooperative Queue (map 30,
-3-5 agents on 5 slots), which has no MAgent2 game to compare with (no ratio).
+tiger-deer game at the same settings (``peers.magent2_tiger``), Cooperative Queue (map 30,
+3-5 agents on 5 slots), which has no MAgent2 game to compare with (no ratio), and the
+intersection (4 controlled vehicles in IDM traffic, 1 Hz decisions, a linear policy on the
+float views) against highway-env's multi-agent intersection at the same settings with random
+actions (``peers.highway_intersection``; ``--intersection-only`` runs just this part).
 
 Agent-steps count every body that acts (both teams), as MAgent2's figure does.
 Also measured: cost per agent-step at 40, 400 and 4000 agents at constant density,
@@ -40,7 +43,7 @@ from rich.table import Table  # noqa: E402
 
 import envs_jax  # noqa: E402
 from benchmarks import peers  # noqa: E402
-from benchmarks.common import write_json  # noqa: E402
+from benchmarks.common import keep_skipped, write_json  # noqa: E402
 from envs_jax.wrappers import AutoReset  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "env.json"
@@ -53,11 +56,17 @@ def _linear_policy(env, key):
     int8 weights on the view's bytes read as int8 (255 reads as -1), an int8 dot with
     int32 sums: the quantised layout a CPU inference policy uses (half the cost of bf16 here).
     """
-    w = jax.random.randint(key, (int(np.prod(env.obs_shape)), env.num_actions), -127, 128).astype(jnp.int8)
+    floating = jnp.issubdtype(env.obs_dtype, jnp.floating)  # float views (the intersection): a float32 dot
+    shape = (int(np.prod(env.obs_shape)), env.num_actions)
+    w = jax.random.normal(key, shape) if floating else jax.random.randint(key, shape, -127, 128).astype(jnp.int8)
 
     def act(key, ts):
-        x = jax.lax.bitcast_convert_type(ts.obs.reshape(ts.obs.shape[0], -1), jnp.int8)
-        q = jnp.where(ts.action_mask, jnp.dot(x, w, preferred_element_type=jnp.int32), jnp.iinfo(jnp.int32).min)
+        x = ts.obs.reshape(ts.obs.shape[0], -1)
+        if floating:
+            q = jnp.where(ts.action_mask, jnp.dot(x, w), -jnp.inf)
+        else:
+            q = jnp.where(ts.action_mask, jnp.dot(jax.lax.bitcast_convert_type(x, jnp.int8), w,
+                                                  preferred_element_type=jnp.int32), jnp.iinfo(jnp.int32).min)
         bits = jax.random.bits(key, (2, q.shape[0]))  # one draw for both (randint and uniform cost more)
         explore = bits[0] < np.uint32(0.1 * 2**32)
         rand = (bits[1] % env.num_actions).astype(jnp.int32)  # modulo bias ~3e-9
@@ -77,10 +86,15 @@ WORLDS = {  # world -> its make() overrides at the benchmark's settings (n sets 
     "tiger": {"map_size": 50, "n": 20},  # 20 tigers + 20 deer, 4% walls (the world's default)
     "queue": {"map_size": 30, "n": 5},  # 3-5 agents (the world's default) on 5 slots
 }
+# the intersection at highway-env's intersection settings: 4 controlled vehicles, 10 initial IDM vehicles, spawns
+INTERSECTION = {"n_agents": 4, "n_max": 4, "initial_vehicle_count": 10, "spawn_probability": 0.6,
+                "policy_frequency": 1}
 
 
 def _world(world: str, map_size: int | None, n: int | None, opponent: str) -> envs_jax.Env:
     """``world`` at the benchmark's settings: ``n`` slots per team, two-team worlds filled with ``n`` per team."""
+    if world == "intersection":  # no grid: its own settings
+        return envs_jax.make(world, **INTERSECTION)
     map_size = WORLDS[world]["map_size"] if map_size is None else map_size
     n = WORLDS[world]["n"] if n is None else n
     if world == "queue":  # one group, its drawn count kept; no opponent
@@ -89,9 +103,11 @@ def _world(world: str, map_size: int | None, n: int | None, opponent: str) -> en
     return envs_jax.make(world, map_size=map_size, n_max=n, opponent=opponent, **{first: n})
 
 
-def _acting(state) -> jax.Array:
-    """Bodies of every team that act on a step from ``state`` (a two-team match or a one-group world)."""
-    return getattr(state, "world", state).bodies.alive.sum()
+def _acting(state, ts) -> jax.Array:
+    """Bodies of every team that act on a step from ``state`` (a two-team match or a one-group grid world; in other
+    worlds the active agents of the time step ``ts``)."""
+    world = getattr(state, "world", state)
+    return world.bodies.alive.sum() if hasattr(world, "bodies") else ts.active.sum()
 
 
 def time_ours(batch: int, map_size: int | None = None, n: int | None = None, opponent: str = "random",
@@ -115,7 +131,7 @@ def time_ours(batch: int, map_size: int | None = None, n: int | None = None, opp
         def body(carry, k):
             state, ts = carry
             k_act, k_env = jax.random.split(k)
-            acting = _acting(state)
+            acting = _acting(state, ts)
             state, new = env.step(k_env, state, act(k_act, ts))
             ts = new if observe else new.replace(obs=ts.obs)  # observe=False lets XLA drop the views
             return (state, ts), (ts.reward.sum(), acting)
@@ -144,8 +160,10 @@ def time_ours(batch: int, map_size: int | None = None, n: int | None = None, opp
     wall = time.perf_counter() - t0
     env_steps = len(acted) * steps * batch
     agent_steps = float(sum(np.asarray(a, np.float64).sum() for a in acted))
-    return {"world": world, "batch": batch, "map": base.cfg.map_size, "agents": base.grid.n,
-            "opponent": None if world == "queue" else opponent,
+    grid = getattr(base, "grid", None)
+    return {"world": world, "batch": batch, "map": getattr(base.cfg, "map_size", None),
+            "agents": base.n_max if grid is None else grid.n,
+            "opponent": None if world in ("queue", "intersection") else opponent,
             "env_steps_per_s": env_steps / wall, "agent_steps_per_s": agent_steps / wall,
             "us_per_agent_step": wall / agent_steps * 1e6, "acting_per_env_step": agent_steps / env_steps,
             "compile_plus_first_s": compile_s, "seconds": wall}
@@ -167,6 +185,17 @@ def _sweep(con: Console, batches: list[int], world: str) -> tuple[list[dict], di
     return runs, max(runs, key=lambda r: r["agent_steps_per_s"])
 
 
+def _intersection(con: Console, batches: list[int], seconds: float) -> dict:
+    """Our intersection (``INTERSECTION``) at each batch size against highway-env at the same settings."""
+    runs, top = _sweep(con, batches, "intersection")
+    hw = peers.highway_intersection(seconds=seconds, **{k: INTERSECTION[k] for k in (
+        "initial_vehicle_count", "spawn_probability", "policy_frequency")}, agents=INTERSECTION["n_agents"])
+    ratio = top["agent_steps_per_s"] / hw["agent_steps_per_s"]
+    con.print(f"  highway-env {hw['version']} intersection: {hw['agent_steps_per_s']:,.1f} agent-steps/s; "
+              f"ours / it: {ratio:,.0f}x (target 10,000x)")
+    return {"settings": INTERSECTION, "ours": runs, "best": top, "highway_env": hw, "ratio_highway_env": ratio}
+
+
 def _write(results: dict) -> None:
     write_json(RESULTS, results)
 
@@ -178,13 +207,27 @@ def main(argv: list[str] | None = None) -> dict:
                    " --quick: 256)")
     p.add_argument("--seconds", type=float, default=10.0, help="wall time per peer measurement")
     p.add_argument("--quick", action="store_true", help="one batch size, short peer runs, no scaling or profile")
+    p.add_argument("--intersection-batches", default="1024,4096", help="batch sizes for the intersection")
+    p.add_argument("--intersection-only", action="store_true",
+                   help="only the intersection against highway-env; the other results are kept from the last run")
     args = p.parse_args(argv)
     con = Console()
     batches = [int(b) for b in (args.batches or ("256" if args.quick else "256,512,1024,2048")).split(",")]
     secs = 2.0 if args.quick else args.seconds
+    machine = {"processor": platform.processor(), "cores": os.cpu_count(), "jax": jax.__version__,
+               "devices": [str(d) for d in jax.devices()]}
 
     con.print(f"[bold]bench-env[/] on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
               f"jax {jax.__version__}, devices {jax.devices()}")
+    crossing = _intersection(con, [int(b) for b in args.intersection_batches.split(",")], secs)
+    if args.intersection_only:
+        results = {"machine": machine, "intersection": crossing}
+        keep_skipped(results, RESULTS, {k: True for k in ("ours", "best", "ours_sheep_observing", "magent2",
+                                                          "pettingzoo_sisl", "ratio_magent2", "ratio_pettingzoo",
+                                                          "scaling", "profile", "worlds")})
+        _write(results)
+        con.print(f"wrote {RESULTS}")
+        return results
     ours, best = _sweep(con, batches, "pursuit")
     flee = time_ours(best["batch"], opponent="flee")
     con.print(f"  ours, sheep observing too (flee): {flee['agent_steps_per_s']:,.0f} agent-steps/s")
@@ -264,8 +307,7 @@ def main(argv: list[str] | None = None) -> dict:
             prev = us
         con.print(pt)
     results = {
-        "machine": {"processor": platform.processor(), "cores": os.cpu_count(), "jax": jax.__version__,
-                    "devices": [str(d) for d in jax.devices()]},
+        "machine": machine, "intersection": crossing,
         "ours": ours, "best": best, "ours_sheep_observing": flee, "magent2": mag, "pettingzoo_sisl": pz,
         "ratio_magent2": best["agent_steps_per_s"] / mag["agent_steps_per_s"],
         "ratio_pettingzoo": best["agent_steps_per_s"] / pz["agent_steps_per_s"],

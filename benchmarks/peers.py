@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["magent2_engine", "magent2_pursuit", "magent2_tiger", "main", "pettingzoo_sisl_pursuit"]
+__all__ = ["highway_intersection", "magent2_engine", "magent2_pursuit", "magent2_tiger", "main",
+           "pettingzoo_sisl_pursuit"]
 
 # Constant-density MAgent2 configurations (map size, predators, prey): 40 agents per 10^4 cells.
 MAGENT2_SCALING: tuple[tuple[int, int, int], ...] = (
@@ -199,6 +200,58 @@ def pettingzoo_sisl_pursuit(
     cpu = time.process_time() - c0
     env.close()
     return {**_result(env_steps, agent_steps, wall, cpu), "version": pursuit.__name__.rsplit(".", 1)[1]}
+
+
+def highway_intersection(
+    agents: int = 4,
+    initial_vehicle_count: int = 10,
+    spawn_probability: float = 0.6,
+    policy_frequency: int = 1,
+    seconds: float = 10.0,
+    seed: int = 0,
+) -> dict:
+    """Time highway-env's multi-agent intersection (``intersection-multi-agent-v0``; numpy/Python).
+
+    ``agents`` controlled vehicles with intersection-v0's observation (kinematics of the
+    nearest 15 vehicles) and discrete speed actions each, IDM traffic from
+    ``initial_vehicle_count`` vehicles and ``spawn_probability``, decisions at
+    ``policy_frequency`` Hz over 15 Hz simulation, 13 s episodes: the settings our
+    ``intersection`` world is benchmarked at. Random actions; every controlled vehicle
+    counts as acting every step (highway-env keeps crashed and arrived ones on the road);
+    resets inside the timed loop.
+    """
+    import warnings
+
+    from highway_env.envs.intersection_env import MultiAgentIntersectionEnv
+
+    obs = {"type": "Kinematics", "vehicles_count": 15, "features": ["presence", "x", "y", "vx", "vy", "cos_h", "sin_h"],
+           "features_range": {"x": [-100, 100], "y": [-100, 100], "vx": [-20, 20], "vy": [-20, 20]},
+           "absolute": True, "flatten": False, "observe_intentions": False}
+    act = {"type": "DiscreteMetaAction", "longitudinal": True, "lateral": False, "target_speeds": [0, 4.5, 9]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = MultiAgentIntersectionEnv(config={
+            "observation": {"type": "MultiAgentObservation", "observation_config": obs},
+            "action": {"type": "MultiAgentAction", "action_config": act}, "controlled_vehicles": agents,
+            "initial_vehicle_count": initial_vehicle_count, "spawn_probability": spawn_probability,
+            "policy_frequency": policy_frequency})
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        env_steps = agent_steps = 0
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        while time.perf_counter() - t0 < seconds:
+            _obs, _rew, term, trunc, _info = env.step(tuple(int(a) for a in rng.integers(0, 3, agents)))
+            env_steps += 1
+            agent_steps += agents
+            if term or trunc:
+                env.reset()
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    env.close()
+    import highway_env
+
+    return {**_result(env_steps, agent_steps, wall, cpu), "version": highway_env.__version__}
 
 
 def _sisl_pursuit() -> Any:

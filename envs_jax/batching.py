@@ -10,6 +10,7 @@ batch, only while some element needs it, with no per-element select of the carry
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -67,6 +68,43 @@ def when_any(pred: Array, fn: Callable, old: Any, *args: Any) -> Any:
         pred, old, args = _batch(axis_size, tuple(in_batched), (pred, old, args))
         batched_fn = jax.vmap(fn)
         out = when_any(pred.any(), lambda p, o, *a: select(p, batched_fn(*a), o), old, pred, old, *args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return pick(pred, old, args)
+
+
+def when_some(pred: Array, fn: Callable, old: Any, *args: Any, share: float = 0.125) -> Any:
+    """:func:`when_any` for an ``fn`` that is costly per element (an episode reset with a warm-up).
+
+    Under ``vmap`` ``fn`` runs only on the elements where ``pred`` holds, gathered into a
+    batch of ``floor(share * batch)``; on the calls where more hold it runs on the whole
+    batch as in :func:`when_any` (the small batch's work is then wasted). The gathering
+    happens at the innermost ``vmap`` only; outer levels, and batches too small for a
+    gathered element, behave as :func:`when_any`.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def pick(pred, old, args):
+        return jax.lax.cond(pred, lambda: fn(*args), lambda: old)
+
+    @pick.def_vmap
+    def _batched(axis_size, in_batched, pred, old, args):
+        pred, old, args = _batch(axis_size, tuple(in_batched), (pred, old, args))
+        batched_fn = jax.vmap(fn)
+        size = math.floor(share * axis_size)
+
+        def every(p, o, *a):
+            return select(p, batched_fn(*a), o)
+
+        def gathered(p, o, *a):
+            index = jnp.nonzero(p, size=size, fill_value=axis_size)[0]  # past the end: dropped on the way back
+            out = batched_fn(*jax.tree.map(lambda x: x.at[index].get(mode="clip"), a))
+            return jax.tree.map(lambda x, y: x.at[index].set(y, mode="drop"), o, out)
+
+        def some(p, o, *a):
+            return when_any(p.sum() > size, every, gathered(p, o, *a), p, o, *a)
+
+        out = when_any(pred.any(), some if size else every, old, pred, old, *args)
         return out, jax.tree.map(lambda _: True, out)
 
     return pick(pred, old, args)

@@ -43,7 +43,9 @@ exit lane and it is at least 25 m along it.
 
 Leaving and episode end: at the end of a decision step every agent that crashed or arrived leaves (inactive,
 zero observation, last reward on that step) while the others play on; the episode terminates when no agent
-is left and is truncated after ``max_steps = duration * policy_frequency`` decisions (13 s: 13 or 65).
+is left and is truncated after ``max_steps = duration * policy_frequency`` decisions (13 s: 13 or 65). ``info``:
+the agents that ``arrived`` and ``crashed`` on the step, and ``success``: 1 on the last step of an episode in
+which no agent crashed (its episode sum is 1 or 0, its mean over episodes the success rate).
 
 Observation (highway-env's ``KinematicObservation`` with intersection-v0's settings), ``float32
 [vehicles_count (15), 7]``, channels ``presence, x, y, vx, vy, cos_h, sin_h``: row 0 the agent itself, then
@@ -114,6 +116,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs_jax.batching import when_any, when_some
 from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, draw_count
 
 SLOWER, IDLE, FASTER = 0, 1, 2
@@ -143,6 +146,8 @@ INITIAL_SPAWN_PROBABILITY = 0.6  # _make_vehicles' candidates use _spawn_vehicle
 REGULATION_FREQUENCY = 2
 PREDICTION_TIMES = np.arange(0.25, 3, 0.25)  # is_conflict_possible's horizon 3 s, step 0.25 s
 WARMUP_SECONDS = 3
+MEETING_PAIRS = 32  # pairs tested one by one in the yield rule, at most (more: all pairs are tested)
+CLOSE_PAIRS = 16  # the same in the collision pass
 TIE_DISTANCE = 1e-3  # m: front distances this close count as equal (head-on) in the yield rule
 
 
@@ -309,6 +314,10 @@ def _interval_distance(min_a, max_a, min_b, max_b):
     return jnp.where(min_a < min_b, min_b - max_a, min_a - max_b)
 
 
+def _dot(a: Array, b: Array) -> Array:
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def polygons_intersecting(a: Array, b: Array, disp_a: Array, disp_b: Array) -> tuple[Array, Array, Array]:
     """highway-env's ``are_polygons_intersecting`` on rectangles ``[..., 4, 2]``: (intersecting, will intersect
     within the displacements, minimum translation pushing ``a`` away from ``b``)."""
@@ -349,6 +358,38 @@ def rotated_rectangles_intersect(p1, h1, p2, h2, length: float, width: float) ->
         return ((-hl <= u) & (u <= hl) & (-hw <= v) & (v <= hw)).any(-1)
 
     return corner_inside(p1, h1, p2, h2) | corner_inside(p2, h2, p1, h1)
+
+
+def on_pairs(candidate: Array, test: Any, data: Any, limit: int) -> Any:
+    """``test(data, i, j)`` for the pairs ``candidate [n, n]`` marks, scattered into ``[n, n, ...]`` arrays (zero
+    elsewhere). The few candidate pairs of a step are gathered (up to ``limit``) and tested one by one; where there
+    are more, every pair is tested. The pairwise rules check only the pairs a cheap test found near each other."""
+    n = candidate.shape[0]
+
+    def every(candidate, data):
+        i, j = jnp.meshgrid(jnp.arange(n), jnp.arange(n), indexing="ij")
+        return jax.tree.map(lambda r: jnp.where(candidate.reshape(n, n, *[1] * (r.ndim - 2)), r, jnp.zeros_like(r)),
+                            test(data, i, j))
+
+    def scatter(r):
+        return jnp.zeros((n, n, *r.shape[1:]), r.dtype).at[i, j].set(r, mode="drop")
+
+    i, j = jnp.nonzero(candidate, size=limit, fill_value=n)  # past the end: dropped by the scatter
+    few = jax.tree.map(scatter, test(data, jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)))
+    return when_any(candidate.sum() > limit, every, few, candidate, data)
+
+
+def _meet(data: tuple[Array, Array, Array], i: Array, j: Array) -> Array:
+    """``is_conflict_possible``'s test: at some time ``t`` with ``near[i, j, t]`` the boxes of ``i`` and ``j``
+    (1.5 x the length, 0.9 x the width) at their predicted poses ``p [n, T, 2]``, ``h [n, T]`` meet."""
+    near, p, h = data
+    return (near[i, j] & rotated_rectangles_intersect(p[i], h[i], p[j], h[j], 1.5 * LENGTH, 0.9 * WIDTH)).any(-1)
+
+
+def _sat(data: tuple[Array, Array], i: Array, j: Array) -> tuple[Array, Array, Array]:
+    """``are_polygons_intersecting(i, j)`` for the boxes ``corners [n, 4, 2]`` moving by ``disp [n, 2]``."""
+    corners, disp = data
+    return polygons_intersecting(corners[i], corners[j], disp[i], disp[j])
 
 
 # ----------------------------------------------------------------------------- config and state
@@ -397,6 +438,7 @@ class IntersectionState:
     perm: Array  # [n_max, vehicles_count - 1] int32 order of the observed rows
     road_steps: Array  # [] int32 substeps since the road was built (the regulation clock)
     t: Array  # [] int32 decisions taken
+    crashes: Array  # [] int32 agents crashed so far this episode
 
 
 def _fence(tree: Any) -> Any:
@@ -490,7 +532,7 @@ class Intersection(Env):
 
     def info_spec(self) -> dict:
         z = jnp.zeros((), jnp.int32)
-        return {"arrived": z, "crashed": z}
+        return {"arrived": z, "crashed": z, "success": z}
 
     # ----- the driving rules ----------------------------------------------------------
     def speed_index(self, speed: Array) -> Array:
@@ -566,10 +608,10 @@ class Intersection(Env):
             seg = jnp.where(onward, seg + 1, seg)
         on = st.route[rows[:, None], seg]
         p, h = lane_position(on, long), lane_heading(on, long)  # [n, T, 2], [n, T]
-        near = jnp.linalg.norm(p[None] - p[:, None], axis=-1) <= LENGTH  # [i, j, T]
-        meet = rotated_rectangles_intersect(p[:, None], h[:, None], p[None], h[None], 1.5 * LENGTH, 0.9 * WIDTH)
-        pair = (rows[:, None] != rows[None, :]) & st.present[:, None] & st.present[None, :]
-        conflict = pair & (rows[:, None] < rows[None, :]) & (near & meet).any(-1)
+        apart = p[None] - p[:, None]
+        near = _dot(apart, apart) <= LENGTH**2  # [i, j, T]
+        pair = (rows[:, None] < rows[None, :]) & st.present[:, None] & st.present[None, :]
+        conflict = on_pairs(pair & near.any(-1), _meet, (near, p, h), MEETING_PAIRS)
         priority = _tab("priority")[lane]
         direction = jnp.stack([jnp.cos(st.heading), jnp.sin(st.heading)], -1)
         gap = st.pos[None, :, :] - st.pos[:, None, :]  # [i, j]: j - i
@@ -589,10 +631,9 @@ class Intersection(Env):
         seg, steering, acceleration = self._controls(st, lane)
         st = st.replace(seg=seg, road_steps=st.road_steps + 1)
         if self.n_others:
-            target, yielding = self._regulate(st, lane)
-            now = st.road_steps % self.regulation_period == 0
-            st = st.replace(target_speed=jnp.where(now, target, st.target_speed),
-                            yielding=jnp.where(now, yielding, st.yielding))
+            now = st.road_steps % self.regulation_period == 0  # a seventh of the substeps: computed only then
+            target, yielding = when_some(now, self._regulate, (st.target_speed, st.yielding), st, lane, share=0.25)
+            st = st.replace(target_speed=target, yielding=yielding)
         # Vehicle.step (clip_actions first)
         steering = jnp.where(st.crashed, 0.0, steering)
         acceleration = jnp.where(st.crashed, -st.speed, acceleration)
@@ -618,18 +659,15 @@ class Intersection(Env):
         first = st.born[:, None] < st.born[None, :]  # [i, j]: i handles the pair (i, j)
         direction = jnp.stack([jnp.cos(st.heading), jnp.sin(st.heading)], -1)
         disp = st.speed[:, None] * direction * self.dt
-        corners = box_corners(st.pos, st.heading)
-        a, b = jnp.broadcast_to(corners[:, None], (n, n, 4, 2)), jnp.broadcast_to(corners[None], (n, n, 4, 2))
-        da, db = jnp.broadcast_to(disp[:, None], (n, n, 2)), jnp.broadcast_to(disp[None], (n, n, 2))
-        inter, will, push = polygons_intersecting(a, b, da, db)
         dist = jnp.linalg.norm(st.pos[None, :] - st.pos[:, None], axis=-1)
         close = dist <= DIAGONAL + st.speed[:, None] * self.dt  # the spherical pre-check, with the first one's speed
         pair = first & st.present[:, None] & st.present[None, :] & close
-        hit = pair & inter
+        hit, will, push = on_pairs(pair, _sat, (box_corners(st.pos, st.heading), disp), CLOSE_PAIRS)
         crashed = st.crashed | hit.any(1) | hit.any(0)
         # each vehicle keeps the push of the last pair (in loop order) that will intersect it
-        will = pair & will
-        rank = jnp.argsort(jnp.argsort(jnp.where(st.present, st.born, jnp.iinfo(jnp.int32).max)))  # list position
+        key = jnp.where(st.present, st.born, jnp.iinfo(jnp.int32).max)
+        before = (key[None, :] < key[:, None]) | ((key[None, :] == key[:, None]) & (rows[None, :] < rows[:, None]))
+        rank = before.sum(1)  # the list position (a stable sort's rank, counted: sorting is slow on CPU)
         order = jnp.where(will, rank[:, None] * n + rank[None, :], -1)
         order = jnp.maximum(order, order.T)  # [i, j]: the loop position of the pair {i, j}
         other = jnp.argmax(order, axis=1)
@@ -689,7 +727,7 @@ class Intersection(Env):
             impact=jnp.zeros((nv, 2)), has_impact=jnp.zeros(nv, bool), delta=jnp.full(nv, 4.0),
             yielding=jnp.zeros(nv, bool), born=jnp.zeros(nv, jnp.int32), births=jnp.zeros((), jnp.int32),
             perm=self._perm(k_perm), road_steps=jnp.zeros((), jnp.int32),
-            t=jnp.zeros((), jnp.int32))
+            t=jnp.zeros((), jnp.int32), crashes=jnp.zeros((), jnp.int32))
         if self.n_others and cfg.initial_vehicle_count > 1:
             longs = np.linspace(0, 80, cfg.initial_vehicle_count)[:-1]
 
@@ -769,11 +807,15 @@ class Intersection(Env):
         leave = active & (crashed | arrived)
         st = self._remove(st, jnp.concatenate([leave, st.crashed[n:]]))
         t = st.t + 1
-        st = st.replace(t=t, perm=self._perm(k_perm) if cfg.order == "shuffled" else st.perm)
+        crashes = st.crashes + (active & crashed).sum().astype(jnp.int32)
+        st = st.replace(t=t, crashes=crashes, perm=self._perm(k_perm) if cfg.order == "shuffled" else st.perm)
         terminated = ~st.present[:n].any()
+        truncated = (t >= self.max_steps) & ~terminated
         info = {"arrived": (active & arrived).sum().astype(jnp.int32),
-                "crashed": (active & crashed).sum().astype(jnp.int32)}
-        return st, Step(reward=reward, terminated=terminated, truncated=(t >= self.max_steps) & ~terminated, info=info)
+                "crashed": (active & crashed).sum().astype(jnp.int32),
+                # 1 on the last step of an episode no agent crashed in: its episode mean is Table 4's success rate
+                "success": ((terminated | truncated) & (crashes == 0)).astype(jnp.int32)}
+        return st, Step(reward=reward, terminated=terminated, truncated=truncated, info=info)
 
     # ----- what the agents see -------------------------------------------------------
     def features(self, st: IntersectionState) -> Array:

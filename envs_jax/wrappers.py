@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.batching import select, when_any
+from envs_jax.batching import select, when_any, when_some
 from envs_jax.core import Array, Env, Step, TimeStep, View
 from envs_jax.teams import (
     Match,
@@ -97,10 +97,11 @@ class Wrapper(Env):
 class AutoReset(Wrapper):
     """Reset inside ``step`` when an episode ends (``where``-based, vmap-safe).
 
-    The reset goes through :func:`envs_jax.batching.when_any`: under ``vmap`` it is a
+    The reset goes through :func:`envs_jax.batching.when_some`: under ``vmap`` it is a
     per-env ``where``, but the reset is only computed on steps where some episode of
     the batch ends instead of on every step (a plain ``where`` or ``lax.cond`` under
-    ``vmap`` computes it every step).
+    ``vmap`` computes it every step), and then only for the envs whose episode ended
+    while they are at most an eighth of the batch.
     The returned time step carries the reward and done flags of the finished episode
     and the first observation of the next. With ``final=True``, ``info["final"]`` is
     the :class:`View` (obs, active, action mask, global state) of the state the step
@@ -119,7 +120,7 @@ class AutoReset(Wrapper):
         done = out.terminated | out.truncated
         # the episode's key is a split of the reset key, as it always was (same episodes for a given key)
         fresh = lambda k, old: self.env.carry_over(old, self.env.init_state(jax.random.split(k)[1]))
-        nxt = when_any(done, fresh, after, k_reset, after)
+        nxt = when_some(done, fresh, after, k_reset, after)
         view = self.env.observe(nxt)
         if self.final:
             out = out.replace(info={**out.info, "final": when_any(done, self.env.observe, view, after)})

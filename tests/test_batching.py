@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs_jax.batching import when_any, while_any
+from envs_jax.batching import when_any, when_some, while_any
 from envs_jax.wrappers import uniform_legal
 
 
@@ -44,6 +44,33 @@ def test_when_any_computes_only_where_asked_and_only_when_needed():
     assert len(runs) == 1  # no element asked: nothing ran
     assert jax.vmap(pick)(jnp.asarray([False, True]), x[1]).tolist() == [3, 40]
     assert pick(jnp.asarray(True), x).tolist() == [[10, 20], [30, 40]]
+
+
+def test_when_some_runs_only_on_the_elements_that_ask_and_falls_back_to_all():
+    sizes = []
+
+    def fn(x):  # records the batch it runs on
+        return jax.pure_callback(lambda v: sizes.append(v.shape) or np.asarray(v * 10),
+                                 jax.ShapeDtypeStruct(x.shape, x.dtype), x, vmap_method="broadcast_all")
+
+    pick = jax.jit(jax.vmap(lambda p, v: when_some(p, fn, v, v, share=0.25)))
+    x = jnp.arange(1, 17)
+    few = jnp.zeros(16, bool).at[jnp.asarray([3, 11])].set(True)
+    assert pick(few, x).tolist() == [v * 10 if v in (4, 12) else v for v in range(1, 17)]
+    assert sizes == [(4,)]  # a quarter of the batch, gathered
+    many = jnp.arange(16) % 3 == 0  # 6 of 16: more than a quarter
+    sizes.clear()
+    assert pick(many, x).tolist() == np.where(np.asarray(many), np.arange(1, 17) * 10, np.arange(1, 17)).tolist()
+    assert sorted(sizes) == [(4,), (16,)]  # the gathered try is discarded, the whole batch runs
+    sizes.clear()
+    assert pick(jnp.zeros(16, bool), x).tolist() == list(range(1, 17)) and sizes == []
+    # nested: gathered along the inner axis, the outer as when_any
+    nested = jax.jit(jax.vmap(jax.vmap(lambda p, v: when_some(p, fn, v, v, share=0.25))))
+    p2 = jnp.stack([few, jnp.zeros(16, bool)])
+    assert (nested(p2, jnp.stack([x, x])) == jnp.where(p2, 10 * x, x)).all()
+    # a batch too small to gather from, and no batch at all
+    assert jax.vmap(lambda p, v: when_some(p, fn, v, v))(jnp.asarray([True, False]), x[:2]).tolist() == [10, 2]
+    assert when_some(jnp.asarray(True), fn, x[:2], x[:2]).tolist() == [10, 20]
 
 
 def test_uniform_legal_draws_each_legal_action_equally_often():

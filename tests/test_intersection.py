@@ -148,7 +148,17 @@ def test_cars_that_collide_both_leave_with_the_collision_penalty_and_the_episode
                      1: dict(route=route(1, STRAIGHT), seg=1, s=2.5, speed=9.0)})
     st2, ts = step(jax.random.PRNGKey(0), st, acts(FASTER, FASTER, IDLE, IDLE))
     assert int(ts.info["crashed"]) == 2 and bool(ts.terminated)  # nobody left
+    assert int(ts.info["success"]) == 0  # the episode ended with crashes
     assert (np.asarray(ts.reward[:2]) < -4).all() and (np.asarray(ts.reward[:2]) >= -5).all()
+
+
+def test_success_marks_the_last_step_of_an_episode_without_a_crash():
+    env = Intersection(n_agents=1, n_max=1, max_steps=2)
+    st = env.init_state(jax.random.PRNGKey(0))
+    st, ts = env.transition(jax.random.PRNGKey(1), st, jnp.asarray([1]))
+    assert int(ts.info["success"]) == 0 and not bool(ts.truncated)
+    st, ts = env.transition(jax.random.PRNGKey(2), st, jnp.asarray([1]))
+    assert int(ts.info["success"]) == 1 and bool(ts.truncated) and int(st.crashes) == 0
 
 
 def test_arriving_pays_the_arrived_reward_and_the_car_leaves(env5, step5):

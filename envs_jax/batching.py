@@ -58,19 +58,7 @@ def when_any(pred: Array, fn: Callable, old: Any, *args: Any) -> Any:
     where ``pred`` holds for some element (a ``lax.cond`` on "any"); a plain
     ``jnp.where`` or a batched ``lax.cond`` would run it every time.
     """
-
-    @jax.custom_batching.custom_vmap
-    def pick(pred, old, args):
-        return jax.lax.cond(pred, lambda: fn(*args), lambda: old)
-
-    @pick.def_vmap
-    def _batched(axis_size, in_batched, pred, old, args):
-        pred, old, args = _batch(axis_size, tuple(in_batched), (pred, old, args))
-        batched_fn = jax.vmap(fn)
-        out = when_any(pred.any(), lambda p, o, *a: select(p, batched_fn(*a), o), old, pred, old, *args)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return pick(pred, old, args)
+    return when_some(pred, fn, old, *args, share=0.0)
 
 
 def when_some(pred: Array, fn: Callable, old: Any, *args: Any, share: float = 0.125) -> Any:
@@ -80,7 +68,7 @@ def when_some(pred: Array, fn: Callable, old: Any, *args: Any, share: float = 0.
     batch of ``floor(share * batch)``; on the calls where more hold it runs on the whole
     batch as in :func:`when_any` (the small batch's work is then wasted). The gathering
     happens at the innermost ``vmap`` only; outer levels, and batches too small for a
-    gathered element, behave as :func:`when_any`.
+    gathered element, behave as :func:`when_any` (``share=0``).
     """
 
     @jax.custom_batching.custom_vmap

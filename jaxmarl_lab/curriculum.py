@@ -22,6 +22,8 @@ a per-seed index would compute every branch, so each branch runs in a
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -138,18 +140,24 @@ class CurriculumTrainer(TrainerBase):
         return lazy_switch(k, [branch(i) for i in range(len(self.trainers))], s, like)
 
 
-def curriculum_trainer(env_name: str, algo: str, stages: list[Stage], env: dict | None = None,
-                       learner: dict | None = None) -> CurriculumTrainer:
-    """A curriculum over ``stages`` of ``env_name`` for ``algo``, from the world's learner preset."""
+def stage_trainer(cfg: Any, stages: Sequence[Stage], world: Callable[[dict], Any],
+                  meta: dict | None = None) -> CurriculumTrainer:
+    """A curriculum over ``stages`` from the learner config ``cfg`` (each stage's options and length over it)
+    and ``world(overrides)``, the world of each stage's overrides."""
     trainers, updates = [], []
     for st in stages:
-        world = envs_jax.make(env_name, **{**(env or {}), **st.env})
-        cfg = learner_config(env_name, algo, {**(learner or {}), **st.learner, "total_steps": st.steps})
-        t = make_train(cfg, world)
+        t = make_train(dataclasses.replace(cfg, **{**st.learner, "total_steps": st.steps}), world(st.env))
         trainers.append(t)
         updates.append(t.num_updates)
     shapes = {(t.base.n_max, tuple(t.base.obs_shape), t.base.num_actions) for t in trainers}
     if len(shapes) != 1:
         raise ValueError(f"stages must share agent slots, observation and action shapes; got {sorted(shapes)}")
-    meta = {"env": env_name, "algo": algo, "stages": [vars(s) for s in stages]}
-    return CurriculumTrainer(trainers, updates, meta)
+    return CurriculumTrainer(trainers, updates, {**(meta or {}), "stages": [vars(s) for s in stages]})
+
+
+def curriculum_trainer(env_name: str, algo: str, stages: list[Stage], env: dict | None = None,
+                       learner: dict | None = None) -> CurriculumTrainer:
+    """A curriculum over ``stages`` of ``env_name`` for ``algo``, from the world's learner preset."""
+    cfg = learner_config(env_name, algo, learner or {})
+    return stage_trainer(cfg, stages, lambda e: envs_jax.make(env_name, **{**(env or {}), **e}),
+                         {"env": env_name, "algo": algo})

@@ -85,3 +85,24 @@ def test_every_profile_builds_its_worlds(name):
         for over in filter(None, overrides):
             env = engine.world(exp, profile, over)
             assert all(getattr(env.cfg, k) == v for k, v in profile.world.items()), (profile.name, over)
+
+
+def test_settings_carry_their_own_learner_options_and_curricula():
+    """``Experiment.setting_learner`` (a setting's hyperparameters, under ``--set``) and ``setting_stages`` (a
+    setting trained through a curriculum, tested on its last stage's world), on the intersection's Table 4."""
+    exp = registry.get("intersection")
+    settings = {"dqn": ("single-1Hz", "multi-5Hz"), "ippo": ("original", "updated", "bigger", "curriculum")}
+    runs = {r.train: r for r in engine.plan_runs(exp, ["dqn", "ippo"], exp.profiles["full"], settings, {})}
+    assert (runs["single-1Hz"].config.gamma, runs["multi-5Hz"].config.gamma) == (0.95, 0.9)
+    assert (runs["single-1Hz"].trainer.steps_per_update, runs["multi-5Hz"].trainer.steps_per_update) == (4, 6)
+    assert (runs["original"].config.lr, runs["updated"].config.lr) == (5e-4, 1e-3)
+    assert runs["updated"].world["high_speed_reward"] == 0.1 and runs["single-1Hz"].world["initial_vehicle_count"] == 10
+    assert (runs["bigger"].config.torso, runs["bigger"].config.lr) == ("mlp:64,512,512,64", 1e-3)
+    staged = runs["curriculum"].trainer
+    worlds = [t.base.cfg for t in staged.trainers]
+    assert [w.n_agents for w in worlds] == [1, 4, 4] and [w.collision_reward for w in worlds] == [-5.0, 0.0, -5.0]
+    assert [t.config.reward_alpha for t in staged.trainers] == [1.0, 0.5, 0.5]
+    assert staged.num_updates == 3 * runs["original"].trainer.num_updates  # each stage PPO's budget
+    assert runs["curriculum"].world["n_agents"] == 4 and runs["curriculum"].env.cfg.policy_frequency == 1
+    overridden = engine.plan_runs(exp, ["dqn"], exp.profiles["full"], {"dqn": ("single-1Hz",)}, {"dqn": {"gamma": 0.5}})
+    assert overridden[0].config.gamma == 0.5  # --set wins over the setting's own

@@ -152,13 +152,14 @@ def test_cars_that_collide_both_leave_with_the_collision_penalty_and_the_episode
     assert (np.asarray(ts.reward[:2]) < -4).all() and (np.asarray(ts.reward[:2]) >= -5).all()
 
 
-def test_success_marks_the_last_step_of_an_episode_without_a_crash():
-    env = Intersection(n_agents=1, n_max=1, max_steps=2)
-    st = env.init_state(jax.random.PRNGKey(0))
-    st, ts = env.transition(jax.random.PRNGKey(1), st, jnp.asarray([1]))
-    assert int(ts.info["success"]) == 0 and not bool(ts.truncated)
-    st, ts = env.transition(jax.random.PRNGKey(2), st, jnp.asarray([1]))
-    assert int(ts.info["success"]) == 1 and bool(ts.truncated) and int(st.crashes) == 0
+def test_success_marks_the_last_step_of_an_episode_without_a_crash(env5, step5):
+    exit_lane = dict(route=route(0, LEFT), seg=2)
+    st = scene(env5, {0: {**exit_lane, "s": 20.0, "speed": 9.0}})  # the only car: 5 m before it arrives
+    st, ts = step5(jax.random.PRNGKey(0), st, acts(IDLE, IDLE, IDLE, IDLE))
+    assert int(ts.info["success"]) == 0 and not bool(ts.terminated)  # the episode goes on
+    while not bool(ts.terminated):
+        st, ts = step5(jax.random.PRNGKey(0), st, acts(IDLE, IDLE, IDLE, IDLE))
+    assert int(ts.info["arrived"]) == 1 and int(ts.info["success"]) == 1  # it arrived: nobody crashed
 
 
 def test_arriving_pays_the_arrived_reward_and_the_car_leaves(env5, step5):

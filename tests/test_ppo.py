@@ -128,7 +128,7 @@ def test_learns_the_two_step_optimum(algo):
 
 def test_learns_the_goal_optimum():
     env = envs_jax.make("goal", n_agents=1)
-    tr = make_train(learner_config("goal", "ippo", {"total_steps": 60_000}), env)
+    tr = make_train(learner_config("goal", "ippo", {"total_steps": 30_000}), env)  # optimal from about 30K on
     state, _ = jax.jit(tr.train)(jax.random.key(0))
     key = jax.random.key(5)
     got = tr.greedy_returns(state.params, key, 128)

@@ -692,6 +692,29 @@ def test_conv_torso_specs_build_the_layers_they_name():
             conv_layers(bad)
 
 
+def test_mlp_torso_specs_build_the_widths_they_name_and_ppo_takes_its_own_critic_torso():
+    from jaxmarl_lab.learners import make_train as make_any
+    from jaxmarl_lab.learners.ppo import PPOConfig
+    from jaxmarl_lab.networks.torsos import make_torso, mlp_widths
+
+    assert mlp_widths("mlp:64,512,512,64") == (64, 512, 512, 64)  # the intersection paper's bigger policy
+    params = make_torso("mlp:8,16", 99, (15, 7)).init(jax.random.PRNGKey(0), jnp.zeros((15, 7)))["params"]
+    assert [params[f"Dense_{i}"]["kernel"].shape for i in range(2)] == [(105, 8), (8, 16)]
+    for bad in ("mlp:", "mlp:8,0", "mlp:8,x"):
+        with pytest.raises(ValueError, match="positive integer widths"):
+            mlp_widths(bad)
+    env = envs_jax.make("goal")
+    cfg = PPOConfig(num_envs=2, rollout_len=4, minibatches=2, torso="mlp:8,16", critic_torso="mlp:4,4,4",
+                    agent_id=False, total_steps=16)
+    p = make_any(cfg, env).init(jax.random.key(0)).params
+
+    def widths(net):
+        mlp, head = net["params"]["MLP_0"], net["params"]["Dense_0"]
+        return [mlp[f"Dense_{i}"]["kernel"].shape[1] for i in range(len(mlp))] + [head["kernel"].shape[1]]
+
+    assert widths(p["actor"]) == [8, 16, env.num_actions] and widths(p["critic"]) == [4, 4, 4, 1]
+
+
 def test_training_reports_the_ended_episodes_sums_of_the_team_return_and_the_worlds_metrics():
     """With a fixed agent count the team's return per episode is that count times the mean per-agent return;
     the hole world's conflicts and balls in the hole are summed over the ended episodes too."""

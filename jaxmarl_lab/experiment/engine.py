@@ -31,6 +31,7 @@ from rich.table import Table
 
 import envs_jax
 from jaxmarl_lab.config import learner_config, parse_overrides
+from jaxmarl_lab.curriculum import stage_trainer
 from jaxmarl_lab.experiment import outputs
 from jaxmarl_lab.experiment.outputs import fmt, hms, seed_rows, seeds_text, summary
 from jaxmarl_lab.experiment.programs import (
@@ -204,10 +205,13 @@ def world(exp: Experiment, profile: Profile, overrides: dict) -> Any:
     return envs_jax.make(exp.world_name, **{**profile.world, **overrides})
 
 
-def learner(exp: Experiment, algo: str, profile: Profile, sets: dict[str, Any]) -> Any:
-    """The learner config of ``algo``: the world's preset, the profile's options (those it has), ``sets``."""
+def learner(exp: Experiment, algo: str, profile: Profile, sets: dict[str, Any], setting: str | None = None) -> Any:
+    """The learner config of ``algo``: the world's preset, the profile's options (those it has), the training
+    setting's (``Experiment.setting_learner``), ``sets``."""
     known = _fields(algo)
     overrides = {k: v for k, v in profile.learner.get(algo, {}).items() if k in known}
+    if setting is not None and exp.setting_learner is not None:
+        overrides.update(exp.setting_learner(algo, setting))
     return learner_config(exp.preset or exp.world_name, algo, {**overrides, **sets})
 
 
@@ -217,6 +221,13 @@ def plan_run(exp: Experiment, algo: str, setting: str, profile: Profile, cfg: An
     kwargs = exp.setting_world(algo, setting, False)
     if kwargs is None:
         raise ValueError(f"{exp.label(algo)} has no training setting {setting!r}")
+    stages = exp.setting_stages(algo, setting, cfg) if exp.setting_stages is not None else None
+    if stages:  # a curriculum: the run's own world is its last stage's
+        base = dict(kwargs)
+        trainer = stage_trainer(cfg, stages, lambda e: world(exp, profile, {**base, **e}), {"setting": setting})
+        kwargs = {**base, **stages[-1].env}
+        return Run(algo, setting, kwargs, world(exp, profile, kwargs), f"{exp.label(algo)} on {setting} {exp.unit}",
+                   cfg, trainer, seeds)
     env = world(exp, profile, kwargs)
     trainer = make_train(cfg, env)
     if trainer.info.slot_dependent:
@@ -233,10 +244,9 @@ def plan_runs(exp: Experiment, algos: Sequence[str], profile: Profile, settings:
     compiled yet."""
     runs = []
     for algo in algos:
-        cfg = learner(exp, algo, profile, sets.get(algo, {}))
         n = profile.seeds_of(algo) if seeds is None else seeds[algo]
         for s in (profile.settings.get(algo, ()) if settings is None else settings[algo]):
-            runs.append(plan_run(exp, algo, s, profile, cfg, n))
+            runs.append(plan_run(exp, algo, s, profile, learner(exp, algo, profile, sets.get(algo, {}), s), n))
     return runs
 
 
@@ -544,7 +554,7 @@ def resume(exp: Experiment, runs: list[Run], profile: Profile, episodes: int, se
                 console.print(f"[yellow]{store / name}: algorithm {algo!r} is not available; left out[/]")
                 continue
             try:
-                cfg = learner(exp, algo, profile, sets_all.get(algo, {}))
+                cfg = learner(exp, algo, profile, sets_all.get(algo, {}), train)
                 n = profile.seeds_of(algo) if seeds is None else seeds[algo]
                 r = plan_run(exp, algo, train, profile, cfg, n)
             except ValueError as err:
@@ -936,6 +946,8 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
     algo_info = {}
     for r in runs:
         algo_info.setdefault(r.algo, {"config": config_dict(r.config), **schedule(r)})
+        if exp.setting_learner is not None:  # the runs' own options where settings have their own
+            algo_info[r.algo].setdefault("settings", {})[r.train] = {"config": config_dict(r.config), **schedule(r)}
     config = {
         "experiment": exp.name, "title": exp.title, "command": opts.command if opts.command is not None else sys.argv,
         "profile": profile.to_dict(), "budget_s": profile.budget_s, "wall_s": wall,

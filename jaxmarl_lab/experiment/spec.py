@@ -198,6 +198,12 @@ class Experiment:
     preset: str | None = None  # the learner presets' world (jaxmarl_lab.config.PRESETS); default world_name
     choices: tuple[str, ...] = ()  # the choices where the paper is silent, for config.json
     line_styles: Mapping[str, str] = field(default_factory=dict)  # training setting -> matplotlib style
+    # (algo, training setting) -> that run's learner options (over the profile's; --set wins): a paper's per-setting
+    # hyperparameters (a decision rate's own gamma and target period)
+    setting_learner: Callable[[str, str], dict] | None = None
+    # (algo, training setting, its learner config) -> the curriculum that setting trains through (a sequence of
+    # jaxmarl_lab.curriculum.Stage: env-steps, world and learner options over the setting's), or None: no curriculum
+    setting_stages: Callable[[str, str, Any], Any] | None = None
     default_profile: str = "full"
 
     def __post_init__(self) -> None:

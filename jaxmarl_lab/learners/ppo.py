@@ -112,6 +112,7 @@ class PPOConfig:
     clip_value: bool = True
     hidden: int = 64
     torso: str = "auto"
+    critic_torso: str = ""  # the critic's torso where it differs from the actor's ("mlp:32,256,256,32")
     agent_id: bool = True
     reward_alpha: float = 1.0
     log_std_init: float = 0.0  # initial log-std of the Gaussian heads (Box actions)
@@ -197,10 +198,10 @@ class PPOTrainer(TrainerBase):
 
             s = int(np.prod(env.state_shape)) if env.state_shape else int(np.prod(obs_shape))
             self.critic_shape = (s + int(np.prod(obs_shape)),)
-            self.critic = critic_cls(self.critic_shape, "mlp", cfg.hidden, cfg.agent_id)
+            self.critic = critic_cls(self.critic_shape, cfg.critic_torso or "mlp", cfg.hidden, cfg.agent_id)
         else:
             self.critic_shape = obs_shape
-            self.critic = critic_cls(obs_shape, cfg.torso, cfg.hidden, cfg.agent_id)
+            self.critic = critic_cls(obs_shape, cfg.critic_torso or cfg.torso, cfg.hidden, cfg.agent_id)
         # without agent ids the feed-forward networks act on each (sample, agent) row alone: apply them on 2-D
         # inputs (faster gradients on CPU, same values); the Gaussian heads' shared log-std keeps SpecActor as is
         self.flat_actor = not self.recurrent and not cfg.agent_id and self.discrete

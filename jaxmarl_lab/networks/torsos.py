@@ -89,28 +89,38 @@ def conv_layers(spec: str) -> tuple[tuple[int, int, int], ...]:
     return tuple(out)
 
 
+def mlp_widths(spec: str) -> tuple[int, ...]:
+    """The layer widths of a torso spec ``"mlp:64,512,512,64"`` (comma-separated positive integers)."""
+    parts = [p.strip() for p in spec.partition(":")[2].split(",")]
+    if not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise ValueError(f"torso {spec!r}: an MLP spec is mlp:W1,W2,... with positive integer widths")
+    return tuple(int(p) for p in parts)
+
+
 def torso_kind(kind: str, obs_shape: tuple[int, ...]) -> str:
-    """``kind`` with ``"auto"`` resolved by the observations' rank (``"cnn"`` for ``[H, W, C]``) and a conv spec
-    (``"cnn:..."``) read as ``"cnn"``."""
+    """``kind`` with ``"auto"`` resolved by the observations' rank (``"cnn"`` for ``[H, W, C]``) and a layer spec
+    (``"cnn:..."``, ``"mlp:..."``) read as its kind."""
     if kind == "auto":
         return "cnn" if len(obs_shape) == 3 else "mlp"
-    return "cnn" if kind.startswith("cnn:") else kind
+    return kind.partition(":")[0] if kind.startswith(("cnn:", "mlp:")) else kind
 
 
 def make_torso(kind: str, hidden: int, obs_shape: tuple[int, ...], mlp_layers: int = 2,
                kernel_init: Callable | None = None) -> nn.Module:
     """``"mlp"`` (any observation; ``mlp_layers`` dense layers of ``hidden`` units, ``kernel_init`` for
-    their kernels, None: flax's), ``"cnn"`` (``[H, W, C]`` views: two 3x3 convs) or ``"cnn:<layers>"`` (the convs
+    their kernels, None: flax's), ``"mlp:<widths>"`` (dense layers of those widths, e.g. ``"mlp:64,512,512,64"``),
+    ``"cnn"`` (``[H, W, C]`` views: two 3x3 convs) or ``"cnn:<layers>"`` (the convs
     of :func:`conv_layers`, e.g. the hole paper's ``"cnn:16x2s2,32x2,32x2"``), each then a dense layer of
     ``hidden``; ``"auto"`` picks by rank."""
     base = torso_kind(kind, obs_shape)
     if base == "mlp":
-        return MLP(hidden=(hidden,) * mlp_layers, obs_ndim=len(obs_shape), kernel_init=kernel_init)
+        widths = mlp_widths(kind) if kind.startswith("mlp:") else (hidden,) * mlp_layers
+        return MLP(hidden=widths, obs_ndim=len(obs_shape), kernel_init=kernel_init)
     if base == "cnn":
         if len(obs_shape) != 3:
             raise ValueError(f"torso={kind!r} needs [H, W, C] observations, got shape {obs_shape}")
         return CNN(hidden=hidden, layers=conv_layers(kind) if kind.startswith("cnn:") else None)
-    raise ValueError(f"torso must be 'mlp', 'cnn', 'cnn:<layers>' or 'auto', got {kind!r}")
+    raise ValueError(f"torso must be 'mlp', 'mlp:<widths>', 'cnn', 'cnn:<layers>' or 'auto', got {kind!r}")
 
 
 def one_hot_ids(n: int, lead: tuple[int, ...] = ()) -> jnp.ndarray:

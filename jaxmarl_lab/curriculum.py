@@ -6,6 +6,10 @@
     trainer = curriculum_trainer("goal", "ippo", stages)
     state, metrics = run(trainer, seed_keys(4), chunk=20, out_dir="runs/cl")   # checkpoint/resume as usual
 
+In an experiment a training setting can be a curriculum (``Experiment.setting_stages``): the
+intersection paper's PPO curriculum (one car in IDM traffic, then four cars without and with the
+collision penalty) is ``experiments/intersection.py``'s ``curriculum`` row, built by :func:`stage_trainer`.
+
 A :class:`CurriculumTrainer` is one trainer (the learner protocol,
 :class:`~jaxmarl_lab.learners.protocol.Trainer`) whose update runs the
 update of the current stage: network, optimiser state and replay buffer carry over

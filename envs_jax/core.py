@@ -274,6 +274,9 @@ class Env:
     max_steps: int | None = None
     agent_range: tuple[int, int]
     obs_channels: tuple[str, ...] = ()
+    # AutoReset under vmap resets only the envs whose episode ended, gathered into this share of the batch (worlds
+    # with a costly reset); 0: the whole batch, on the steps where any ended (cheaper to compile)
+    reset_share: float = 0.0
     pos_extent: float | None = None
     small: ClassVar[dict[str, Any]] = {}
     ends_early: ClassVar[bool] = True

@@ -467,6 +467,7 @@ class Intersection(Env):
     # program differently from a single one, so vmapped and single runs agree to float rounding, not bit for bit
     small = {"n_agents": (1, 2), "n_max": 3, "policy_frequency": 5}
     obs_dtype = jnp.float32
+    reset_share = 0.125  # a reset simulates 3 s of traffic: AutoReset resets only the envs that ended
     obs_channels = FEATURES
     pos_extent = 2 * X_RANGE
 

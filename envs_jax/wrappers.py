@@ -100,8 +100,8 @@ class AutoReset(Wrapper):
     The reset goes through :func:`envs_jax.batching.when_some`: under ``vmap`` it is a
     per-env ``where``, but the reset is only computed on steps where some episode of
     the batch ends instead of on every step (a plain ``where`` or ``lax.cond`` under
-    ``vmap`` computes it every step), and then only for the envs whose episode ended
-    while they are at most an eighth of the batch.
+    ``vmap`` computes it every step); for a world with a ``reset_share`` (a costly reset),
+    only for the envs whose episode ended while they are at most that share of the batch.
     The returned time step carries the reward and done flags of the finished episode
     and the first observation of the next. With ``final=True``, ``info["final"]`` is
     the :class:`View` (obs, active, action mask, global state) of the state the step
@@ -120,7 +120,7 @@ class AutoReset(Wrapper):
         done = out.terminated | out.truncated
         # the episode's key is a split of the reset key, as it always was (same episodes for a given key)
         fresh = lambda k, old: self.env.carry_over(old, self.env.init_state(jax.random.split(k)[1]))
-        nxt = when_some(done, fresh, after, k_reset, after)
+        nxt = when_some(done, fresh, after, k_reset, after, share=self.env.reset_share)
         view = self.env.observe(nxt)
         if self.final:
             out = out.replace(info={**out.info, "final": when_any(done, self.env.observe, view, after)})

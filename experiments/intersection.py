@@ -140,10 +140,10 @@ EXPERIMENT = Experiment(
                         learner={"dqn": {**DQN, **FAST_DQN}, "ippo": PPO},
                         note="single-agent DQN at 5 Hz on half the paper's budget, and PPO's original row"),
         "smoke": Profile(name="smoke", seeds=2, settings={"dqn": ("multi-5Hz",), "ippo": ("original",)},
-                         eval_episodes=2, budget_s=60, tests=("own world",), gif_steps=10,
+                         eval_episodes=2, budget_s=60, tests=("own world",), gif_steps=10, world={"max_steps": 8},
                          fast_compile=True, learner={"dqn": {**DQN, **SMOKE}, "ippo": {**PPO, **SMOKE}},
-                         note="a tiny budget on the four-car world (no traffic: the cheapest to compile) that "
-                              "checks the pipeline; its numbers mean nothing"),
+                         note="a tiny budget on the four-car world (no traffic: the cheapest to compile), 8-step "
+                              "episodes, that checks the pipeline; its numbers mean nothing"),
     },
     setting_world=setting_world, setting_learner=setting_learner, setting_stages=setting_stages, unit="setting",
     metric="average per-agent episode reward",

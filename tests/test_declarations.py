@@ -54,7 +54,7 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
         assert (tmp_path / f"maps_{name}.png").stat().st_size > 0
         cells = list(csv.DictReader((tmp_path / f"maps_{name}.csv").open()))
         assert cells and {r["algo"] for r in cells} == {algo} and all(float(r["value"]) >= 0 for r in cells)
-    for m in exp.metric_tables:  # a row per world metric
+    for m in (m for m in exp.metric_tables if m.test in smoke.tests):  # a row per world metric (of a test run)
         assert m.title in table
         got = list(csv.DictReader((tmp_path / f"metrics_{m.name}.csv").open()))
         assert {r["row"] for r in got} == {label for label, _ in m.rows}

@@ -174,11 +174,12 @@ MAGENT2_NO_QUEUE = ("MAgent2 has no queue game (its builtin configs: battle, dou
                     "so the queue has no MAgent2 figure and no ratio")
 
 
-def _sweep(con: Console, batches: list[int], world: str) -> tuple[list[dict], dict]:
-    """``time_ours`` on ``world`` at every batch size (at least 1 s timed each), printed; the runs and the fastest."""
+def _sweep(con: Console, batches: list[int], world: str, steps: int = 100) -> tuple[list[dict], dict]:
+    """``time_ours`` on ``world`` at every batch size (rollouts of ``steps``, at least 1 s timed each), printed; the
+    runs and the fastest."""
     runs = []
     for b in batches:
-        r = time_ours(b, world=world, min_seconds=1.0)
+        r = time_ours(b, world=world, min_seconds=1.0, steps=steps)
         runs.append(r)
         con.print(f"  ours {world} batch {b:5d}: {r['agent_steps_per_s']:,.0f} agent-steps/s "
                   f"({r['env_steps_per_s']:,.0f} env-steps/s; compile+first {r['compile_plus_first_s']:.1f}s)")
@@ -187,7 +188,7 @@ def _sweep(con: Console, batches: list[int], world: str) -> tuple[list[dict], di
 
 def _intersection(con: Console, batches: list[int], seconds: float) -> dict:
     """Our intersection (``INTERSECTION``) at each batch size against highway-env at the same settings."""
-    runs, top = _sweep(con, batches, "intersection")
+    runs, top = _sweep(con, batches, "intersection", steps=13)  # one 13 s episode at 1 Hz per rollout
     hw = peers.highway_intersection(seconds=seconds, **{k: INTERSECTION[k] for k in (
         "initial_vehicle_count", "spawn_probability", "policy_frequency")}, agents=INTERSECTION["n_agents"])
     ratio = top["agent_steps_per_s"] / hw["agent_steps_per_s"]
@@ -207,7 +208,7 @@ def main(argv: list[str] | None = None) -> dict:
                    " --quick: 256)")
     p.add_argument("--seconds", type=float, default=10.0, help="wall time per peer measurement")
     p.add_argument("--quick", action="store_true", help="one batch size, short peer runs, no scaling or profile")
-    p.add_argument("--intersection-batches", default="1024,4096", help="batch sizes for the intersection")
+    p.add_argument("--intersection-batches", default="256,1024", help="batch sizes for the intersection")
     p.add_argument("--intersection-only", action="store_true",
                    help="only the intersection against highway-env; the other results are kept from the last run")
     args = p.parse_args(argv)

@@ -13,7 +13,8 @@ The world is ``envs_jax/intersection.py`` (highway-env 1.10.1's intersection in 
   paper's multi-agent world, ``reference/paper_details.md`` item 11), every agent on the team's summed reward
   (the paper's cooperative reward is the mean: the same up to the factor 4). The hyperparameters are the
   paper's Table 1 per decision rate (``DQN_RATE``).
-* ``ippo`` (shared parameters, 5 Hz, four cars): ``original`` (destination o1, the ego's left turn),
+* ``ippo`` (shared parameters, 5 Hz, four cars, every agent on the team's mean reward): ``original``
+  (destination o1, the ego's left turn),
   ``random`` (random destinations) and ``updated`` (random destinations, the updated reward: 0.1 over
   [4.5, 9] m/s, and its Table 3 learning rate and horizon), ``bigger`` (the same with its bigger networks:
   policy 64-512-512-64, value 32-256-256-32) and ``curriculum``.
@@ -52,7 +53,7 @@ DQN = dict(buffer_size=15_000, batch_size=64, lr=5e-4, optimizer="adam", eps_sta
            double_q=False, agent_id=False, total_steps=39_000)
 # Table 3 (SB3-like where it is silent: no entropy bonus, no value clipping, a constant learning rate)
 PPO = dict(num_envs=4, rollout_len=128, minibatches=8, epochs=10, gamma=0.99, lr=5e-4, hidden=128, torso="mlp",
-           ent_coef=0.0, clip_value=False, anneal_lr=False, agent_id=False, total_steps=30_720)
+           ent_coef=0.0, clip_value=False, anneal_lr=False, agent_id=False, reward_alpha=0.0, total_steps=30_720)
 PPO_UPDATED = dict(lr=1e-3, rollout_len=256, minibatches=16)
 PPO_BIGGER = dict(PPO_UPDATED, torso="mlp:64,512,512,64", critic_torso="mlp:32,256,256,32")
 CHOICES = (
@@ -60,7 +61,9 @@ CHOICES = (
     "step at 1 Hz, 2 per 6 envs x 1 step at 5 Hz; the target period in updates (512 / 48 env-steps)",
     "DQN: epsilon 1 -> 0.05 linearly over the first 10% of the 39,000 env-steps and 100 env-steps before learning "
     "(Stable-Baselines3's defaults; the paper gives only the end points); plain DQN targets (not double)",
-    "multi-agent DQN learns from the team's summed reward (the paper: the mean, a factor 4 apart)",
+    "the paper's cooperative reward for every multi-agent row: PPO learns from the agents' mean reward "
+    "(reward_alpha 0), DQN from their sum (team_reward; the mean up to the factor 4); the curriculum's 50/50 mix is "
+    "the paper's",
     "PPO: 4 parallel envs x the paper's horizon (128; 256 updated) per update, minibatches of 64 env-steps, "
     "30,720 env-steps (the paper: 30,000), no entropy bonus, no value clipping, a constant learning rate",
     "no agent ids: one shared network reads each car's own row (absolute x, y first), as a single-agent policy "
@@ -87,8 +90,8 @@ def setting_world(algo: str, setting: str, slot_dependent: bool) -> dict | None:
 
 def setting_learner(algo: str, setting: str) -> dict:
     """The paper's hyperparameters of a setting (its Tables 1 and 3)."""
-    if algo == "dqn":
-        return DQN_RATE[int(setting.split("-")[1][:-2])]
+    if algo == "dqn":  # the multi-agent world's cooperative reward: the team's
+        return {**DQN_RATE[int(setting.split("-")[1][:-2])], "team_reward": setting.startswith("multi")}
     return {"updated": PPO_UPDATED, "bigger": PPO_BIGGER}.get(setting, {})
 
 

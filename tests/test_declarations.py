@@ -94,6 +94,8 @@ def test_settings_carry_their_own_learner_options_and_curricula():
     settings = {"dqn": ("single-1Hz", "multi-5Hz"), "ippo": ("original", "updated", "bigger", "curriculum")}
     runs = {r.train: r for r in engine.plan_runs(exp, ["dqn", "ippo"], exp.profiles["full"], settings, {})}
     assert (runs["single-1Hz"].config.gamma, runs["multi-5Hz"].config.gamma) == (0.95, 0.9)
+    assert (runs["single-1Hz"].config.team_reward, runs["multi-5Hz"].config.team_reward) == (False, True)
+    assert runs["original"].config.reward_alpha == 0.0  # the team's mean, as the multi-agent DQN's sum
     assert (runs["single-1Hz"].trainer.steps_per_update, runs["multi-5Hz"].trainer.steps_per_update) == (4, 6)
     assert (runs["original"].config.lr, runs["updated"].config.lr) == (5e-4, 1e-3)
     assert runs["updated"].world["high_speed_reward"] == 0.1 and runs["single-1Hz"].world["initial_vehicle_count"] == 10
@@ -101,7 +103,7 @@ def test_settings_carry_their_own_learner_options_and_curricula():
     staged = runs["curriculum"].trainer
     worlds = [t.base.cfg for t in staged.trainers]
     assert [w.n_agents for w in worlds] == [1, 4, 4] and [w.collision_reward for w in worlds] == [-5.0, 0.0, -5.0]
-    assert [t.config.reward_alpha for t in staged.trainers] == [1.0, 0.5, 0.5]
+    assert [t.config.reward_alpha for t in staged.trainers] == [0.0, 0.5, 0.5]  # one car: its own is the mean
     assert staged.num_updates == 3 * runs["original"].trainer.num_updates  # each stage PPO's budget
     assert runs["curriculum"].world["n_agents"] == 4 and runs["curriculum"].env.cfg.policy_frequency == 1
     overridden = engine.plan_runs(exp, ["dqn"], exp.profiles["full"], {"dqn": ("single-1Hz",)}, {"dqn": {"gamma": 0.5}})

@@ -419,11 +419,11 @@ def test_declarations_are_checked():
 
 
 def test_confidence_intervals_use_students_t():
-    from jaxmarl_lab.experiment.outputs import ci95, fmt_ci
+    from jaxmarl_lab.experiment.outputs import ci95, fmt
 
     assert ci95([1.0, 2.0, 3.0]) == pytest.approx(4.303 / 3**0.5)  # t(0.975, 2 dof) * s / sqrt(n), s = 1
-    assert ci95([5.0]) != ci95([5.0]) and fmt_ci([5.0]) == "5.00" and fmt_ci([]) == "—"
-    assert fmt_ci([1.0, 2.0, 3.0]) == "2.00 ± 2.48"
+    assert ci95([5.0]) != ci95([5.0]) and fmt([5.0]) == "5.00" and fmt([]) == "—"
+    assert fmt([1.0, 2.0, 3.0]) == "2.00 ± 2.48"
 
 
 def test_publish_copies_a_finished_profile_and_refuses_anything_else(smoke, tmp_path):
@@ -457,7 +457,7 @@ def test_a_cell_table_reads_its_metric_and_lists_every_metric_in_cells_csv():
     assert grids["score"][("udan", "1-4")][(0, 2)] == [20.0, 22.0]
     text = outputs.cell_markdown(surround, rows, surround.profiles["smoke"])
     lower = text.split("## Table V (lower half)")[1]
-    assert "target's episode score" in lower and outputs.fmt_ci([-20.0, -22.0]) in lower and "-36.838" in lower
+    assert "target's episode score" in lower and outputs.fmt([-20.0, -22.0]) in lower and "-36.838" in lower
     assert "Lowest mean at each n_agents" in lower and "Highest mean at each n_agents" in text.split("lower half")[0]
     head, *body = list(csv.reader(io.StringIO(outputs.cells_csv(surround, rows))))
     assert head == ["algo", "train", "seed", "test", "n_agents", "n_obstacles", "return", "adjacent", "target_score",

@@ -43,7 +43,7 @@ def test_the_main_table_and_a_metric_table_read_world_metrics():
     rows = _rows({"V4L": [4.0, 6.0], "V2": [1.0, 2.0]})
     line = outputs.table_rows(EXP, rows)[0]  # per column: ours, paper
     cols = EXP.table.columns
-    assert line[1 + 2 * cols.index("V2")] == outputs.fmt([1.0, 2.0]) == "1.50 ± 0.50"  # conflicts, not the return
+    assert line[1 + 2 * cols.index("V2")] == outputs.fmt([1.0, 2.0]) == "1.50 ± 6.35"  # conflicts, not the return
     assert line[1 + 2 * cols.index("V4L")] == outputs.fmt([4.0, 6.0])
     assert outputs.summary(rows)[("dqn", "V2", TEST)] == [-101.0, -102.0]  # the generalisation table's return
 
@@ -53,9 +53,9 @@ def test_the_main_table_and_a_metric_table_read_world_metrics():
     table = [line for line in text.splitlines() if line.startswith("|")]
     # V2 before V4L (the main table's order), a paper column only beside the model the paper has
     assert table[0] == "|  | per-agent DDQN V2 | paper | per-agent DDQN V4L |"
-    assert table[2] == "| all | 1.50 ± 0.50 | 1.5 | 5.00 ± 1.00 |"
-    assert table[3] == "| over balls | 0.75 ± 0.25 | 0.5 | 2.50 ± 0.50 |"
-    assert table[4] == "| balls in | 15.00 ± 5.00 | 2 | 50.00 ± 10.00 |"
+    assert table[2] == "| all | 1.50 ± 6.35 | 1.5 | 5.00 ± 12.71 |"
+    assert table[3] == "| over balls | 0.75 ± 3.18 | 0.5 | 2.50 ± 6.35 |"
+    assert table[4] == "| balls in | 15.00 ± 63.53 | 2 | 50.00 ± 127.06 |"
 
     body = list(csv.DictReader(io.StringIO(outputs.metrics_csv(CONFLICTS, rows))))
     assert list(body[0]) == ["algo", "train", "seed", "test", "row", "metric", "value"] and len(body) == 4 * 3

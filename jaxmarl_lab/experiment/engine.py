@@ -737,7 +737,7 @@ def _final_return(r: Run) -> float:
 
 
 def _print_tables(exp: Experiment, con: Console, runs: list[Run], results: list[dict], profile: Profile) -> list:
-    main = Table(title=f"{exp.table.title} (ours: mean ± std over {seeds_text(runs, exp)} seeds; paper)")
+    main = Table(title=f"{exp.table.title} (ours: mean ± 95% CI over {seeds_text(runs, exp)} seeds; paper)")
     main.add_column("algorithm")
     for c in exp.table.columns:
         main.add_column(f"trained on {c}", justify="right")
@@ -1021,12 +1021,12 @@ def reevaluate(exp: Experiment, out: Path, profile: str | None = None, episodes:
 
 
 def reevaluation_table(exp: Experiment, rows: list[dict], episodes: int, seed: int) -> Table:
-    """The re-evaluation's table: per run, the table's test and each variant (mean ± std over seeds of the main
+    """The re-evaluation's table: per run, the table's test and each variant (mean ± 95% CI over seeds of the main
     table's metric)."""
     s = summary(rows, exp.table.metric)
     names = [v.name for v in exp.variants if v.test == exp.table.test]
     what = "" if exp.table.metric == "return" else f" of {exp.table.metric}"
-    t = Table(title=f"test {exp.table.test}, {episodes} episodes (seed {seed}): mean ± std over seeds{what}")
+    t = Table(title=f"test {exp.table.test}, {episodes} episodes (seed {seed}): mean ± 95% CI over seeds{what}")
     for c in ("algorithm", "trained on", f"test {exp.table.test}", *names):
         t.add_column(c, justify="right")
     for (algo, train, test), v in s.items():

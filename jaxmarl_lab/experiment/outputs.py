@@ -24,19 +24,11 @@ from jaxmarl_lab.experiment.spec import CellTable, Experiment, MetricTable, Prof
 from jaxmarl_lab.experiment.store import Run
 
 __all__ = ["CURVES_HEAD", "RESULT_COLUMNS", "cell_markdown", "cells_csv", "ci95", "console_rows", "curve_rows",
-           "generalisation_rows", "metric_markdown", "metrics_csv", "plot_cells", "publish", "results_csv",
+           "fmt", "generalisation_rows", "metric_markdown", "metrics_csv", "plot_cells", "publish", "results_csv",
            "seeds_text", "summary", "table_markdown", "table_rows", "variant_rows", "versions", "write_curves"]
 
 RESULT_COLUMNS = ("algo", "train", "seed", "test", "return", "n_max", "episodes")
 CURVES_HEAD = "algo,train,seed,update,episodes,return\n"
-
-
-def fmt(values: Sequence[float] | None) -> str:
-    """``"mean ± std"`` over seeds, two decimals (``—`` for nothing)."""
-    if values is None or len(values) == 0:
-        return "—"
-    v = np.asarray(values, np.float64)
-    return f"{round(float(v.mean()), 2) + 0.0:.2f} ± {v.std():.2f}"  # + 0.0: no "-0.00"
 
 
 def hms(s: float) -> str:
@@ -103,7 +95,7 @@ def paper_text(paper: float | str) -> str:
 
 
 def table_rows(exp: Experiment, results: list[dict]) -> list[list[str]]:
-    """The paper table's rows for markdown: ours (mean ± std over seeds) and the paper's, two cells per column."""
+    """The paper table's rows for markdown: ours (mean ± 95% CI over seeds) and the paper's, two cells per column."""
     return _rows(exp, results, lambda ours, paper: ["", ""] if paper is None else [fmt(ours), paper_text(paper)])
 
 
@@ -162,13 +154,13 @@ def table_markdown(exp: Experiment, runs: list[Run], results: list[dict], profil
     every = generalisation_rows(exp, runs, results, profile.tests)
     na = any("n/a" in row for row in every)
     parts = head + [
-        f"Ours: mean ± std over {seeds_text(done, exp)} seed(s) of the greedy policy's {_label(exp, exp.table)} on "
-        f"{episodes} "
+        f"Ours: mean ± 95% confidence interval (Student's t) over {seeds_text(done, exp)} seed(s) of the greedy "
+        f"policy's {_label(exp, exp.table)} on {episodes} "
         f"test episodes of setting {exp.table.test} (profile `{profile.name}`). {exp.table.caption} — : not run.", "",
         markdown(table_head(exp), table_rows(exp, results)), "",
         *([f"The paper's observations: {' '.join(exp.table.observations)}", ""] if exp.table.observations else []),
         "## Every test setting (same models)", "",
-        *([f"Numbers: the greedy policy's {exp.metric} (mean ± std over seeds).", ""]
+        *([f"Numbers: the greedy policy's {exp.metric} (mean ± 95% CI over seeds).", ""]
           if exp.table.metric != "return" else []),
         *(["n/a: the model's parameter shapes depend on the number of agent slots, so it cannot act on that "
             "world.", ""] if na else []),
@@ -206,7 +198,7 @@ def _metric_columns(exp: Experiment, m: MetricTable, results: list[dict]) -> lis
 
 
 def metric_markdown(exp: Experiment, results: list[dict], profile: Profile) -> str:
-    """The metric tables for ``table.md``: a row per metric, per model ours (mean ± std over seeds) and the
+    """The metric tables for ``table.md``: a row per metric, per model ours (mean ± 95% CI over seeds) and the
     paper's number beside it where the paper has that algorithm and training setting."""
     parts: list[str] = []
     for m in exp.metric_tables:
@@ -224,8 +216,9 @@ def metric_markdown(exp: Experiment, results: list[dict], profile: Profile) -> s
                     body[i].append(paper_text(paper[i]) if i < len(paper) else "—")
         seeds = sorted({len(v) for k, v in summary(results).items() if k[2] == m.test and k[:2] in models})
         parts += ["", f"## {m.title}", "",
-                  f"Ours: mean ± std over {'/'.join(map(str, seeds))} seed(s) of each row's episode sum under the "
-                  f"greedy policy, over the test {m.test}'s episodes (profile `{profile.name}`). {m.caption} "
+                  f"Ours: mean ± 95% confidence interval (Student's t) over {'/'.join(map(str, seeds))} seed(s) of "
+                  f"each row's episode sum under the greedy policy, over the test {m.test}'s episodes (profile "
+                  f"`{profile.name}`). {m.caption} "
                   f"— : not reported.", "", markdown(head, body), ""]
         if m.observations:
             parts += [f"The paper's observations: {' '.join(m.observations)}", ""]
@@ -268,11 +261,11 @@ def ci95(values: Sequence[float]) -> float:
     return float(_T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / np.sqrt(len(v)))
 
 
-def fmt_ci(values: Sequence[float] | None) -> str:
-    """``"mean ± 95% CI"`` over seeds, two decimals (``—`` for nothing, no ± for one seed)."""
+def fmt(values: Sequence[float] | None) -> str:
+    """``"mean ± 95% CI"`` over seeds (every table's cells), two decimals (``—`` for nothing, no ± for one seed)."""
     if values is None or len(values) == 0:
         return "—"
-    mean = round(float(np.mean(values)), 2) + 0.0
+    mean = round(float(np.mean(values)), 2) + 0.0  # + 0.0: no "-0.00"
     return f"{mean:.2f}" if len(values) < 2 else f"{mean:.2f} ± {ci95(values):.2f}"
 
 
@@ -347,7 +340,7 @@ def cell_markdown(exp: Experiment, cells: list[dict], profile: Profile) -> str:
             for r in rows:
                 line = [str(r)]
                 for col in cols:
-                    line.append(fmt_ci(g.get((r, col))))
+                    line.append(fmt(g.get((r, col))))
                     if paper:
                         line.append(paper_text(paper[(r, col)]) if (r, col) in paper else "—")
                 body.append(line)
@@ -357,7 +350,7 @@ def cell_markdown(exp: Experiment, cells: list[dict], profile: Profile) -> str:
         for (algo, train), g in sorted(grids.items(), key=lambda kv: exp.algo_names.index(kv[0][0])):
             by = _by_column(g, cols)
             means = [float(np.mean(by[col])) for col in cols if col in by]
-            body.append([exp.label(algo), train] + [fmt_ci(by.get(col)) for col in cols]
+            body.append([exp.label(algo), train] + [fmt(by.get(col)) for col in cols]
                         + [f"{max(means) - min(means):.2f}" if means else "—"])
             if c.paper.get(algo):
                 pm = {col: np.mean([v for (r, cc), v in c.paper[algo].items() if cc == col]) for col in cols}

@@ -24,11 +24,14 @@ b. JaxMARL's own ``baselines/QLearning/qmix_rnn.py`` (from a checkout given with
    512 greedy episodes at the end. Things JaxMARL's config uses that our config space
    lacks are listed in the results. ``--seeds`` (default 2): JaxMARL vmaps them on one
    device, ours shards them over the host devices; with more than one seed the runner gives
-   JaxMARL's orthogonal init a LAPACK-free QR (a batched LAPACK QR deadlocks XLA:CPU here).
+   JaxMARL's orthogonal init a LAPACK-free QR (a batched LAPACK QR deadlocks XLA:CPU here);
+c. JaxMARL's ``qmix_rnn.py`` again, unmodified, on our pursuit (4 wolves, 20 x 20, 26-step
+   episodes) through :mod:`envs_jax.adapters.as_jaxmarl` (the runner points the script's ``make``
+   at the bridge), beside our QMIX-GRU with the same mapped hyperparameters on the same world.
 
 Results go to ``benchmarks/results/train.json`` (written atomically, with the load average
-before and after each part-b run). ``--skip-a`` / ``--skip-b`` run one part and keep the other
-part's last results (``kept_from_previous_run``: the machine state they were measured in).
+before and after each part-b and part-c run). ``--skip-a`` / ``--skip-b`` / ``--skip-c`` leave a
+part out and keep its last results (``kept_from_previous_run``: the machine state they were measured in).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -106,6 +110,12 @@ from omegaconf import OmegaConf
 
 import qmix_rnn
 
+world = json.loads(os.environ.get("ENVS_JAX_WORLD", "null"))
+if world is not None:  # part c: the script's own make() builds our world through the JaxMARL bridge
+    from envs_jax.adapters.as_jaxmarl import multi_agent_env
+
+    qmix_rnn.make = lambda name, **kw: multi_agent_env(world["name"], **{**world["kwargs"], **kw})
+
 with initialize_config_dir(config_dir=os.path.join(repo, "baselines", "QLearning", "config"), version_base=None):
     cfg = compose(config_name="config", overrides=overrides)
 config = OmegaConf.to_container(cfg)
@@ -147,7 +157,9 @@ for s, i in enumerate(idx):
     train_ret.append(float(rew[s][:, take].sum(-1).mean()))
 greedy = None
 if test_state is not None:
-    greedy = np.asarray(jax.device_get(test_state["returned_episode_returns"])).reshape(-1).tolist()
+    greedy = np.asarray(jax.device_get(test_state["returned_episode_returns"]))
+    # MPELogWrapper reports the agents' summed return, LogWrapper (our worlds) each agent's: times the agents
+    greedy = (greedy.reshape(-1) * (1 if world is None else env.num_agents)).tolist()
 res = {"config": {k: v for k, v in config.items() if k != "alg"}, "compile_s": compile_s, "run_s": run_s,
        "cpu_s": cpu_s, "num_updates": n_updates, "steps_per_update": config["NUM_STEPS"] * config["NUM_ENVS"],
        "num_seeds": int(config["NUM_SEEDS"]), "last_updates": last, "final_train_return": train_ret,
@@ -206,11 +218,17 @@ def mapped_config(jm: dict, total: int) -> tuple[ValueConfig, list[str]]:
     return cfg, gaps
 
 
-def run_jaxmarl(repo: Path, total: int, seeds: int) -> dict:
-    """JaxMARL's qmix_rnn.py with ql_rnn_mpe and TOTAL_TIMESTEPS=total, as a subprocess; its timings and returns."""
-    overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={common.MPE}", "WANDB_MODE=disabled",
+def run_jaxmarl(repo: Path, total: int, seeds: int, world: dict | None = None) -> dict:
+    """JaxMARL's qmix_rnn.py with ql_rnn_mpe and TOTAL_TIMESTEPS=total, as a subprocess; its timings and returns.
+    With ``world`` (``{"name", "kwargs"}``), on that world of ours through :mod:`envs_jax.adapters.as_jaxmarl`."""
+    env_name = common.MPE if world is None else f"envs_jax_{world['name']}"
+    overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={env_name}", "WANDB_MODE=disabled",
                  f"NUM_SEEDS={seeds}", "SEED=0"]
-    return common.run_jaxmarl_script(_JAXMARL_RUNNER, "qmix_rnn.py", repo, [], overrides, common.LAST)
+    os.environ["ENVS_JAX_WORLD"] = json.dumps(world)
+    try:
+        return common.run_jaxmarl_script(_JAXMARL_RUNNER, "qmix_rnn.py", repo, [], overrides, common.LAST)
+    finally:
+        del os.environ["ENVS_JAX_WORLD"]
 
 
 def run_ours(cfg: ValueConfig, seeds: int) -> dict:
@@ -218,6 +236,40 @@ def run_ours(cfg: ValueConfig, seeds: int) -> dict:
     r = common.run_on_mpe(make_train, cfg, seeds, 1, "QMIX")
     del r["runs"]  # one run: train.json has never carried the list
     return r
+
+
+# ------------------------------------------------------------------------------------------ part c: JaxMARL on ours
+
+# four wolves on a 20 x 20 map, every slot active, 26-step episodes (JaxMARL's ql_rnn_mpe rollout: one episode)
+PURSUIT_VS = {"map_size": 20, "n_wolves": 4, "n_max": 4, "max_steps": 26}
+
+
+def part_c(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
+    """JaxMARL's qmix_rnn.py on our pursuit through the JaxMARL bridge beside our QMIX-GRU on the same world."""
+    skipped = common.jaxmarl_missing(con)
+    if skipped is not None:
+        return skipped
+    repo = common.usable_repo(con, repo, "QLearning/qmix_rnn.py", "ql_rnn_mpe")
+    alg = jaxmarl_alg_config(repo) if repo is not None else None
+    if alg is None:
+        return {"skipped": "part c needs --jaxmarl-repo: it runs JaxMARL's script"}
+    cfg, gaps = mapped_config(alg, total)
+    world = {"name": "pursuit", "kwargs": PURSUIT_VS}
+    out: dict[str, Any] = {
+        "env": f"envs_jax pursuit {PURSUIT_VS}", "total_timesteps": total, "seeds": seeds,
+        "jaxmarl_version": common.jaxmarl_version(), "jaxmarl_repo": str(repo), "jaxmarl_alg_config": alg,
+        "not_mapped": [
+            "the mixer's state: JaxMARL's CTRolloutManager concatenates the agents' observations; pursuit has no "
+            "global state, so our QMIX mixes on the masked mean of the agents' observations",
+            "early ends: an episode that ends before 26 steps (every sheep caught) is reset inside JaxMARL's rollout, "
+            "so its rollout return can span two episodes; ours counts episodes", *gaps],
+        "metric": "team return (sum over the 4 wolves of their episode returns): training episodes of the last "
+                  f"{common.LAST:.0%} of updates, and {common.GREEDY_EPISODES} greedy episodes at the end"}
+    common.compare(con, out, (f"qmix_rnn.py on multi_agent_env('pursuit'), {total:,} env-steps, {seeds} seed(s)",
+                              lambda: with_load(lambda: run_jaxmarl(repo, total, seeds, world))),
+                   ("QMIX-GRU on the same pursuit", lambda: with_load(lambda: common.run_learner(
+                       make_train, cfg, envs_jax.make("pursuit", **PURSUIT_VS), seeds, 1, "QMIX"))))
+    return out
 
 
 def with_load(run: Any) -> dict:
@@ -266,8 +318,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=None, help="part a: timed chunks (default 2, quick 1)")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="part b: env-steps of each run (default 1,000,000, quick 208,000)")
+    p.add_argument("--skip-c", action="store_true", help="no part c (JaxMARL's script on our pursuit)")
     common.add_part_args(p)
     args = p.parse_args(argv)
+    args.skip_more = {"jaxmarl_on_pursuit": args.skip_c}
     return common.bench_main(args, time_learner, "bench-train", common.memory_note("learner", "chunk"), RESULTS, _parts)
 
 
@@ -291,6 +345,11 @@ def _parts(con: Console, results: dict, args: Any) -> None:
         b = results["vs_jaxmarl"] = part_b(con, args.jaxmarl_repo, total, args.seeds)
         if "ours" in b:
             common.print_vs(con, b, "QMIX-GRU", total, args.seeds, "ValueConfig", greedy_diff=False)
+    if not args.skip_c:
+        c = results["jaxmarl_on_pursuit"] = part_c(con, args.jaxmarl_repo, total, args.seeds)
+        if "ours" in c:
+            con.print(common.vs_table(f"QMIX-GRU on our pursuit {PURSUIT_VS}, JaxMARL's script through the bridge, "
+                                      f"{total:,} env-steps x {args.seeds} seed(s)", c, greedy_diff=False))
 
 
 if __name__ == "__main__":

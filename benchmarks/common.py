@@ -164,7 +164,8 @@ def bench_main(args: Any, child: Callable[..., dict], title: str, note: str, pat
     r = serve_child(args, child)
     if r is not None:
         return r
-    con, results = start(title, note, path, {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b})
+    skipped = {"pursuit": args.skip_a, "vs_jaxmarl": args.skip_b, **getattr(args, "skip_more", {})}
+    con, results = start(title, note, path, skipped)
     parts(con, results, args)
     results["load_average_end"] = os.getloadavg()
     write_json(path, results)
@@ -220,14 +221,21 @@ def time_trainer(trainer: Any, seeds: int, chunk: int, repeats: int) -> tuple[di
 
 def run_on_mpe(make_train: Callable[[Any, Any], Any], cfg: Any, seeds: int, repeats: int, what: str) -> dict:
     """``make_train(cfg, JaxMARLEnv(MPE))``'s whole run of every seed in one jitted call, the fastest of ``repeats``."""
+    from envs_jax.adapters import JaxMARLEnv
+
+    return run_learner(make_train, cfg, JaxMARLEnv(MPE), seeds, repeats, what)
+
+
+def run_learner(make_train: Callable[[Any, Any], Any], cfg: Any, env: Any, seeds: int, repeats: int,
+                what: str) -> dict:
+    """``make_train(cfg, env)``'s whole run of every seed in one jitted call, the fastest of ``repeats``; returns
+    as team returns (the per-agent mean times ``n_max``: every slot active, as in MPE and part c's pursuit)."""
     import jax
     import numpy as np
 
-    from envs_jax.adapters import JaxMARLEnv
     from jaxmarl_lab.runner import seed_jit, seed_mesh, shard_seeds
     from jaxmarl_lab.sweep import seed_keys
 
-    env = JaxMARLEnv(MPE)
     trainer = make_train(cfg, env)
     with warnings.catch_warnings():  # a seed count that does not divide runs unsharded, as JaxMARL's does
         warnings.simplefilter("ignore")

@@ -1,5 +1,5 @@
-"""``python -m jaxmarl_lab``: ``train``/``eval`` (see jaxmarl_lab.cli), ``exp`` (jaxmarl_lab.experiment.cli)
-and ``results`` (jaxmarl_lab.results, without importing jax)."""
+"""``python -m jaxmarl_lab``: ``train``/``eval`` (see jaxmarl_lab.cli), ``exp`` (jaxmarl_lab.experiment.cli),
+``results`` (jaxmarl_lab.results, without importing jax) and ``docs`` (jaxmarl_lab.docs: write docs/)."""
 
 import sys
 
@@ -12,6 +12,10 @@ elif sys.argv[1:2] == ["results"]:
     from jaxmarl_lab.results import main
 
     main(sys.argv[2:])
+elif sys.argv[1:2] == ["docs"]:
+    from jaxmarl_lab.docs import main
+
+    sys.exit(main(sys.argv[2:]))
 else:
     import os
 

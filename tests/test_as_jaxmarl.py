@@ -48,6 +48,7 @@ def test_the_dict_per_agent_api_and_its_auto_reset():
             assert [bool(dones[a]) for a in env.agents] == (~np.asarray(world.observe(state).active)).tolist()
     assert all(bool(dones[a]) for a in env.agents) and int(state.world.t) == 0  # the step returned a fresh episode
     assert set(infos) == set(world.info_spec())
+    assert all(v.shape == (env.num_agents,) for v in infos.values())  # JaxMARL's per-agent shape
 
 
 def test_a_mixed_action_spec_is_refused():

@@ -20,7 +20,8 @@ How our protocol maps onto JaxMARL's dict-per-agent one:
 * ``step(key, state, actions, reset_state=None)`` is JaxMARL's: it splits ``key`` into the step's key
   and the reset's, runs ``step_env`` and, where ``dones["__all__"]``, returns the reset episode (or
   ``reset_state``) instead;
-* ``infos``: the world's per-step metrics.
+* ``infos``: the world's per-step metrics as ``[num_agents]`` arrays (a scalar repeated per agent), the
+  shape JaxMARL's ``LogWrapper`` and baselines mask with ``infos["returned_episode"]``.
 
 With ``jaxmarl`` installed (the ``bench`` extra) the class subclasses ``jaxmarl.environments.MultiAgentEnv``
 and its spaces are JaxMARL's, so JaxMARL's wrappers (``LogWrapper``, ``CTRolloutManager``) take it.
@@ -111,7 +112,7 @@ class JaxMARLWorld(_BASE):  # type: ignore[misc, valid-type]
         if not isinstance(spec, Discrete | Box):
             raise ValueError(f"JaxMARL's agents take one Discrete or Box action, but {world.name}'s action spec is "
                              f"{spec!r}")
-        self.world, self.flatten, self.name = world, flatten, world.name
+        self.world, self.flatten = world, flatten
         discrete, box = _SPACES
         scale = float(world.obs_scale)
         low, high = (0.0, 255.0 * scale) if jnp.issubdtype(world.obs_dtype, jnp.integer) else (-np.inf, np.inf)
@@ -119,6 +120,10 @@ class JaxMARLWorld(_BASE):  # type: ignore[misc, valid-type]
         act = discrete(spec.n) if isinstance(spec, Discrete) else box(spec.low, spec.high, spec.shape)
         self.observation_spaces = {a: box(low, high, shape) for a in self.agents}
         self.action_spaces = {a: act for a in self.agents}
+
+    @property
+    def name(self) -> str:
+        return self.world.name
 
     @property
     def agent_classes(self) -> dict[str, list[str]]:
@@ -135,7 +140,7 @@ class JaxMARLWorld(_BASE):  # type: ignore[misc, valid-type]
         state, ts = self.world.step(key, state, acts)
         rewards = {a: ts.reward[i] for i, a in enumerate(self.agents)}
         dones = {a: ~ts.active[i] | ts.done for i, a in enumerate(self.agents)}
-        return self._obs(ts), state, rewards, {**dones, "__all__": ts.done}, dict(ts.info)
+        return self._obs(ts), state, rewards, {**dones, "__all__": ts.done}, self._infos(ts.info)
 
     def get_obs(self, state: Any) -> dict:
         return self._obs(self.world.observe(state))
@@ -145,6 +150,18 @@ class JaxMARLWorld(_BASE):  # type: ignore[misc, valid-type]
         return {a: mask[i] for i, a in enumerate(self.agents)}
 
     # --- helpers ---------------------------------------------------------------------
+    def _infos(self, info: dict) -> dict:
+        """The world's metrics as ``[num_agents]`` arrays (scalars repeated; per-slot ones kept; others left out)."""
+        n = self.num_agents
+        out = {}
+        for k, v in info.items():
+            v = jnp.asarray(v) if not isinstance(v, dict) else None
+            if v is not None and v.ndim == 0:
+                out[k] = jnp.broadcast_to(v, (n,))
+            elif v is not None and v.shape == (n,):
+                out[k] = v
+        return out
+
     def _obs(self, view: Any) -> dict:
         obs = view.obs.astype(jnp.float32) * self.world.obs_scale
         if self.flatten:

@@ -61,8 +61,10 @@ def test_the_readme_has_python_blocks():
 
 @pytest.mark.parametrize("code", [c for _, c in BLOCKS], ids=[w for w, _ in BLOCKS])
 def test_every_python_block_runs(code, tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "MPLBACKEND": "Agg",
-           "PYTHONPATH": str(ROOT)}
+    flags = os.environ.get("XLA_FLAGS", "")  # the suite's compile-speed flags (conftest.py), and two host devices
+    if "xla_force_host_platform_device_count" not in flags:
+        flags += " --xla_force_host_platform_device_count=2"
+    env = {**os.environ, "XLA_FLAGS": flags.strip(), "MPLBACKEND": "Agg", "PYTHONPATH": str(ROOT)}
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -72,17 +72,18 @@ class BraxWorld(BraxBase):
         world_state, ts = self.world.reset(k_reset)
         metrics = self._metrics(ts.info)
         return State(pipeline_state=world_state, obs=self._obs(ts), reward=jnp.zeros((), jnp.float32),
-                     done=jnp.zeros((), jnp.float32), metrics=metrics, info={"rng": k_steps, "active": ts.active})
+                     done=jnp.zeros((), jnp.float32), metrics=metrics, info={"rng": k_steps})
 
     def step(self, state: State, action: jax.Array) -> State:
         rng, key = jax.random.split(state.info["rng"])
         unit = (jnp.clip(action.astype(jnp.float32), -1.0, 1.0) + 1.0) / 2.0
         actions = (self.box.low + unit * (self.box.high - self.box.low)).reshape(self.world.n_max, *self.box.shape)
         world_state, ts = self.world.step(key, state.pipeline_state, actions)
-        reward = agent_mean(ts.reward, state.info["active"])  # the agents that acted
+        acted = state.obs[-self.world.n_max:] > 0.5  # the active flags the agents saw (brax resets obs too)
+        reward = agent_mean(ts.reward, acted)
         return state.replace(pipeline_state=world_state, obs=self._obs(ts), reward=reward,
                              done=ts.done.astype(jnp.float32), metrics={**state.metrics, **self._metrics(ts.info)},
-                             info={**state.info, "rng": rng, "active": ts.active})
+                             info={**state.info, "rng": rng})
 
     @property
     def observation_size(self) -> int:

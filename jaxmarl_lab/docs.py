@@ -96,6 +96,7 @@ def _facts(env: Env) -> list[str]:
         ("global state", "none" if env.state_shape is None else str(tuple(env.state_shape))),
         ("time limit (`max_steps`)", str(env.max_steps)),
         ("episodes can end early", "yes" if env.ends_early else "no"),
+        ("per-step metrics (`info`)", ", ".join(f"`{k}`" for k in env.info_spec()) or "none"),
     ]
     return ["| | |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows)]
 

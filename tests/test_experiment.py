@@ -487,8 +487,19 @@ def test_a_test_of_the_runs_own_world_plays_each_training_setting():
     assert all(engine.test_world(hole, r, smoke, "own view").cfg.map_size == 8 for r in runs)  # the profile's world
     # each setting's own world gets its own evaluation program (one program for both would play V2's view)
     assert len({engine._job_key(hole, r, "own view") for r in runs}) == 2
-    assert engine._job_key(EXP, engine.plan_runs(EXP, ["qmix"], SMOKE, None, {"qmix": {}})[0], SMOKE.tests[0])[3:] \
+    assert engine._job_key(EXP, engine.plan_runs(EXP, ["qmix"], SMOKE, None, {"qmix": {}})[0], SMOKE.tests[0])[4:] \
         == (SMOKE.tests[0], json.dumps(dict(EXP.test(SMOKE.tests[0]).world), sort_keys=True, default=str))
+
+
+def test_settings_with_their_own_networks_get_their_own_evaluation_programs():
+    inter = registry.get("intersection")
+    full = inter.profiles["full"]
+    runs = {r.train: r for r in engine.plan_runs(inter, ["ippo"], full, None, {"ippo": {}})}
+    assert runs["bigger"].config.torso != runs["random"].config.torso
+    # the same test world (four cars, 5 Hz), other networks: one program for both would be called with the
+    # other's parameter tree
+    assert engine._job_key(inter, runs["bigger"], "4-agent world") != engine._job_key(inter, runs["random"],
+                                                                                       "4-agent world")
 
 
 def test_episode_curves_carry_the_last_update_with_an_ended_episode_forward():

@@ -393,11 +393,14 @@ def _shape_skip(r: Run, test: str, env: Any) -> dict:
 
 
 def _job_key(exp: Experiment, r: Run, test: str) -> tuple:
-    """What an evaluation program depends on: the algorithm, the training world's slots and observations, the
-    test and the test world's overrides (a test of the run's ``own`` world differs per training setting)."""
+    """What an evaluation program depends on: the algorithm and its learner options (a setting's own options,
+    ``setting_learner``, may change its networks), the training world's slots and observations, the test and
+    the test world's overrides (a test of the run's ``own`` world differs per training setting)."""
     spec = exp.test(test)
     world = {**(r.world if spec.own else {}), **spec.world}
-    return r.algo, r.env.n_max, tuple(r.env.obs_shape), test, json.dumps(world, sort_keys=True, default=str)
+    config = json.dumps(dataclasses.asdict(r.config), sort_keys=True, default=str) if r.config is not None else ""
+    return (r.algo, config, r.env.n_max, tuple(r.env.obs_shape), test,
+            json.dumps(world, sort_keys=True, default=str))
 
 
 def _eval_jobs(exp: Experiment, runs: list[Run], profile: Profile, episodes: int,
@@ -418,7 +421,7 @@ def _eval_jobs(exp: Experiment, runs: list[Run], profile: Profile, episodes: int
             groups[k][2].append(r)
     order = exp.algo_names[::-1]  # the paper's method last in the table, first to compile: usually the longest
     for key, (env, trainer, members) in sorted(groups.items(), key=lambda g: order.index(g[0][0])):
-        algo, test = key[0], key[3]
+        algo, test = key[0], key[4]
         if trainer is None:
             for r in members:
                 r.skipped.append(_shape_skip(r, test, env))

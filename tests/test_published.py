@@ -68,3 +68,30 @@ def test_the_readmes_hole_table_is_the_published_one():
     row = _cells(next(ln for ln in table if ln.startswith("| per-agent DDQN |")))
     published = {h.split(":")[0]: v for h, v in zip(head, row, strict=True) if h.endswith(": ours") and v != "—"}
     assert readme == published and sorted(readme) == ["V2", "V4"]
+
+
+def _metric_table(folder: str, title: str) -> dict[str, dict[str, str]]:
+    """``{model column: {row label: cell}}`` of the metric table titled ``title`` in a published ``table.md``
+    (the paper's columns left out)."""
+    text = (ROOT / "experiments" / "published" / folder / "table.md").read_text()
+    section = text.split(f"## {title}", 1)[1]
+    rows = [_cells(ln) for ln in section.splitlines() if ln.startswith("|")]
+    head, body = rows[0], rows[2:]
+    out: dict[str, dict[str, str]] = {}
+    for j, h in enumerate(head):
+        if j and h != "paper":
+            out[h] = {r[0]: r[j] for r in body}
+    return out
+
+
+def test_the_readmes_table_4_is_the_published_one():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("| full profile (5 seeds, 100 test episodes) |"))
+    published = _metric_table("intersection", "Table 4: success rate and agents reaching their goal per episode")
+    readme = {}
+    for ln in lines[start + 2:]:
+        if not ln.startswith("|"):
+            break
+        cells = _cells(ln)
+        readme[cells[0]] = {"success rate": cells[1], "agents at goal": cells[3]}
+    assert readme == published and len(readme) == 9

@@ -1,9 +1,10 @@
 """The README's tables of published full profiles come from the committed files: every number of its Tables V and
-VI table (score per agent count) and of its hole table (greedy score per view) is the one in
-``experiments/published/<experiment>/table.md``."""
+VI table (score per agent count), of its hole table (greedy score per view) and of its Table 4 (success rate and
+agents at goal per intersection model) is the one in ``experiments/published/<experiment>/table.md``."""
 
 from __future__ import annotations
 
+import itertools
 import re
 from pathlib import Path
 
@@ -74,8 +75,9 @@ def _metric_table(folder: str, title: str) -> dict[str, dict[str, str]]:
     """``{model column: {row label: cell}}`` of the metric table titled ``title`` in a published ``table.md``
     (the paper's columns left out)."""
     text = (ROOT / "experiments" / "published" / folder / "table.md").read_text()
-    section = text.split(f"## {title}", 1)[1]
-    rows = [_cells(ln) for ln in section.splitlines() if ln.startswith("|")]
+    lines = text.split(f"## {title}", 1)[1].splitlines()
+    first = next(i for i, ln in enumerate(lines) if ln.startswith("|"))
+    rows = [_cells(ln) for ln in itertools.takewhile(lambda ln: ln.startswith("|"), lines[first:])]
     head, body = rows[0], rows[2:]
     out: dict[str, dict[str, str]] = {}
     for j, h in enumerate(head):

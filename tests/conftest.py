@@ -50,11 +50,11 @@ from envs_jax.grid import Bodies, Grid  # noqa: E402
 
 # The files whose tests take longest (``--durations`` on 2 cores) are collected first: xdist's ``loadfile``
 # hands files out in collection order, so a long file that came last would leave the other worker idle.
-_LONGEST_FIRST = ("test_experiment.py", "test_docs.py", "test_udan.py", "test_cli.py", "test_curriculum.py",
-                  "test_value.py", "test_coma.py", "test_ppo.py", "test_action_heads.py", "test_contract.py",
+_LONGEST_FIRST = ("test_experiment.py", "test_udan.py", "test_cli.py", "test_curriculum.py", "test_value.py",
+                  "test_coma.py", "test_ppo.py", "test_action_heads.py", "test_contract.py",
                   "test_learner_contract.py", "test_declarations.py", "test_intersection_parity.py",
-                  "test_intersection.py", "test_multidevice.py", "test_distributed.py", "test_pettingzoo.py",
-                  "test_metric_tables.py", "test_takeout.py")
+                  "test_intersection.py", "test_docs.py", "test_multidevice.py", "test_distributed.py",
+                  "test_pettingzoo.py", "test_metric_tables.py", "test_takeout.py")
 
 
 def pytest_collection_modifyitems(config, items) -> None:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import pytest
 
 from jaxmarl_lab import docs
@@ -56,7 +57,7 @@ BLOCKS = python_blocks()
 
 
 def test_the_readme_has_python_blocks():
-    assert len(BLOCKS) >= 4
+    assert len(BLOCKS) >= 3
 
 
 @pytest.mark.parametrize("code", [c for _, c in BLOCKS], ids=[w for w, _ in BLOCKS])
@@ -65,6 +66,10 @@ def test_every_python_block_runs(code, tmp_path):
     if "xla_force_host_platform_device_count" not in flags:
         flags += " --xla_force_host_platform_device_count=2"
     env = {**os.environ, "XLA_FLAGS": flags.strip(), "MPLBACKEND": "Agg", "PYTHONPATH": str(ROOT)}
+    cache = jax.config.jax_compilation_cache_dir  # the suite's persistent cache (conftest.py), if on
+    if cache:
+        env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import envs_jax
-from envs_jax.core import Env, spec_leaves
+from envs_jax.core import Env
 from jaxmarl_lab.config import PRESETS
-from jaxmarl_lab.learners import _FAMILIES, config_class, family
+from jaxmarl_lab.learners import algorithms, config_class, family
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -76,8 +76,17 @@ def _spec_text(env: Env) -> str:
     spec = env.action_spec
     if isinstance(spec, dict):
         return "{" + ", ".join(f"{k!r}: {v!r}" for k, v in spec.items()) + "}"
-    spec_leaves(spec)
     return repr(spec)
+
+
+def _doc(module_name: str) -> str:
+    """A module's docstring as markdown."""
+    return markdown(inspect.cleandoc(import_module(module_name).__doc__ or ""))
+
+
+def _algos(fam: str) -> list[str]:
+    """The algorithms of the learner family ``fam``."""
+    return [a for a in algorithms() if family(a) == fam]
 
 
 def _facts(env: Env) -> list[str]:
@@ -124,16 +133,15 @@ def _experiment_section(exp: Any) -> list[str]:
     return out
 
 
-def world_page(name: str, experiments: dict[str, Any]) -> str:
-    """The page of the registered world ``name``."""
-    env = envs_jax.make(name)
-    module = import_module(type(env).__module__)
-    doc = markdown(inspect.cleandoc(module.__doc__ or ""))
+def world_page(name: str, env: Env, experiments: dict[str, Any]) -> str:
+    """The page of the registered world ``name`` (``env``: it with its defaults)."""
+    module = type(env).__module__
+    doc = _doc(module)
     rules = doc.split("\n", 1)[1].strip() if "\n" in doc else ""
     cfg = type(env.cfg)
     parts = [HEADER, "", f"# `{name}`", "", doc.splitlines()[0], "",
              f"`envs_jax.make({name!r}, **options)` builds it (`{type(env).__name__}` in "
-             f"`{module.__name__.replace('.', '/')}.py`); `envs_jax.make({name!r}, **{type(env).small!r})` is "
+             f"`{module.replace('.', '/')}.py`); `envs_jax.make({name!r}, **{type(env).small!r})` is "
              "the small version the tests and smoke runs use.", "",
              "## Spaces (the defaults)", "", *_facts(env), "",
              "## Rules", "", rules, "",
@@ -148,43 +156,42 @@ def world_page(name: str, experiments: dict[str, Any]) -> str:
 
 def learner_page(fam: str) -> str:
     """The page of the learner family ``fam`` (``value``, ``ppo``, ``coma``, ``udan``)."""
-    algos = [a for a in _FAMILIES if family(a) == fam]
+    algos = _algos(fam)
     cls = config_class(algos[0])
-    module = import_module(_FAMILIES[algos[0]][0])
-    doc = markdown(inspect.cleandoc(module.__doc__ or ""))
+    module = cls.__module__  # the family's module holds its config
+    doc = _doc(module)
     presets = sorted(w for w, by in PRESETS.items() if fam in by)
     parts = [HEADER, "", f"# The `{fam}` learners: {', '.join(f'`{a}`' for a in algos)}", "",
-             f"`make_train({cls.__name__}(algo=...), env)` (`{module.__name__.replace('.', '/')}.py`); "
+             f"`make_train({cls.__name__}(algo=...), env)` (`{module.replace('.', '/')}.py`); "
              f"`learner_config(world, algo, overrides)` starts from the world's preset "
              f"(`jaxmarl_lab/config.py`; presets for {', '.join(f'`{w}`' for w in presets) or 'no world'}).", "",
              *doc.splitlines(), "", f"## Options (`{cls.__name__}`)", "", *options_table(cls), ""]
     return "\n".join(parts).rstrip() + "\n"
 
 
-def index_page(worlds: list[str], families: list[str]) -> str:
+def index_page(worlds: dict[str, Env], families: list[str]) -> str:
     lines = [HEADER, "", "# jaxmarl_lab documentation", "",
              "The project's front door is the [README](../README.md); these pages give every world and learner "
              "family in full.", "", "## Worlds", "", "| world | agent slots | actions | what it is |",
              "|---|---|---|---|"]
-    for name in worlds:
-        env = envs_jax.make(name)
-        summary = inspect.cleandoc(import_module(type(env).__module__).__doc__ or "").splitlines()[0]
+    for name, env in worlds.items():
+        summary = _doc(type(env).__module__).splitlines()[0]
         lines.append(f"| [`{name}`](worlds/{name}.md) | {env.n_max} | `{_spec_text(env)}` | "
                      f"{summary.replace('|', '/')} |")
     lines += ["", "## Learners", ""]
     for fam in families:
-        algos = ", ".join(f"`{a}`" for a in _FAMILIES if family(a) == fam)
+        algos = ", ".join(f"`{a}`" for a in _algos(fam))
         lines.append(f"* [`{fam}`](learners/{fam}.md): {algos}")
     return "\n".join(lines) + "\n"
 
 
 def pages() -> dict[str, str]:
     """``{path under docs/: text}`` of every page."""
-    worlds = envs_jax.list_envs()
-    families = list(dict.fromkeys(family(a) for a in _FAMILIES))
+    worlds = {w: envs_jax.make(w) for w in envs_jax.list_envs()}
+    families = list(dict.fromkeys(family(a) for a in algorithms()))
     experiments = _experiments()
     out = {"README.md": index_page(worlds, families)}
-    out.update({f"worlds/{w}.md": world_page(w, experiments) for w in worlds})
+    out.update({f"worlds/{w}.md": world_page(w, env, experiments) for w, env in worlds.items()})
     out.update({f"learners/{f}.md": learner_page(f) for f in families})
     return out
 

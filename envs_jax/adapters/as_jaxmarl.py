@@ -155,11 +155,11 @@ class JaxMARLWorld(_BASE):  # type: ignore[misc, valid-type]
         n = self.num_agents
         out = {}
         for k, v in info.items():
-            v = jnp.asarray(v) if not isinstance(v, dict) else None
-            if v is not None and v.ndim == 0:
+            if isinstance(v, dict):  # nested metrics have no per-agent form
+                continue
+            v = jnp.asarray(v)
+            if v.ndim == 0 or v.shape == (n,):
                 out[k] = jnp.broadcast_to(v, (n,))
-            elif v is not None and v.shape == (n,):
-                out[k] = v
         return out
 
     def _obs(self, view: Any) -> dict:

@@ -411,17 +411,17 @@ def _eval_jobs(exp: Experiment, runs: list[Run], profile: Profile, episodes: int
     can be saved). Tests its parameters cannot act on go to ``skipped``.
     """
     jobs: dict[tuple, dict] = {}
-    groups: dict[tuple, tuple[Any, Any, list[Run]]] = {}  # key -> (test world, trainer, runs)
+    groups: dict[tuple, tuple[str, Any, Any, list[Run]]] = {}  # key -> (test, test world, trainer, runs)
     for r in (r for r in runs if r.status == "planned"):
         keys = {test: _job_key(exp, r, test) for test in profile.tests}
         missing = [k for k in keys.values() if k not in groups]
         for test, env, trainer in (eval_targets(exp, r, profile) if missing else ()):
-            groups.setdefault(keys[test], (env, trainer, []))
+            groups.setdefault(keys[test], (test, env, trainer, []))
         for k in keys.values():
-            groups[k][2].append(r)
+            groups[k][3].append(r)
     order = exp.algo_names[::-1]  # the paper's method last in the table, first to compile: usually the longest
-    for key, (env, trainer, members) in sorted(groups.items(), key=lambda g: order.index(g[0][0])):
-        algo, test = key[0], key[4]
+    for key, (test, env, trainer, members) in sorted(groups.items(), key=lambda g: order.index(g[0][0])):
+        algo = members[0].algo
         if trainer is None:
             for r in members:
                 r.skipped.append(_shape_skip(r, test, env))

@@ -241,7 +241,8 @@ def run_ours(cfg: ValueConfig, seeds: int) -> dict:
 # ------------------------------------------------------------------------------------------ part c: JaxMARL on ours
 
 # four wolves on a 20 x 20 map, every slot active, 26-step episodes (JaxMARL's ql_rnn_mpe rollout: one episode)
-PURSUIT_VS = {"map_size": 20, "n_wolves": 4, "n_max": 4, "max_steps": 26}
+# minimap=0: no global state, as when the JSON's figures were measured (the bridge gives JaxMARL's script no state)
+PURSUIT_VS = {"map_size": 20, "n_wolves": 4, "n_max": 4, "max_steps": 26, "minimap": 0}
 
 
 def part_c(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
@@ -259,8 +260,8 @@ def part_c(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
         "env": f"envs_jax pursuit {PURSUIT_VS}", "total_timesteps": total, "seeds": seeds,
         "jaxmarl_version": common.jaxmarl_version(), "jaxmarl_repo": str(repo), "jaxmarl_alg_config": alg,
         "not_mapped": [
-            "the mixer's state: JaxMARL's CTRolloutManager concatenates the agents' observations; pursuit has no "
-            "global state, so our QMIX mixes on the masked mean of the agents' observations",
+            "the mixer's state: JaxMARL's CTRolloutManager concatenates the agents' observations; pursuit with "
+            "minimap=0 has no global state, so our QMIX mixes on the masked mean of the agents' observations",
             "early ends: an episode that ends before 26 steps (every sheep caught) is reset inside JaxMARL's rollout, "
             "so its rollout return can span two episodes; ours counts episodes", *gaps],
         "metric": "team return (sum over the 4 wolves of their episode returns): training episodes of the last "

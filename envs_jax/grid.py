@@ -70,6 +70,9 @@ channel after the groups' (255 where the cell is of that kind), named after the 
 ``on_kind`` tells which bodies stand on one. A world changes kinds as its rules say (a ball
 picked up is unmarked). ``region`` masks (``bool [height, width]``) confine ``place`` and
 ``random_cells`` to part of the map.
+
+**Minimap** (``minimap``, a global state for a world): the whole map pooled to ``side x side``
+blocks, the fraction of each block's cells that are wall and, per group, covered by its bodies.
 """
 
 from __future__ import annotations
@@ -764,6 +767,34 @@ class Grid:
         k = len(self.groups)
         teams = ["own"] + (["other"] if k == 2 else [f"other{off}" for off in range(1, k)])
         return ("wall", *(f"{t}_{what}" for t in teams for what in ("presence", "hp")), *self.kinds)
+
+    # ----- global state --------------------------------------------------------------
+    def minimap(self, state: Bodies, side: int) -> Array:
+        """The whole map pooled to ``side x side`` blocks, ``float32 [side, side, 1 + len(groups)]`` (MAgent's minimap).
+
+        Channel 0 is the fraction of a block's cells that are wall (the border included), channel ``1 + g`` the
+        fraction covered by group ``g``'s live bodies (a stacked cell counts for the slot the id map shows). Row
+        ``y`` goes to block ``y * side // height``, column ``x`` to ``x * side // width``: blocks split the map as
+        evenly as they can, and ``side == height == width`` gives the map cell by cell. The walls are summed
+        over static slices of the id map, the bodies scatter-added from their cells (cheap: one pass over the map).
+        """
+        if not isinstance(side, int) or isinstance(side, bool) or not 1 <= side <= min(self.height, self.width):
+            raise ValueError(f"minimap side must be an int in [1, {min(self.height, self.width)}], got {side!r}")
+        rows, cols = (np.arange(n) * side // n for n in (self.height, self.width))  # each row's / column's block
+
+        def pool(x: Array, blocks: np.ndarray) -> Array:  # sums of x over the blocks of its first axis
+            edge = np.searchsorted(blocks, np.arange(side + 1))
+            return jnp.stack([x[a:b].sum(0, dtype=jnp.int32) for a, b in zip(edge[:-1], edge[1:], strict=True)])
+
+        walls = pool(pool(self.unpad(state.map) == self.wall, rows).T, cols).T
+        t = self.tables
+        xy = self.per_cell(state.pos) + t["cell_off"]  # every body cell, counted where the id map shows its slot
+        shown = (state.map[self.flat(xy)] == t["owner"]).astype(jnp.int32)
+        block = jnp.asarray(rows)[xy[:, 1]] * side + jnp.asarray(cols)[xy[:, 0]]
+        bodies = jnp.zeros((side * side, len(self.groups)), jnp.int32).at[block, t["group"][t["owner"]]].add(shown)
+        counts = jnp.concatenate([walls.reshape(-1, 1), bodies], -1).reshape(side, side, -1)
+        area = np.bincount(rows)[:, None, None] * np.bincount(cols)[None, :, None]
+        return counts / area.astype(np.float32)
 
     # ----- line detection ----------------------------------------------------------
     def in_a_line(self, state: Bodies, gi: int) -> Array:

@@ -27,14 +27,24 @@ Choices where the paper is silent: wolves are 2 x 2 as in MAgent's pursuit confi
 (the paper's Table I matches that config exactly and "four wolves can pin a sheep"
 holds only for 2 x 2 wolves); there are as many sheep as wolves ("8-20 of each"),
 drawn per episode; observations are the view only (no MAgent feature vector: the
-learner adds agent ids or last actions if it wants them). There is no global state.
-The engine's deviations from MAgent (simultaneous moves and attacks) are in
-:mod:`envs_jax.grid`.
+learner adds agent ids or last actions if it wants them). The engine's deviations from
+MAgent (simultaneous moves and attacks) are in :mod:`envs_jax.grid`.
+
+Global state (``View.state``, the same whichever team learns; MAgent's minimap idea):
+with ``minimap = side`` (an int from 0 to ``map_size``, default 10; 0: no global state,
+``state_shape`` None), ``state_shape = (3 * side * side + 2,)``, flat ``float32``: the
+whole map (border included) pooled to ``side x side`` blocks (the engine's
+``Grid.minimap``: row ``y`` goes to block row ``y * side // map_size``, columns alike, so
+blocks differ by at most one row or column when ``side`` does not divide ``map_size``),
+row-major ``[side, side, 3]`` with per block the fraction of its cells that are wall,
+covered by wolves and covered by sheep; then the live wolf count over ``n_max`` and the
+live sheep count over the sheep slots (``n_max_sheep``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -67,6 +77,7 @@ class PursuitConfig:
     sheep_penalty: float = -1.0
     opponent: str | Opponent = "random"  # drives the team that does not learn
     learner_team: str = "wolves"  # "wolves" | "sheep": the team seen as the agents
+    minimap: int = 10  # side of the global state's coarse map; 0: no global state
 
 
 @struct.dataclass
@@ -87,7 +98,16 @@ class Pursuit(GridTeamsEnv):
     config = PursuitConfig
     state_type = PursuitState
     team_names = ("wolves", "sheep")
-    int_options = (*GridTeamsEnv.int_options, ("wolf_width", 1))
+    int_options = (*GridTeamsEnv.int_options, ("wolf_width", 1), ("minimap", 0))
+
+    def __init__(self, **overrides: Any):
+        super().__init__(**overrides)
+        side = self.cfg.minimap
+        self.state_shape = (side * side * (1 + len(self.grid.groups)) + 2,) if side else None
+
+    def check_config(self, cfg: PursuitConfig) -> None:
+        if cfg.minimap > cfg.map_size:
+            raise ValueError(f"minimap must be at most map_size={cfg.map_size}, got {cfg.minimap}")
 
     def body_types(self, cfg: PursuitConfig) -> tuple[BodyType, BodyType]:
         wolf = BodyType("wolf", width=cfg.wolf_width, view_range=cfg.wolf_view,
@@ -112,7 +132,16 @@ class Pursuit(GridTeamsEnv):
                 "sheep_reward": jnp.zeros((), jnp.float32)}
 
     def observe_team(self, world: PursuitState, team: int, with_obs: bool = True) -> View:
-        return self.team_view(world.bodies, team, with_obs)
+        return self.team_view(world.bodies, team, with_obs, self.global_state(world.bodies))
+
+    def global_state(self, bodies: Bodies) -> Array | None:
+        """The minimap flattened, then the live wolves over ``n_max`` and the live sheep over their slots
+        (module docstring); None with ``minimap=0``."""
+        if not self.cfg.minimap:
+            return None
+        live = jnp.stack([bodies.alive[s].sum() for s in self.team_slots]).astype(jnp.float32)
+        slots = jnp.asarray([g.size for g in self.grid.groups], jnp.float32)
+        return jnp.concatenate([self.grid.minimap(bodies, self.cfg.minimap).reshape(-1), live / slots])
 
     # ----- scripted sheep -----------------------------------------------------------
     def flee(self, key: Array, view: View, world: PursuitState) -> Array:

@@ -14,6 +14,7 @@ import io
 import json
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -35,7 +36,9 @@ ALGOS = [a for a in ("qmix", "coma", "udan") if a in algorithms()]
 SEEDS = SMOKE.seeds
 NAMES = [f"{a}_{'8-20' if a == 'udan' else '10'}" for a in ALGOS]  # the runs' directories under <out>/runs
 # the runs whose programs compile fastest, for the tests that retrain or re-evaluate (GCTDE-UDAN's evaluation
-# programs alone compile for ~30 s; its re-evaluation is checked on its own)
+# programs alone compile for ~30 s; its re-evaluation is checked on its own). Every run here is made with
+# --no-progress, so that its training program goes into the suite's compilation cache and a retraining of the
+# same run (the pieces test) compiles nothing.
 CHEAP = [a for a in ALGOS if a != "udan"]
 
 
@@ -46,7 +49,7 @@ def _main(argv: list[str], console: Console) -> dict:
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp_pursuit")
-    summary = _main(["--profile", "smoke", "--algos", ",".join(ALGOS), "--out", str(out)],
+    summary = _main(["--profile", "smoke", "--algos", ",".join(ALGOS), "--out", str(out), "--no-progress"],
                     console=Console(file=io.StringIO(), width=120))
     return out, summary
 
@@ -74,7 +77,11 @@ def test_csv_has_a_row_per_model_and_test(smoke):
     out, _ = smoke
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert rows and list(rows[0]) == ["algo", "train", "seed", "test", "return", "n_max", "episodes"]
+    assert rows and list(rows[0])[:7] == ["algo", "train", "seed", "test", "return", "n_max", "episodes"]
+    # then the world metrics of the tests that keep them (the attacks table's), and COMA's training entropy
+    assert {"hits", "misses", "train/entropy"} <= set(rows[0])
+    assert all((r["train/entropy"] != "") == (r["algo"] == "coma") for r in rows)
+    assert all(float(r["hits"]) >= 0 for r in rows if r["test"] == "8-20")
     keys = {(r["algo"], r["train"], int(r["seed"]), r["test"]) for r in rows}
     assert len(keys) == len(rows)  # no duplicates
     trains = {a: ["10"] if a != "udan" else ["8-20"] for a in ALGOS}
@@ -153,6 +160,26 @@ def test_table_rows_without_results_still_show_the_paper():
         assert v in flat.split(), v
 
 
+def test_the_ordering_lines_say_where_the_papers_order_holds():
+    def rows(algo, train, returns):
+        return outputs.seed_rows(algo, train, "8-20", returns, 20, 4)
+
+    results = [*rows("qmix", "10", [50.0, 52, 51]), *rows("dqn", "10", [60.0, 61, 62]),  # paper QMIX > DQN on 10
+               *rows("qmix", "15", [40.0, 41, 42]), *rows("dqn", "15", [39.0, 43, 41]),  # tied on 15
+               *rows("udan", "8-20", [70.0, 71, 72])]  # no shared column: the best columns
+    lines = outputs.ordering_lines(EXP, results)
+    qd = next(line for line in lines if line.startswith("* DQN vs QMIX"))
+    assert "on 10: paper QMIX ≥ DQN, ours **reversed**" in qd and "on 15: paper QMIX ≥ DQN, ours **tied**" in qd
+    assert "* QMIX vs GCTDE-UDAN: (QMIX 15, GCTDE-UDAN 8-20): paper GCTDE-UDAN ≥ QMIX, ours **holds**" in lines
+    assert not any("VDN" in line for line in lines)  # no results, no line
+
+
+def test_train_metrics_are_each_seeds_mean_over_its_last_tenth_of_updates():
+    r = SimpleNamespace(metrics={"entropy": np.stack([np.arange(20.0), np.zeros(20)]), "return": np.zeros((2, 20))})
+    got = engine.train_summary(EXP, r)
+    assert set(got) == {"train/entropy"} and np.allclose(got["train/entropy"], [18.5, 0.0])
+
+
 @pytest.mark.parametrize("argv, match", [
     (["--algos", "dqn,foo"], "unknown algo"),
     (["--algos", ""], "no algorithm"),
@@ -191,7 +218,8 @@ def test_set_targets_one_algorithm_or_every_one_that_has_the_option():
 
 def _run(out: Path, *argv: str) -> tuple[dict, str]:
     buf = io.StringIO()
-    summary = _main(["--profile", "smoke", "--out", str(out), *argv], console=Console(file=buf, width=200))
+    summary = _main(["--profile", "smoke", "--out", str(out), "--no-progress", *argv],
+                    console=Console(file=buf, width=200))
     return summary, buf.getvalue()
 
 
@@ -224,8 +252,9 @@ def test_every_finished_run_is_saved(smoke):
         assert cfg["profile"] == "smoke" and cfg["seeds"] == SEEDS and cfg["tests"] == list(SMOKE.tests)
         assert cfg["learner"]["algo"] == meta["algo"] and cfg["world"] == SMOKE.world
         assert {"compile_s", "train_s", "env_steps_per_s", "eval_s", "wall_s"} <= set(meta["timing"])
-        assert list(csv.DictReader((d / "results.csv").open())) == [r for r in rows if
-                                                                    f"{r['algo']}_{r['train']}" == name]
+        filled = lambda r: {k: v for k, v in r.items() if v != ""}  # noqa: E731  (others' columns empty here)
+        assert [filled(r) for r in csv.DictReader((d / "results.csv").open())] == [
+            filled(r) for r in rows if f"{r['algo']}_{r['train']}" == name]
     config = json.loads((out / "config.json").read_text())
     assert config["reused_runs"] == [] and sorted(config["trained_runs"]) == sorted(NAMES)
     assert 0 < config["runs_wall_s"] <= config["experiment_wall_s"] <= config["wall_s"] * 1.01
@@ -298,16 +327,17 @@ def test_other_settings_are_an_error_unless_fresh(smoke, tmp_path, monkeypatch):
 def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smoke, tmp_path, monkeypatch):
     out, first = smoke
     d = tmp_path / "retest"
-    names = [n for n in NAMES if n.split("_")[0] in CHEAP]
+    cheap = CHEAP[:1]  # one run is enough: each of its evaluation programs compiles again for the new episodes
+    names = [n for n in NAMES if n.split("_")[0] in cheap]
     _copy_runs(out, d, names)
     for name in ("train_program", "run_training"):
         monkeypatch.setattr(engine, name, _no_training)
-    summary, text = _run(d, "--algos", ",".join(CHEAP), "--episodes", "3", "--no-gif")
-    assert sorted(summary["reused"]) == sorted(names) and text.count("evaluating again (eval_episodes") == len(CHEAP)
+    summary, text = _run(d, "--algos", ",".join(cheap), "--episodes", "3", "--no-gif")
+    assert sorted(summary["reused"]) == sorted(names) and text.count("evaluating again (eval_episodes") == len(cheap)
     rows = summary["results"]
     assert rows and all(r["episodes"] == 3 for r in rows)
     assert {(r["algo"], r["test"]) for r in rows} == {(r["algo"], r["test"]) for r in first["results"]
-                                                       if r["algo"] in CHEAP}
+                                                       if r["algo"] in cheap}
     # the 8-20 test (and with every code 0) of a run trained now: what the re-evaluation tool reproduces
     fresh = engine.reevaluate(EXP, d, "smoke", episodes=3, seed=EXP.test("8-20").seed,
                               console=Console(file=io.StringIO()))
@@ -323,7 +353,7 @@ def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smok
         assert meta["timing"]["wall_s"] > meta["timing"]["train_s"]
     for name in ("eval_program", "run_eval", "evaluate"):  # the same command again evaluates nothing
         monkeypatch.setattr(engine, name, _no_training)
-    again, text = _run(d, "--algos", ",".join(CHEAP), "--episodes", "3", "--no-gif")
+    again, text = _run(d, "--algos", ",".join(cheap), "--episodes", "3", "--no-gif")
     assert "evaluating again" not in text and again["table"] == summary["table"]
 
 

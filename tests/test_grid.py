@@ -711,3 +711,35 @@ def test_place_and_random_cells_keep_to_a_region(codes):
         assert (cells[:, 1] >= 3).all() and len({tuple(x) for x in cells}) == 5
     with pytest.raises(ValueError, match="the region has 14"):
         grid.random_cells(jax.random.PRNGKey(0), 15, 3, region=top)
+
+
+# ------------------------------------------------------------------------------- minimap
+MINI = Grid(7, 7, (Group(WOLF, 0, 2), Group(PECKER, 2, 2)))  # slots 0-1 wolves (2x2), 2-3 peckers
+
+
+def test_minimap_by_hand(make_bodies, codes):
+    """7 rows/cols into 3 blocks: sizes 3, 2, 2 (``y * 3 // 7``); the wolf at (2, 1) spans two blocks."""
+    b = make_bodies(MINI, {0: (2, 1), 2: (5, 5), 3: (1, 4)}, walls=[(4, 4)])  # wolf 1 inactive
+    area = np.array([[9, 6, 6], [6, 4, 4], [6, 4, 4]])
+    walls = np.array([[5, 2, 4], [2, 1, 2], [4, 2, 3]])  # the border ring, plus the wall at (4, 4)
+    wolves = np.array([[2, 2, 0], [0, 0, 0], [0, 0, 0]])  # cells x 2-3 in column blocks 0 and 1, row block 0
+    peckers = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]])
+    mm = np.asarray(jax.jit(lambda b: MINI.minimap(b, 3))(b))
+    assert mm.dtype == np.float32 and mm.shape == (3, 3, 3)
+    np.testing.assert_allclose(mm, np.stack([walls, wolves, peckers], -1) / area[..., None], rtol=1e-6)
+    np.testing.assert_allclose(MINI.minimap(b, 1).reshape(-1), np.array([25, 4, 2]) / 49, rtol=1e-6)
+    c = codes(MINI, b.map)  # side == map size: the map cell by cell
+    exact = np.stack([c == MINI.wall, c < 2, (c >= 2) & (c < 4)], -1)
+    np.testing.assert_array_equal(MINI.minimap(b, 7), exact.astype(np.float32))
+    for bad in (0, 8, 2.5, True):
+        with pytest.raises(ValueError, match="minimap side"):
+            MINI.minimap(b, bad)
+
+
+def test_minimap_counts_a_stacked_cell_once():
+    grid = Grid(6, 6, (Group(PECKER, 0, 2), Group(TARGET, 2, 1)), capacity=2)
+    pos, alive = jnp.asarray([(2, 2), (2, 2), (3, 2)]), jnp.ones(3, bool)  # both peckers on (2, 2)
+    b = Bodies(map=grid.paint(jnp.asarray(grid.base_map()), pos, alive), pos=pos, hp=jnp.ones(3), alive=alive)
+    mm = np.asarray(grid.minimap(b, 2))  # 3 x 3 blocks; (2, 2) and (3, 2) lie in blocks (0, 0) and (0, 1)
+    np.testing.assert_allclose(mm[..., 1], [[1 / 9, 0], [0, 0]], rtol=1e-6)
+    np.testing.assert_allclose(mm[..., 2], [[0, 1 / 9], [0, 0]], rtol=1e-6)

@@ -60,8 +60,11 @@ def test_state_frames_and_errors():
     with pytest.raises(RuntimeError, match="reset"):
         env.step({})
     env.reset(seed=3)
+    assert env.state().shape == env.world.state_shape  # the minimap and the live counts
+    stateless = parallel_env("pursuit", minimap=0, **_small("pursuit"))
+    stateless.reset(seed=3)
     with pytest.raises(NotImplementedError, match="no global state"):
-        env.state()  # pursuit has none
+        stateless.state()  # pursuit without its minimap has none
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
     with pytest.raises(ValueError, match="unknown agent"):

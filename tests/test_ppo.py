@@ -79,9 +79,9 @@ def _batch(env, n, pad, key):
 @pytest.mark.parametrize("algo", ["ippo", "mappo"])
 def test_padding_with_inactive_slots_changes_nothing(algo):
     cfg = PPOConfig(algo=algo, agent_id=False, num_envs=2, rollout_len=4, minibatches=1, torso="mlp")
-    # pursuit has no global state, so MAPPO's critic reads the masked mean of the observations
-    small = make_train(cfg, envs_jax.make("pursuit", map_size=20, n_max=2, n_wolves=2))
-    big = make_train(cfg, envs_jax.make("pursuit", map_size=20, n_max=3, n_wolves=2))
+    # pursuit without its minimap has no global state, so MAPPO's critic reads the masked mean of the observations
+    small = make_train(cfg, envs_jax.make("pursuit", map_size=20, n_max=2, n_wolves=2, minimap=0))
+    big = make_train(cfg, envs_jax.make("pursuit", map_size=20, n_max=3, n_wolves=2, minimap=0))
     params = jax.jit(small.init)(jax.random.key(0)).params
     key = jax.random.key(1)
     loss_small, aux_small = small.loss(params, _batch(small.base, 2, 0, key))

@@ -306,3 +306,48 @@ def test_sheep_learner_episodes():
         ends += int(np.asarray(nts.done).sum())
         ts, counts = nts, np.asarray(state.inner.world.n_sheep)
     assert ends == 2 * batch
+
+
+# ----------------------------------------------------------------------------- global state
+def test_global_state_is_the_minimap_and_the_counts(env, teams, base):
+    side = 10
+    assert env.cfg.minimap == side and env.state_shape == (3 * side * side + 2,)
+    assert make("pursuit").state_shape == (302,)
+    ts = env.observe(base)  # a reset state: 4 of 4 wolves, 1 of 2 sheep slots
+    assert ts.state.shape == env.state_shape and ts.state.dtype == jnp.float32
+    mm = np.asarray(env.grid.minimap(base.world.bodies, side)).reshape(-1)
+    np.testing.assert_array_equal(ts.state, np.concatenate([mm, [1.0, 0.5]]).astype(np.float32))
+    # by hand: 12 rows into 10 blocks (row y in block y * 10 // 12), so rows 3-4 and 5, 9 are blocks of one row
+    s = craft(env, base, [(3, 3)], [(5, 3), (9, 9)])
+    state = np.asarray(env.observe(s).state)
+    grid = state[:-2].reshape(side, side, 3)
+    wolves, sheep = np.zeros((side, side)), np.zeros((side, side))
+    wolves[2:4, 2:4] = 1.0  # the 2x2 wolf's cells x, y in 3-4: blocks 2-3
+    sheep[2, 4] = sheep[7, 7] = 1.0
+    np.testing.assert_array_equal(grid[..., 1], wolves)
+    np.testing.assert_array_equal(grid[..., 2], sheep)
+    assert grid[0, 0, 0] == 0.75 and grid[0, 1, 0] == 0.5 and grid[1, 1, 0] == 0.0  # rows/cols 0-1 are block 0
+    np.testing.assert_array_equal(state[-2:], [0.25, 1.0])
+    # the state follows the step, and is the same whichever team learns
+    world, _ = step(env, teams, s, {0: 4})  # the wolf steps down: rows 4-5, blocks 3-4
+    moved = np.asarray(env.observe_team(world, 0).state)[:-2].reshape(side, side, 3)[..., 1]
+    wolves[2, 2:4], wolves[4, 2:4] = 0.0, 1.0
+    np.testing.assert_array_equal(moved, wolves)
+    sheep_env = make("pursuit", **SMALL, learner_team="sheep")
+    assert sheep_env.state_shape == env.state_shape
+    np.testing.assert_array_equal(sheep_env.observe(s).state, state)
+    np.testing.assert_array_equal(sheep_env.observe_team(world, 1).state, env.observe_team(world, 0).state)
+
+
+def test_minimap_zero_has_no_global_state():
+    env = make("pursuit", **SMALL, minimap=0)
+    assert env.state_shape is None
+    _, ts = env.reset(jax.random.PRNGKey(0))
+    assert ts.state is None
+    assert make("pursuit", **SMALL, minimap=12).state_shape == (3 * 144 + 2,)  # the map cell by cell
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, "10", 13])
+def test_minimap_option_is_checked(bad):
+    with pytest.raises(ValueError, match="minimap"):
+        make("pursuit", **SMALL, minimap=bad)

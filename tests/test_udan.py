@@ -1,8 +1,9 @@
 """GCTDE-UDAN: permutation equivariance, padding invariance, groups and bridges, the mixer's
-monotonicity, the leader loss by hand, and learning where communication is required."""
+monotonicity, group mixing and the leader loss by hand, and learning where communication is required."""
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 
 import jax
@@ -13,9 +14,18 @@ import pytest
 import envs_jax
 from envs_jax import AutoReset, EpisodeStats
 from jaxmarl_lab.learners import make_train
+from jaxmarl_lab.learners.losses import greedy_next
 from jaxmarl_lab.learners.udan import UDANConfig, leader_loss, minmax
-from jaxmarl_lab.learners.value import ValueConfig, shifted_ok
-from jaxmarl_lab.networks.udan import StatelessMixer, UDANNet, make_groups, nearest, talk
+from jaxmarl_lab.learners.value import Sequence, Transition, ValueConfig, shifted_ok
+from jaxmarl_lab.networks.udan import (
+    StatelessMixer,
+    UDANNet,
+    make_groups,
+    nearest,
+    still_valid,
+    talk,
+    with_singletons,
+)
 from jaxmarl_lab.sweep import seed_keys
 
 SMALL = dict(num_envs=4, rollout_len=2, total_steps=64, buffer_size=64, batch_size=4, learning_starts=8,
@@ -36,7 +46,15 @@ def step_inputs(key, n, n_live, obs_dim=3):
 
 
 def forward(tr, params, ts):
-    return tr.forward(params, ts, tr.initial_carry(ts.active.shape), jnp.asarray(True))
+    """One jitted step of ``tr`` from fresh carries (compiled once per trainer and shapes: the eager ops, one by
+    one, take longer than the compile)."""
+    return _forward(tr)(params, ts.obs, ts.pos, ts.active)
+
+
+@functools.cache
+def _forward(tr):
+    return jax.jit(lambda params, obs, pos, active: tr.forward(
+        params, SimpleNamespace(obs=obs, pos=pos, active=active), tr.initial_carry(active.shape), jnp.asarray(True)))
 
 
 # ============================================================================ equivariance / padding
@@ -156,6 +174,92 @@ def test_leader_loss_matches_a_hand_computed_example():
     np.testing.assert_allclose(minmax(jnp.full(4, 2.0), active), [0.5, 0.5, 0.5, 0.0])  # all equal: undecided
 
 
+def hand_batch(tr, members, valid, active, next_active, seed=0):
+    """A stored batch ``[B, T, ...]`` with the groups ``members``/``valid [G, k]`` at every step; ``active`` and
+    ``next_active`` ``[B, T, n]``; random observations, actions and rewards."""
+    (b, t, n), g = active.shape, members.shape[0]
+    ks = jax.random.split(jax.random.key(seed), 5)
+    obs, next_obs = (jax.random.uniform(k, (b, t, n, *tr.net.obs_shape)) * a[..., None]
+                     for k, a in ((ks[0], active), (ks[1], next_active)))
+    grid = lambda x: jnp.broadcast_to(x, (b, t, *x.shape))  # noqa: E731
+    pos = jax.random.uniform(ks[4], (b, t, n, 2))
+    trans = Transition(obs=obs, action=jax.random.randint(ks[2], (b, t, n), 0, tr.net.num_actions),
+                       reward=jax.random.normal(ks[3], (b, t, n)) * active, active=active, next_obs=next_obs,
+                       next_active=next_active, next_mask=jnp.ones((b, t, n, tr.net.num_actions), bool),
+                       terminated=jnp.zeros((b, t), bool), first=jnp.zeros((b, t), bool).at[:, 0].set(True),
+                       state=None, next_state=None,
+                       extra={"members": grid(members), "valid": grid(valid) & jnp.take_along_axis(
+                           active[..., None, :], grid(members).reshape(b, t, 1, -1), -1).reshape(b, t, g, -1),
+                              "pos": pos, "next_pos": pos})
+    return Sequence(trans=trans, h0=tr.initial_carry((b, n)))
+
+
+@functools.cache
+def online_and_target():
+    """Parameters for any ``trainer(n)`` (none depends on the slot count or the group size), and other ones as the
+    target network's."""
+    tr, ts = trainer(4), step_inputs(jax.random.key(0), 4, 4)
+    return tuple(tr.init_params(jax.random.key(a), jax.random.key(b), ts) for a, b in ((1, 2), (3, 4)))
+
+
+def test_group_mixing_with_one_group_of_every_active_agent_is_global_mixing():
+    kw = dict(group_size=4, max_groups=1, td_alone_coef=0.5, leader_coef=0.0)  # the leader loss is not mixed
+    group, glob = trainer(4, **kw), trainer(4, mixing="global", **kw)
+    assert group.config.mixing == "group"  # the default
+    active = jnp.array([[True, True, True, False], [True, True, True, True]])[:, None].repeat(3, 1)
+    next_active = active.at[1, 2, 0].set(False)  # a leaver: the group lives on without it
+    batch = hand_batch(group, jnp.array([[2, 0, 3, 1]]), jnp.ones((1, 4), bool), active, next_active)
+    m, v = with_singletons(batch.trans.extra["members"], batch.trans.extra["valid"], active)
+    assert not v[..., 1:, :].any()  # every active agent is in the group: no singleton
+    params, target = online_and_target()  # the same parameters serve both
+    loss = lambda tr: tr.loss(params, target, batch, 0.9)[0]  # noqa: E731
+    np.testing.assert_allclose(*jax.jit(lambda: (loss(group), loss(glob)))(), rtol=1e-5)  # one program
+
+
+def test_group_mixing_by_hand_members_only_rewards_summed_invalid_groups_empty():
+    tr = trainer(6, group_size=3, max_groups=3, leader_coef=0.0)
+    members = jnp.array([[0, 1, 2], [2, 3, 0], [4, 5, 0]])  # 2 is a bridge; the third group is padding
+    valid = jnp.array([[True, True, True], [True, True, False], [False, False, False]])
+    active = jnp.broadcast_to(jnp.arange(6) < 5, (2, 3, 6))  # slot 5 is empty; 4 is active and in no group
+    next_active = active.at[:, 2, 3].set(False).at[:, 2, 4].set(False)  # 3 and 4 leave at the last step
+    batch = hand_batch(tr, members, valid, active, next_active)
+    params, target = online_and_target()
+    gamma = 0.5
+
+    @jax.jit
+    def loss_and_parts():  # the loss, and the local Qs and encodings it mixes
+        t, ex = batch.trans, batch.trans.extra
+        e, e_next = tr._encode_seq(params, batch)
+        te_next = tr._encode_seq(target, batch)[1]
+        nv = still_valid(ex["members"], ex["valid"], t.next_active)
+        q_a = jnp.take_along_axis(tr._qs(params, e, ex["members"], ex["valid"])[0], t.action[..., None], -1)[..., 0]
+        q_next = greedy_next(tr._qs(target, te_next, ex["members"], nv)[0],
+                             tr._qs(params, e_next, ex["members"], nv)[0], t.next_mask)
+        return tr.loss(params, target, batch, gamma)[0], e, te_next, q_a, q_next
+
+    loss, e, te_next, q_a, q_next = loss_and_parts()
+    # the same loss by hand: groups {0, 1, 2}, {2, 3} and {4} alone (the padding group counts nothing), each
+    # mixed on its members only, with its members' rewards
+    t = batch.trans
+    err = []
+    for m in ([0, 1, 2], [2, 3], [4]):
+        q_g = tr.mixer.apply(params["mixer"], q_a[..., m], e[..., m, :], jnp.ones(len(m), bool))
+        stay = t.next_active[..., m]
+        nxt = tr.mixer.apply(target["mixer"], q_next[..., m], te_next[..., m, :], stay) * stay.any(-1)
+        err.append(t.reward[..., m].sum(-1) + gamma * nxt - q_g)
+    np.testing.assert_allclose(loss, jnp.mean(jnp.stack(err) ** 2), rtol=1e-5)
+    assert float(jnp.abs(nxt[:, 2]).max()) == 0.0  # agent 4 alone left: worth 0 after its last step
+
+    # a group's value moves with its valid members' Qs only
+    m, v = with_singletons(members, valid, active[0, 0])  # [3 + 6, 3]: the groups, then one per slot
+    qs = jax.random.normal(jax.random.key(7), (6,))
+    mix = lambda q: np.asarray(tr._mix_groups(params, q, e[0, 0], m, v))  # noqa: E731
+    base = mix(qs)
+    for agent, moved in ((4, {3 + 4}), (3, {1}), (2, {0, 1}), (0, {0}), (5, set())):
+        changed = set(np.flatnonzero(np.abs(mix(qs.at[agent].add(3.0)) - base) > 1e-6))
+        assert changed == moved, (agent, changed)
+
+
 def test_silenced_udan_has_the_same_parameters_and_every_code_0():
     tr = trainer(6, group_size=3, max_groups=3)
     mute = trainer(6, group_size=3, max_groups=3, communicate=False)
@@ -229,7 +333,7 @@ def test_config_errors_name_the_field():
                        "recurrent"), (dict(leader_threshold=1.0), "leader_threshold"),
                        (dict(attn_radius=-1.0), "attn_radius"), (dict(leader_every=0), "leader_every"),
                        (dict(communicate="false"), "communicate"), (dict(quiet_init=1), "quiet_init"),
-                       (dict(talk_grad=0), "talk_grad")):
+                       (dict(talk_grad=0), "talk_grad"), (dict(mixing="team"), "mixing")):
         with pytest.raises(ValueError, match=field):
             UDANConfig(**bad)
     with pytest.raises(ValueError, match="positions"):

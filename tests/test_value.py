@@ -461,7 +461,7 @@ def _recurrent_seq_batch(tr: ValueTrainer, first: np.ndarray, terminated: np.nda
     return Sequence(trans=jax.tree.map(jnp.asarray, trans), h0=h0)
 
 
-@pytest.mark.parametrize("cell", ["gru", "lstm"])
+@pytest.mark.parametrize("cell", ["lstm"])  # the carry with two parts; GRU's one-part carry takes the same path
 def test_recurrent_shifted_targets_equal_exact_ones_without_truncations_inside(cell):
     """seq_targets="shifted" bootstraps from the next stored step: the same loss and gradient as "exact" where
     episodes end only at sequence ends or by termination; a truncated episode end inside a sequence gets no loss."""

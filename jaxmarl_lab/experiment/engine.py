@@ -323,6 +323,9 @@ def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: 
     one per seed and cell (``"cell": {field: value}``, ``episodes``: that cell's episodes, ``"metrics"``: the
     cell's mean of every world metric), the cells read from the draws."""
     rows = episode_rows(r.algo, r.train, test, ret, env.n_max, episodes)
+    for name, per_seed in train_summary(exp, r).items():
+        for row in rows:
+            row.setdefault("metrics", {})[name] = float(per_seed[row["seed"]])
     spec = exp.test(test)
     if not spec.cells or not isinstance(ret, dict):
         return rows
@@ -338,6 +341,17 @@ def test_rows(exp: Experiment, r: Run, test: str, ret: Any, env: Any, episodes: 
                          "return": float(means["return"][sd]), "n_max": env.n_max, "episodes": int(inside.sum()),
                          "cell": where, "metrics": {k: float(v[sd]) for k, v in means.items() if k != "return"}})
     return rows
+
+
+def train_summary(exp: Experiment, r: Run) -> dict[str, np.ndarray]:
+    """``{"train/<name>": [seeds]}``: each seed's mean over the last tenth of its updates of every trainer metric of
+    :attr:`Experiment.train_metrics` that the run reports (``results.csv`` columns)."""
+    out = {}
+    for name in exp.train_metrics:
+        if name in (r.metrics or {}):
+            v = np.asarray(r.metrics[name], np.float64)  # [seeds, updates]
+            out[f"train/{name}"] = v[:, -max(1, v.shape[1] // 10):].mean(1)
+    return out
 
 
 def _metric_readers(exp: Experiment) -> list[tuple[str, str, str, bool]]:

@@ -105,6 +105,40 @@ def console_rows(exp: Experiment, results: list[dict]) -> list[list[str]]:
                  lambda ours, paper: [""] if paper is None else [f"{fmt(ours)}\n[dim]paper {paper_text(paper)}[/]"])
 
 
+def _compare(ours_a: Sequence[float], ours_b: Sequence[float], paper_a: float, paper_b: float) -> str:
+    """Whether ``a`` vs ``b`` in ours keeps the paper's order: ``"holds"``, ``"reversed"`` (each where the difference
+    of the means is outside its 95% interval, the two intervals combined in quadrature) or ``"tied"``."""
+    diff = float(np.mean(ours_a) - np.mean(ours_b))
+    half = float(np.hypot(np.nan_to_num(ci95(ours_a)), np.nan_to_num(ci95(ours_b))))
+    if abs(diff) <= half or paper_a == paper_b:
+        return "tied"
+    return "holds" if (diff > 0) == (paper_a > paper_b) else "reversed"
+
+
+def ordering_lines(exp: Experiment, results: list[dict]) -> list[str]:
+    """Per pair of algorithms with numbers in the paper's table: whether the paper's order holds in ours, in every
+    column both have (where we have results), else between each one's best column in the paper."""
+    s = summary(results, exp.table.metric)
+    t = exp.table
+    cells = {a.name: {c: v for c, v in t.paper.get(a.name, {}).items()
+                      if isinstance(v, int | float) and (a.name, c, t.test) in s} for a in exp.algos}
+    lines = []
+    names = [a for a in exp.algo_names if cells[a]]
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            shared = [c for c in t.columns if c in cells[a] and c in cells[b]]
+            pairs = [(c, c) for c in shared] or [(max(cells[a], key=cells[a].get), max(cells[b], key=cells[b].get))]
+            said = []
+            for ca, cb in pairs:
+                pa, pb = cells[a][ca], cells[b][cb]
+                first, second = (a, b) if pa >= pb else (b, a)
+                verdict = _compare(s[(a, ca, t.test)], s[(b, cb, t.test)], pa, pb)
+                where = f"on {ca}" if ca == cb else f"({exp.label(a)} {ca}, {exp.label(b)} {cb})"
+                said.append(f"{where}: paper {exp.label(first)} ≥ {exp.label(second)}, ours **{verdict}**")
+            lines.append(f"* {exp.label(a)} vs {exp.label(b)}: " + "; ".join(said))
+    return lines
+
+
 def table_head(exp: Experiment) -> list[str]:
     return ["algorithm"] + [f"{c}: {w}" for c in exp.table.columns for w in ("ours", "paper")]
 
@@ -159,6 +193,10 @@ def table_markdown(exp: Experiment, runs: list[Run], results: list[dict], profil
         f"test episodes of setting {exp.table.test} (profile `{profile.name}`). {exp.table.caption} — : not run.", "",
         markdown(table_head(exp), table_rows(exp, results)), "",
         *([f"The paper's observations: {' '.join(exp.table.observations)}", ""] if exp.table.observations else []),
+        *(["## Does the paper's order hold?", "",
+           "Per pair of algorithms: the paper's order and ours. *holds* / *reversed*: the difference of our means "
+           "is outside its 95% interval (the two algorithms' intervals combined in quadrature); *tied*: inside it.", "",
+           *ordering_lines(exp, results), ""] if exp.table.ordering else []),
         "## Every test setting (same models)", "",
         *([f"Numbers: the greedy policy's {exp.metric} (mean ± 95% CI over seeds).", ""]
           if exp.table.metric != "return" else []),

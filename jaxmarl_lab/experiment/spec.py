@@ -96,6 +96,9 @@ class TableSpec:
     observations: tuple[str, ...] = ()  # the paper's statements about the results, said under the table
     metric: str = "return"
     label: str = ""  # what the numbers are (default: the experiment's metric, or the metric's name)
+    # say, per pair of algorithms with the paper's numbers, whether the paper's order holds in ours (in each column
+    # both have, else between each one's best column in the paper)
+    ordering: bool = False
 
 
 @dataclass(frozen=True)
@@ -188,6 +191,9 @@ class Experiment:
     # summed), a ratio of two ("order_steps/delivered": their episode sums' quotient) or a trainer metric
     # ("train/loss") -> its axis label ("conflicts per episode"); curves_<stem>.png and episode_curves.csv
     curve_metrics: Mapping[str, str] = field(default_factory=dict)
+    # trainer metrics (e.g. "entropy") whose mean over each seed's last tenth of updates goes to results.csv as the
+    # column "train/<name>", on the rows of the runs whose learner reports it
+    train_metrics: tuple[str, ...] = ()
     # maps of the world's info (2-D entries, e.g. "locations") -> a title: their sums over the main table's test
     # episodes drawn per model as heat maps, maps_<name>.png and maps_<name>.csv
     maps: Mapping[str, str] = field(default_factory=dict)

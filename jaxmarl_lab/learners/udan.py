@@ -19,7 +19,8 @@ Per step and agent slot (modules in :mod:`jaxmarl_lab.networks.udan`):
    updated in each of its groups in turn and carries what it heard into the next (eqs. 2-3);
 5. the local Q-network takes (encoding, code); code 0 means "without communication";
 6. a QMIX-style monotonic mixer with no global state combines the local Qs
-   (:class:`~jaxmarl_lab.networks.udan.StatelessMixer`).
+   (:class:`~jaxmarl_lab.networks.udan.StatelessMixer`), per group (``mixing="group"``, the
+   default) or over all agents (``mixing="global"``); see below.
 
 Training (one gradient step = one sampled batch of stored sequences, R2D2-style: each env's
 rollout with the LSTM state it started from, and the groups it acted in; the paper's buffer
@@ -29,6 +30,32 @@ holds ``(O_t, A_t, R_t, O_t+1, C_t)``):
   (default 0) adds the same TD loss with every code 0, training what an agent is worth alone
   for the leader targets; the paper has no such term (the README's Table II section shows what
   it does to pursuit);
+* ``mixing`` (paper ambiguities A8, A9: eqs. 19-21 as printed have one global ``Q_tot``, while the
+  method's name, "Group Centralized Training within the group", and "[fit] the Q value of each
+  group" say a value per group). ``"global"``: one ``Q_tot`` of every active agent, the team's
+  summed reward, one TD error per step (A8(a)). ``"group"`` (A8(b)), our reading where the paper
+  says nothing:
+
+  - the groups are those the agents acted in at ``t`` (the stored ``members``/``valid``, the
+    paper's ``C_t``); the bootstrap at ``t + 1`` uses the same groups less the members that left
+    (A9: only ``C_t`` is stored), and a group none of whose members remains is worth 0 there;
+  - every active agent in no group forms a group of its own (it is mixed alone, with its own
+    reward), so no agent is left without a TD signal (the paper does not say; its code stays 0);
+  - ``Q_g`` = the same ``StatelessMixer`` (one parameter set for every group, so the parameters
+    are those of ``"global"``) on the group's valid members' Qs and encodings, a mixer of width
+    ``k`` = ``group_size``: the fixed width the paper argues for; the target likewise with the
+    target network's next Qs;
+  - each group's reward is the sum of its valid members' rewards: the team's reward restricted
+    to the group. The paper's buffer holds only the global ``R_t`` (A9), but every world here
+    reports a reward per agent slot (``"global"``'s team reward is their sum), and with ``R_t``
+    each group would have to predict the whole team's return from its own members' Qs, the other
+    groups' rewards being noise to it. A bridge's reward counts in each of its groups;
+  - the loss is the mean squared TD error over the valid (group, step) pairs: a group with no
+    valid member, and a step that gets no loss, counts nothing. With one group holding every
+    active agent it is the ``"global"`` loss (but for a step after which every agent has left
+    and the episode goes on: ``"global"`` bootstraps from the mixer of no agent, not 0).
+
+  ``td_alone_coef`` and the leader loss are the same with either;
 * ``seq_targets="shifted"`` (as in the value core) takes each step's next encoding from the next
   stored step (one torso and cell pass per stored step instead of two, for the online and the
   target network) and drops the steps of a time-limit end before a sequence's last step. Where
@@ -69,11 +96,14 @@ from jaxmarl_lab.learners.value import ValueConfig, ValueTrainer, epsilon_greedy
 from jaxmarl_lab.networks.udan import (
     StatelessMixer,
     UDANNet,
+    group_sum,
     make_groups,
+    mix_groups,
     nearest,
     still_valid,
     talk,
     talk_alone,
+    with_singletons,
 )
 
 
@@ -95,6 +125,7 @@ class UDANConfig(ValueConfig):
     quiet_init: bool = False  # the code's kernel in the Q-network's first layer starts at 0 (silent channel)
     communicate: bool = True  # False: every code is 0 (the ablation "without communication"; same parameters)
     talk_grad: bool = True  # False: the codes' gradient trains the group LSTM only, not the encoder (talks on sg(e))
+    mixing: str = "group"  # group: a mixed value and TD error per group (A8(b)) | global: one Q_tot of all agents
     algos: ClassVar[tuple[str, ...]] = ("udan",)
 
     def __post_init__(self) -> None:
@@ -115,6 +146,8 @@ class UDANConfig(ValueConfig):
         for f in ("communicate", "quiet_init", "talk_grad"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"{f} must be True or False, got {getattr(self, f)!r}")
+        if self.mixing not in ("group", "global"):
+            raise ValueError(f"mixing must be 'group' or 'global', got {self.mixing!r}")
         for f in ("leader_coef", "td_alone_coef"):
             if getattr(self, f) < 0:
                 raise ValueError(f"{f} must be >= 0, got {getattr(self, f)}")
@@ -240,6 +273,10 @@ class UDANTrainer(ValueTrainer):
         code = self._talk(params, e, members, valid)
         return self._net(params, UDANNet.q, e, code), self._net(params, UDANNet.q, e, jnp.zeros_like(code))
 
+    def _mix_groups(self, params, qs, e, members, valid):
+        """The mixer of ``params`` on each group's members: ``[..., G]`` from ``qs [..., n]`` and ``e [..., n, H]``."""
+        return mix_groups(lambda q, x, ok: self.mixer.apply(params["mixer"], q, x, ok), qs, e, members, valid)
+
     def leader_gains(self, params, e, pos, active):
         """Gain of communicating in the group each agent would lead (eq. 7), ``[..., n]``, no gradient."""
         members, valid = nearest(pos, active, self.k)  # [..., n, k]
@@ -252,7 +289,8 @@ class UDANTrainer(ValueTrainer):
         return jax.lax.stop_gradient(gain)
 
     def loss(self, params, target, batch, gamma):
-        """TD losses (with and without communication) plus the leader loss, on ``Sequence``s ``[B, T, ...]``."""
+        """TD losses (with and without communication; of each group's or of the global mixed value, by ``mixing``)
+        plus the leader loss, on ``Sequence``s ``[B, T, ...]``."""
         cfg = self.config
         tr, ex = batch.trans, batch.trans.extra
         e, e_next = self._encode_seq(params, batch)
@@ -267,14 +305,25 @@ class UDANTrainer(ValueTrainer):
         valid = act.max(-1)
         if cfg.seq_targets == "shifted":
             valid = valid * shifted_ok(tr.first, tr.terminated)
-        reward = (tr.reward * act).sum(-1)
+        if cfg.mixing == "global":
+            reward = (tr.reward * act).sum(-1)
+        else:  # the groups acted in, each ungrouped agent alone; the same groups less the leavers at t + 1
+            mix_m, mix_v = with_singletons(ex["members"], ex["valid"], tr.active)
+            mix_next = still_valid(mix_m, mix_v, tr.next_active)
+            reward = group_sum(tr.reward, mix_m, mix_v)  # [B, T, G + n]
+            weight = valid[..., None] * mix_v.any(-1)
+            alive = mix_next.any(-1)  # a group none of whose members remains is worth 0 after t
 
         def td(q, online_next, target_next):
             q_a = taken(q, tr.action)
             q_next = greedy_next(target_next, online_next if cfg.double_q else None, tr.next_mask)
-            q_tot = self.mixer.apply(params["mixer"], q_a, e, act)
-            nxt = self.mixer.apply(target["mixer"], q_next, te_next, nxt_act)
-            return td_loss(jax.lax.stop_gradient(reward + cont * nxt), q_tot, valid), q_a
+            if cfg.mixing == "global":
+                q_tot = self.mixer.apply(params["mixer"], q_a, e, act)
+                nxt = self.mixer.apply(target["mixer"], q_next, te_next, nxt_act)
+                return td_loss(jax.lax.stop_gradient(reward + cont * nxt), q_tot, valid), q_a
+            q_g = self._mix_groups(params, q_a, e, mix_m, mix_v)
+            nxt = jnp.where(alive, self._mix_groups(target, q_next, te_next, mix_m, mix_next), 0.0)
+            return td_loss(jax.lax.stop_gradient(reward + cont[..., None] * nxt), q_g, weight), q_a
 
         total, q_a = td(q_c, on_c, tg_c)
         if cfg.td_alone_coef:  # a zero weight skips the term's work (known when tracing)

@@ -48,6 +48,36 @@ def still_valid(members, valid, active):
     return valid & jnp.take_along_axis(active[..., None, :], flat, -1).reshape(valid.shape)
 
 
+def with_singletons(members, valid, active):
+    """The groups ``[..., G, k]`` then one group per slot, ``[..., G + n, k]``: slot ``i``'s holds ``i``
+    alone and is valid where ``i`` is ``active [..., n]`` and in no valid group (the mixing groups of
+    ``mixing="group"``, so that no agent is left without a TD signal)."""
+    n, k = active.shape[-1], members.shape[-1]
+    covered = ((members[..., None] == jnp.arange(n)) & valid[..., None]).any((-3, -2))  # [..., n]
+    alone = active & ~covered
+    solo = jnp.broadcast_to(jnp.arange(n, dtype=members.dtype)[:, None], (*active.shape, k))
+    solo_valid = alone[..., None] & (jnp.arange(k) == 0)
+    return jnp.concatenate([members, solo], -2), jnp.concatenate([valid, solo_valid], -2)
+
+
+def gather_members(x, members):
+    """Each group's members' values: ``x [..., n]`` to ``[..., G, k]``, ``x [..., n, D]`` to ``[..., G, k, D]``."""
+    if x.ndim == members.ndim - 1:
+        return jnp.take_along_axis(x[..., None, :], members, -1)
+    return jnp.take_along_axis(x[..., None, :, :], members[..., None], -2)
+
+
+def group_sum(x, members, valid):
+    """The sum of ``x [..., n]`` over each group's valid members, ``[..., G]`` (0 for an empty group)."""
+    return jnp.where(valid, gather_members(x, members), 0.0).sum(-1)
+
+
+def mix_groups(mixer_fn, qs, e, members, valid):
+    """Each group's mixed value ``[..., G]``: ``mixer_fn(q [..., G, k], e [..., G, k, H], valid [..., G, k])``
+    on its members' ``qs [..., n]`` and encodings ``e [..., n, H]`` (one mixer of width ``k`` for all groups)."""
+    return mixer_fn(gather_members(qs, members), gather_members(e, members), valid)
+
+
 def nearest(pos, active, k: int):
     """Every slot's group if it led: itself then its ``k - 1`` nearest active agents, ``([..., n, k], [..., n, k])``."""
     n = pos.shape[-2]
@@ -222,7 +252,8 @@ class StatelessMixer(nn.Module):
     Each agent's first-layer weights come from a hypernetwork of its own encoding,
     ``|W1_i| = |f(e_i)| [E]``; biases and the second layer come from the masked mean of
     the encodings. ``Q_tot = |w2| . elu(sum_i active_i q_i |W1_i| + b1) + V``: monotonic in
-    every ``q_i``; absent agents contribute nothing.
+    every ``q_i``; absent agents contribute nothing. The agent axis is any set of slots: all agents
+    (one ``Q_tot``) or, through :func:`mix_groups`, each group's ``k`` members (one value per group).
     """
 
     embed: int = 32

@@ -120,6 +120,7 @@ PROFILES = {
         name="fast", seeds=2, settings=_on(("10",)), eval_episodes=16, budget_s=300, gif_steps=100,
         tests=("8-20",), variants=False, world=FAST_WORLD,
         learner={**_team(_VALUE_FAST), "coma": dict(total_steps=72_000, **dict(_COMA, eps_steps=24_000)),
+                 # the same env-steps as the others, like for like (on half of them it scored 0.00 on both seeds)
                  "udan": dict(_VALUE_FAST, batch_size=2)},
         note=FAST_NOTE,
     ),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxmarl_lab.curriculum import CurriculumTrainer, Stage, curriculum_trainer, lazy_switch
-from jaxmarl_lab.runner import run, train_in_one_call
+from jaxmarl_lab.runner import run
 from jaxmarl_lab.sweep import seed_keys
 
 TINY = {"num_envs": 4, "rollout_len": 4, "buffer_size": 256, "batch_size": 16, "learning_starts": 32, "hidden": 16}
@@ -44,7 +44,9 @@ def test_learner_overrides_apply_per_stage(trainer):
 
 def test_resume_inside_a_stage_equals_an_uninterrupted_run(trainer, tmp_path):
     keys = seed_keys(2)
-    ref_state, ref = train_in_one_call(trainer, keys)
+    # the reference: the same chunked run, not interrupted (its chunk program is the resumed run's, compiled once;
+    # a chunked run equals one call: tests/test_runner.py)
+    ref_state, ref = run(trainer, keys, chunk=2, out_dir=None, progress=False)
 
     class Stop(Exception):
         pass

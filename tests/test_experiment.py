@@ -293,6 +293,16 @@ def test_runs_saved_before_an_option_existed_are_reused(smoke, tmp_path, monkeyp
     assert NAMES[0] in summary["reused"]
 
 
+def test_an_option_whose_default_changed_the_behaviour_fills_saved_runs_with_the_old_one():
+    from jaxmarl_lab.learners.udan import UDANConfig
+
+    now = UDANConfig()
+    saved = {"learner": {k: v for k, v in store.plain(store.config_dict(now)).items() if k != "mixing"}}
+    assert store.with_new_defaults(saved, now)["learner"]["mixing"] == "global"  # saved before group mixing
+    assert store.with_new_defaults(saved, now)["learner"]["talk_grad"] is True  # present: kept
+    assert store.with_new_defaults({"learner": {"algo": "udan"}}, now)["learner"]["talk_grad"] is True
+
+
 def test_algos_in_pieces_give_the_same_table_as_all_at_once(smoke, tmp_path):
     out, first = smoke
     pieces = tmp_path / "pieces"

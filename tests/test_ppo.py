@@ -94,8 +94,9 @@ def test_padding_with_inactive_slots_changes_nothing(algo):
 @pytest.mark.parametrize("algo", ["ippo", "mappo"])
 def test_networks_applied_per_row_match_the_batched_ones(algo):
     # without agent ids the feed-forward actor and critic run on 2-D inputs: same loss, gradients and values
+    # (the world without a global state: MAPPO's critic then reads the masked mean of the observations)
     cfg = PPOConfig(algo=algo, agent_id=False, num_envs=2, rollout_len=4, minibatches=1, torso="mlp")
-    tr = make_train(cfg, envs_jax.make("pursuit", map_size=20, n_max=3, n_wolves=2))
+    tr = make_train(cfg, envs_jax.make("pursuit", map_size=20, n_max=3, n_wolves=2, minimap=0))
     assert tr.flat_actor and tr.flat_critic
     params = jax.jit(tr.init)(jax.random.key(0)).params
     mb = _batch(tr.base, 2, 1, jax.random.key(1))

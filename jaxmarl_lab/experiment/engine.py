@@ -1032,7 +1032,7 @@ def reevaluate(exp: Experiment, out: Path, profile: str | None = None, episodes:
                 continue
             tr = arg if test == exp.table.test else make_train(arg, env)
             with con.status(f"{r.label}: {episodes} episodes of test {test}"):
-                ret, _ = evaluate(tr, params, env, episodes, seed, prof.fast_compile, exp.table.metric != "return")
+                ret, _ = evaluate(tr, params, env, episodes, seed, prof.fast_compile, wants_metrics(exp, test))
             rows.extend(episode_rows(algo, train, test, ret, env.n_max, episodes))
     return rows
 

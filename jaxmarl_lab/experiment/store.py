@@ -98,11 +98,13 @@ def run_config(r: Run, profile: Any, episodes: int, experiment: str) -> dict:
 
 
 def with_new_defaults(saved: dict, cfg: Any) -> dict:
-    """A saved run config whose learner lacks options added since (their defaults keep the old behaviour), with
-    those options at the defaults of ``cfg``'s class, so that adding an option does not invalidate saved runs."""
+    """A saved run config whose learner lacks options added since, with those options at the defaults of ``cfg``'s
+    class, so that adding an option does not invalidate saved runs; an option whose default is not what the
+    learner did before it existed names that behaviour in the class's ``before_added`` (``{"mixing": "global"}``),
+    so such a run differs from one made now."""
     if "learner" not in saved:
         return saved
-    defaults = plain(config_dict(type(cfg)(algo=cfg.algo)))
+    defaults = {**plain(config_dict(type(cfg)(algo=cfg.algo))), **getattr(type(cfg), "before_added", {})}
     return {**saved, "learner": {**{k: v for k, v in defaults.items() if k not in saved["learner"]},
                                  **saved["learner"]}}
 

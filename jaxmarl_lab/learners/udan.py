@@ -127,6 +127,8 @@ class UDANConfig(ValueConfig):
     talk_grad: bool = True  # False: the codes' gradient trains the group LSTM only, not the encoder (talks on sg(e))
     mixing: str = "group"  # group: a mixed value and TD error per group (A8(b)) | global: one Q_tot of all agents
     algos: ClassVar[tuple[str, ...]] = ("udan",)
+    # what runs saved before an option existed did (the experiment store's ``with_new_defaults``)
+    before_added: ClassVar[dict[str, Any]] = {"mixing": "global"}
 
     def __post_init__(self) -> None:
         super().__post_init__()

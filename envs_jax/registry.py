@@ -15,6 +15,7 @@ from envs_jax.queue import Queue
 from envs_jax.reach import Reach
 from envs_jax.signal import Signal
 from envs_jax.surround import Surround
+from envs_jax.swarm import Swarm
 from envs_jax.takeout import Takeout
 from envs_jax.tiger import Tiger
 
@@ -32,6 +33,7 @@ _REGISTRY: dict[str, Callable[..., Env]] = {
     "hole": Hole,
     "takeout": Takeout,
     "intersection": Intersection,
+    "swarm": Swarm,
 }
 
 

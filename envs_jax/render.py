@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
-from envs_jax.core import Env, TimeStep
+from envs_jax.core import Discrete, Env, TimeStep, sample_actions
 from envs_jax.grid import Bodies, Grid
 
 WALL = (64, 64, 64)
@@ -166,7 +166,7 @@ def rollout(env: Env, key: jax.Array, steps: int, policy: Callable[..., Any] | N
             carry: Any = None, stateful: bool = False) -> list[Any]:
     """States of one episode: the reset state then one per step, up to ``steps`` steps or ``done``.
 
-    ``policy(key, timestep) -> actions`` (random legal actions by default) runs inside ``jax.jit``
+    ``policy(key, timestep) -> actions`` (random legal actions of the world's spec by default) runs inside ``jax.jit``
     together with ``env.step``, so it must be traceable. With ``stateful``, ``policy(key, timestep,
     carry) -> (actions, carry)`` carries a state from step to step (a recurrent agent's), starting
     from ``carry``.
@@ -174,7 +174,10 @@ def rollout(env: Env, key: jax.Array, steps: int, policy: Callable[..., Any] | N
     if stateful and policy is None:
         raise ValueError("a stateful rollout needs a policy")
     if not stateful:
-        plain = random_policy if policy is None else policy
+        def any_spec(k, ts):  # the world's action spec: discrete, continuous or mixed
+            return sample_actions(env.action_spec, k, env.n_max, ts.action_mask)
+
+        plain = (random_policy if isinstance(env.action_spec, Discrete) else any_spec) if policy is None else policy
 
         def policy(k, ts, c):
             return plain(k, ts), c

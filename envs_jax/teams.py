@@ -43,7 +43,19 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, draw_count
+from envs_jax.core import (
+    ActionSpec,
+    Array,
+    Discrete,
+    Env,
+    Step,
+    View,
+    agent_range,
+    build_config,
+    check_int,
+    draw_count,
+    sample_actions,
+)
 from envs_jax.grid import Bodies, BodyType, Grid, Group, Outcome
 
 
@@ -74,10 +86,15 @@ def uniform_legal(key: Array, mask: Array) -> Array:
 
 
 class RandomOpponent(Opponent):
-    """Uniformly random legal actions."""
+    """Uniformly random legal actions of the team's action ``spec`` (None: discrete, legal under the mask)."""
 
-    def act(self, key: Array, params: Any, view: View, world: Any) -> Array:
-        return uniform_legal(key, view.action_mask)
+    def __init__(self, spec: ActionSpec | None = None):
+        self.spec = spec
+
+    def act(self, key: Array, params: Any, view: View, world: Any) -> Any:
+        if self.spec is None or isinstance(self.spec, Discrete):
+            return uniform_legal(key, view.action_mask)
+        return sample_actions(self.spec, key, view.active.shape[0], view.action_mask)
 
 
 class ScriptedOpponent(Opponent):
@@ -92,7 +109,8 @@ class ScriptedOpponent(Opponent):
 
 
 class PolicyOpponent(Opponent):
-    """A parameterised policy: ``apply_fn(params, obs, action_mask, key) -> actions``.
+    """A parameterised policy: ``apply_fn(params, obs, action_mask, key) -> actions`` (an int array, or a dict of a
+    mixed spec's leaves: integer leaves as ``int32``, the others as ``float32``).
 
     ``params`` starts in ``state.opponent``; swap them with :meth:`TwoTeamEnv.with_opponent_params`.
     """
@@ -103,8 +121,11 @@ class PolicyOpponent(Opponent):
         self.apply_fn = apply_fn
         self.params = params
 
-    def act(self, key: Array, params: Any, view: View, world: Any) -> Array:
-        return self.apply_fn(params, view.obs, view.action_mask, key).astype(jnp.int32)
+    def act(self, key: Array, params: Any, view: View, world: Any) -> Any:
+        out = self.apply_fn(params, view.obs, view.action_mask, key)
+        if not isinstance(out, dict):
+            return out.astype(jnp.int32)
+        return {k: v.astype(jnp.int32 if jnp.issubdtype(v.dtype, jnp.integer) else jnp.float32) for k, v in out.items()}
 
 
 # ----------------------------------------------------------------------------- teams
@@ -118,6 +139,7 @@ class Team:
     num_actions: int
     agent_range: tuple[int, int]  # active agents at the start of an episode
     obs_channels: tuple[str, ...] = ()
+    action_spec: ActionSpec | None = None  # None: Discrete(num_actions)
 
 
 @struct.dataclass
@@ -143,10 +165,11 @@ class TwoTeamEnv(Env):
 
     Subclasses call :meth:`_set_teams` in their constructor and implement ``init_world``,
     ``transition_teams`` and ``observe_team`` (see the module docstring). ``scripted`` maps
-    opponent names to ``(team name, method name)`` of the world's scripted policies.
+    opponent names to ``(team name, method name)`` of the world's scripted policies (team name None:
+    it drives either team).
     """
 
-    scripted: dict[str, tuple[str, str]] = {}
+    scripted: dict[str, tuple[str | None, str]] = {}
     teams: tuple[Team, Team]
     learner_index: int  # the learning team's index in ``teams`` (0 or 1)
     opponent_index: int
@@ -173,11 +196,11 @@ class TwoTeamEnv(Env):
 
     def _set_opponent(self, opponent: str | Opponent) -> None:
         team = self.teams[self.opponent_index].name
-        own = [name for name, (t, _) in self.scripted.items() if t == team]
+        own = [name for name, (t, _) in self.scripted.items() if t in (team, None)]
         if isinstance(opponent, Opponent):
             self.opponent = opponent
         elif opponent == "random":
-            self.opponent = RandomOpponent()
+            self.opponent = RandomOpponent(self.teams[self.opponent_index].action_spec)
         elif isinstance(opponent, str) and opponent in own:
             self.opponent = ScriptedOpponent(getattr(self, self.scripted[opponent][1]))
         elif isinstance(opponent, str) and opponent in self.scripted:

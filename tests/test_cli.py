@@ -128,7 +128,7 @@ def test_bad_env_set_and_missing_run_exit_with_a_message(tmp_path):
 
 GRU_TINY = ["recurrent=gru", "num_envs=2", "rollout_len=4", "total_steps=16", "buffer_size=32", "batch_size=2",
             "learning_starts=8", "hidden=8", "torso=mlp"]
-GRU_WORLD = ["map_size=20", "n_max=3", "n_wolves=(2,3)", "max_steps=10"]
+GRU_WORLD = ["map_size=20", "n_max=3", "n_wolves=(2,3)", "max_steps=10", "minimap=0"]  # no state: a smaller mixer
 
 
 def test_eval_renders_a_gif_of_a_recurrent_learner(tmp_path):
@@ -138,7 +138,7 @@ def test_eval_renders_a_gif_of_a_recurrent_learner(tmp_path):
                     *[a for w in GRU_WORLD for a in ("--env-set", w)], *[a for o in GRU_TINY for a in ("--set", o)]])
     assert trained["greedy_return"] is None and trained["greedy_return_mean"] is None
     meta = json.loads((out / "run.json").read_text())
-    assert meta["env_overrides"] == {"map_size": 20, "n_max": 3, "n_wolves": [2, 3], "max_steps": 10}
+    assert meta["env_overrides"] == {"map_size": 20, "n_max": 3, "n_wolves": [2, 3], "max_steps": 10, "minimap": 0}
     ev = main(["eval", "--checkpoint", str(out), "--episodes", "1", "--gif", str(gif), "--steps", "6", "--cell", "2"])
     assert ev["gif"] == str(gif) and gif.is_file()
     with Image.open(gif) as im:

@@ -307,7 +307,8 @@ def test_without_talk_grad_the_codes_train_the_group_lstm_but_not_the_encoder():
 
 @pytest.mark.parametrize("max_steps", [12, 9])
 def test_shifted_targets_give_the_exact_loss_where_no_time_limit_cuts_a_sequence(max_steps):
-    env = envs_jax.make("pursuit", map_size=16, max_steps=max_steps, n_wolves=(2, 4), n_sheep=(2, 4), n_max=4)
+    env = envs_jax.make("pursuit", map_size=16, max_steps=max_steps, n_wolves=(2, 4), n_sheep=(2, 4), n_max=4,
+                        minimap=0)  # GCTDE-UDAN reads no global state
     exact, shifted = (make_train(UDANConfig(**{**SMALL, "rollout_len": 6, "buffer_size": 120, "group_size": 2,
                                                "max_groups": 2, "seq_targets": st}), env)
                       for st in ("exact", "shifted"))

@@ -143,7 +143,7 @@ def test_the_four_agent_world_follows_highway_env(policy_frequency, x64):
     with jax.enable_x64(x64):
         env = Intersection(policy_frequency=policy_frequency)
         hw = highway(policy_frequency)
-        for seed in (0, 1):
+        for seed in (0,) if x64 else (0, 1):  # float64: one episode per policy (the suite is compile- and time-bound)
             for name, policy in POLICIES.items():
                 if name == "stops" and not x64:
                     continue

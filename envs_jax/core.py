@@ -114,6 +114,18 @@ def check_int(field: str, value: Any, minimum: int) -> int:
     return int(value)
 
 
+def check_number(field: str, value: Any, low: float | None = None, high: float | None = None,
+                 positive: bool = False) -> float:
+    """Validate a finite real option, within ``[low, high]`` where given and ``> 0`` with ``positive``."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not math.isfinite(value):
+        raise ValueError(f"{field} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{field} must be positive, got {value!r}")
+    if (low is not None and value < low) or (high is not None and value > high):
+        raise ValueError(f"{field} must lie in [{low}, {high}], got {value!r}")
+    return float(value)
+
+
 def draw_count(key: Array, lo: int, hi: int) -> Array:
     """An agent count drawn uniformly from ``[lo, hi]`` (a constant when ``lo == hi``)."""
     if lo == hi:

@@ -117,7 +117,7 @@ import numpy as np
 from flax import struct
 
 from envs_jax.batching import when_any, when_some
-from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, draw_count
+from envs_jax.core import Array, Env, Step, View, agent_range, build_config, check_int, check_number, draw_count
 
 SLOWER, IDLE, FASTER = 0, 1, 2
 FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
@@ -451,14 +451,6 @@ def _select(pred: Array, a: Any, b: Any) -> Any:
     return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
 
 
-def _number(field: str, value: Any, low: float | None = None, high: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not math.isfinite(value):
-        raise ValueError(f"{field} must be a finite number, got {value!r}")
-    if (low is not None and value < low) or (high is not None and value > high):
-        raise ValueError(f"{field} must lie in [{low}, {high}], got {value!r}")
-    return float(value)
-
-
 class Intersection(Env):
     """highway-env's intersection: agents cross a four-way junction with a priority road (module docstring)."""
 
@@ -480,7 +472,7 @@ class Intersection(Env):
         if cfg.simulation_frequency % cfg.policy_frequency:
             raise ValueError(f"policy_frequency={cfg.policy_frequency} must divide "
                              f"simulation_frequency={cfg.simulation_frequency}")
-        _number("duration", cfg.duration, 0.0)
+        check_number("duration", cfg.duration, 0.0)
         if cfg.max_steps is not None:
             check_int("max_steps", cfg.max_steps, 1)
         steps = cfg.max_steps or math.ceil(cfg.duration * cfg.policy_frequency - 1e-9)
@@ -492,15 +484,15 @@ class Intersection(Env):
         speeds = cfg.target_speeds
         if not isinstance(speeds, tuple | list) or len(speeds) < 2:
             raise ValueError(f"target_speeds must be at least two increasing numbers, got {speeds!r}")
-        speeds = [_number("target_speeds", v) for v in speeds]
+        speeds = [check_number("target_speeds", v) for v in speeds]
         if any(b <= a for a, b in zip(speeds, speeds[1:], strict=False)):
             raise ValueError(f"target_speeds must be increasing, got {cfg.target_speeds!r}")
         lo, hi = (cfg.reward_speed_range if isinstance(cfg.reward_speed_range, tuple | list)
                   and len(cfg.reward_speed_range) == 2 else (None, None))
-        if lo is None or _number("reward_speed_range", lo) >= _number("reward_speed_range", hi):
+        if lo is None or check_number("reward_speed_range", lo) >= check_number("reward_speed_range", hi):
             raise ValueError(f"reward_speed_range must be (low, high) with low < high, got {cfg.reward_speed_range!r}")
         for f in ("collision_reward", "high_speed_reward", "arrived_reward"):
-            _number(f, getattr(cfg, f))
+            check_number(f, getattr(cfg, f))
         if cfg.normalize_reward and cfg.collision_reward == cfg.arrived_reward:
             raise ValueError("normalize_reward needs collision_reward != arrived_reward")
         for f in ("normalize_reward", "absolute"):
@@ -510,7 +502,7 @@ class Intersection(Env):
         if cfg.order not in ("sorted", "shuffled"):
             raise ValueError(f"order must be 'sorted' or 'shuffled', got {cfg.order!r}")
         check_int("initial_vehicle_count", cfg.initial_vehicle_count, 0)
-        _number("spawn_probability", cfg.spawn_probability, 0.0, 1.0)
+        check_number("spawn_probability", cfg.spawn_probability, 0.0, 1.0)
         if cfg.challenger is not None and not isinstance(cfg.challenger, bool):
             raise ValueError(f"challenger must be a bool or None, got {cfg.challenger!r}")
         self.challenger = cfg.initial_vehicle_count > 0 if cfg.challenger is None else cfg.challenger

@@ -125,7 +125,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_jax.core import Array, Box, Discrete, View, agent_range, build_config, check_int, draw_count
+from envs_jax.core import Array, Box, Discrete, View, agent_range, build_config, check_int, check_number, draw_count
 from envs_jax.teams import Team, TeamStep, TwoTeamEnv
 
 TEAMS = ("red", "green")
@@ -194,16 +194,6 @@ class SwarmWorld:
     t: Array  # [] int32 steps taken
 
 
-def _number(field: str, value: Any, low: float | None = None, high: float | None = None, positive: bool = False):
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not math.isfinite(value):
-        raise ValueError(f"{field} must be a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"{field} must be positive, got {value!r}")
-    if (low is not None and value < low) or (high is not None and value > high):
-        raise ValueError(f"{field} must lie in [{low}, {high}], got {value!r}")
-    return float(value)
-
-
 def _exit_time(x: Array, v: Array, size: float) -> Array:
     """Time until a point at ``x`` moving at ``v`` leaves ``[0, size]`` (0 if outside, inf if still)."""
     t_hi = (size - x) / jnp.where(v > 0, v, 1.0)
@@ -229,11 +219,12 @@ class Swarm(TwoTeamEnv):
         for f in ("width", "height", "dt", "max_turn_rate", "tank_radius", "tank_height", "full_hp", "ray_length",
                   "view_range", "muzzle_speed", "barrel_height", "muzzle_offset", "gravity", "blast_radius",
                   "max_damage", "spawn_depth"):
-            _number(f, getattr(cfg, f), positive=True)
-        _number("elevation", cfg.elevation, -90.0, 90.0)
-        _number("behind_chance", cfg.behind_chance, 0.0, 1.0)
+            check_number(f, getattr(cfg, f), positive=True)
+        check_number("elevation", cfg.elevation, -90.0, 90.0)
+        check_number("behind_chance", cfg.behind_chance, 0.0, 1.0)
         pair = isinstance(cfg.speed_range, tuple | list) and len(cfg.speed_range) == 2
-        if not pair or _number("speed_range[0]", cfg.speed_range[0]) >= _number("speed_range[1]", cfg.speed_range[1]):
+        if not pair or (check_number("speed_range[0]", cfg.speed_range[0])
+                        >= check_number("speed_range[1]", cfg.speed_range[1])):
             raise ValueError(f"speed_range must be a (low, high) pair with low < high, got {cfg.speed_range!r}")
         if not isinstance(cfg.group_in_reward, bool):
             raise ValueError(f"group_in_reward must be a bool, got {cfg.group_in_reward!r}")

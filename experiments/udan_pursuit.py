@@ -49,7 +49,8 @@ CHOICES = (
 N_MAX = 20  # wolf slots of the training worlds and of the 8-20 test
 N_MAX_WIDE = 30  # wolf slots of the 25- and 30-wolf tests
 BASELINES = ("dqn", "vdn", "qmix", "coma")
-TAGS = {"flee": {"opponent": "flee"}, "global": {}}  # a setting's word after its wolf count: its world's options
+# a setting's word after its wolf count -> (its world's options, its learner's options)
+TAGS = {"flee": ({"opponent": "flee"}, {}), "global": ({}, {"mixing": "global"})}
 
 PAPER = {  # Table II: average per-wolf episode reward on 8-20 test wolves, by training count
     "dqn": {"10": 8.5, "15": 7.91, "20": 6.26},
@@ -70,14 +71,17 @@ def setting_world(algo: str, setting: str, slot_dependent: bool) -> dict | None:
     if tag and tag not in TAGS:
         raise ValueError(f"bad pursuit setting {setting!r}: a wolf count or range, then optionally one of {list(TAGS)}")
     lo, hi = parse_count(count, N_MAX, "wolf")
+    world = TAGS[tag][0] if tag else {}
     if "-" not in count:
-        return {"n_wolves": lo, "n_max": N_MAX, **TAGS.get(tag, {})}
-    return {"n_wolves": (lo, hi), "n_max": N_MAX_WIDE if slot_dependent else N_MAX, **TAGS.get(tag, {})}
+        return {"n_wolves": lo, "n_max": N_MAX, **world}
+    return {"n_wolves": (lo, hi), "n_max": N_MAX_WIDE if slot_dependent else N_MAX, **world}
 
 
 def setting_learner(algo: str, setting: str) -> dict:
-    """``"8-20 global"``: GCTDE-UDAN with one mixer over every wolf instead of one per group."""
-    return {"mixing": "global"} if setting.endswith(" global") else {}
+    """A setting's word's learner options (:data:`TAGS`): ``"8-20 global"`` is GCTDE-UDAN with one mixer over every
+    wolf instead of one per group."""
+    tag = setting.partition(" ")[2]
+    return dict(TAGS[tag][1]) if tag in TAGS else {}
 
 
 def silenced(config: Any) -> Any | None:
@@ -120,7 +124,7 @@ PROFILES = {
         name="fast", seeds=2, settings=_on(("10",)), eval_episodes=16, budget_s=300, gif_steps=100,
         tests=("8-20",), variants=False, world=FAST_WORLD,
         learner={**_team(_VALUE_FAST), "coma": dict(total_steps=72_000, **dict(_COMA, eps_steps=24_000)),
-                 # the same env-steps as the others, like for like (on half of them it scored 0.00 on both seeds)
+                 # the same env-steps as the others, like for like
                  "udan": dict(_VALUE_FAST, batch_size=2)},
         note=FAST_NOTE,
     ),
@@ -148,7 +152,7 @@ EXPERIMENT = Experiment(
         caption="Columns: the training wolf count (baselines) or range (GCTDE-UDAN; `8-20 global`: one mixer over "
                 "every wolf instead of one per group); paper: Table II of the GCTDE-UDAN paper. Every algorithm "
                 "learns from the team's reward. The sheep move uniformly at random; the rows trained against "
-                "fleeing sheep are in the next table, on the test `8-20 flee`."),
+                "fleeing sheep are in the table of every test setting, on the test `8-20 flee`."),
     metric_tables=(MetricTable(
         name="attacks", title="Attacks of the greedy wolves (test 8-20): per episode, all wolves together",
         test="8-20", rows=(("hits on sheep", "hits"), ("missed attacks", "misses")),

@@ -47,6 +47,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "value": dict(num_envs=32, rollout_len=2, total_steps=40_000, buffer_size=4_000, batch_size=64,
                       learning_starts=512, eps_steps=20_000, target_update=20, lr=1e-3, gamma=1.0, torso="mlp"),
         "ppo": dict(num_envs=32, rollout_len=8, total_steps=30_000, gamma=1.0, lr=3e-3, torso="mlp"),
+        "poca": dict(num_envs=32, rollout_len=8, total_steps=30_000, gamma=1.0, lr=3e-3, torso="mlp", hidden=32,
+                     embed=32),
         "coma": dict(num_envs=32, rollout_len=2, total_steps=20_000, gamma=1.0, lr=2e-3, critic_lr=1e-2,
                      optimizer="adam", critic_steps=2, target_update=5, ent_coef=0.01, eps_start=0.5, eps_end=0.01,
                      eps_steps=10_000, hidden=32, critic_hidden=64, torso="mlp"),

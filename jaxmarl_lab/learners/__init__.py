@@ -18,6 +18,7 @@ _FAMILIES: dict[str, tuple[str, str]] = {
     **{a: ("jaxmarl_lab.learners.ppo", "PPOConfig") for a in ("ippo", "mappo")},
     "coma": ("jaxmarl_lab.learners.coma", "COMAConfig"),
     "udan": ("jaxmarl_lab.learners.udan", "UDANConfig"),
+    "poca": ("jaxmarl_lab.learners.poca", "POCAConfig"),
 }
 
 
@@ -27,7 +28,7 @@ def algorithms() -> list[str]:
 
 
 def family(algo: str) -> str:
-    """The family (module name) of an algorithm: ``value``, ``ppo``, ``coma`` or ``udan``."""
+    """The family (module name) of an algorithm: ``value``, ``ppo``, ``coma``, ``udan`` or ``poca``."""
     if algo not in _FAMILIES:
         raise ValueError(f"unknown algo {algo!r}; available: {', '.join(_FAMILIES)}")
     return _FAMILIES[algo][0].rsplit(".", 1)[1]

@@ -5,6 +5,7 @@ not act contributes nothing.
 * :func:`taken`, :func:`greedy_next`: the taken action's value, the (double-Q) bootstrap value;
 * :func:`td_loss`: the masked squared TD error of the value learners (per agent or of a mixed value);
 * :func:`ppo_loss`: the clipped surrogate, the (clipped) value loss and the entropy bonus;
+* :func:`poca_loss`: MA-POCA's, the same with a group value and per-agent counterfactual baselines;
 * :func:`counterfactual_advantage`, :func:`coma_actor_loss`: COMA's baseline and actor loss.
 """
 
@@ -15,7 +16,8 @@ import jax.numpy as jnp
 
 from jaxmarl_lab.learners.onpolicy import masked_mean, masked_normalise
 
-__all__ = ["coma_actor_loss", "counterfactual_advantage", "greedy_next", "ppo_loss", "taken", "td_loss"]
+__all__ = ["clipped_surrogate", "coma_actor_loss", "counterfactual_advantage", "greedy_next", "poca_loss", "ppo_loss",
+           "taken", "td_loss", "value_error"]
 
 
 def taken(values: jax.Array, action: jax.Array) -> jax.Array:
@@ -36,6 +38,21 @@ def td_loss(target: jax.Array, value: jax.Array, weight: jax.Array) -> jax.Array
     return (((target - value) * weight) ** 2).sum() / jnp.maximum(weight.sum(), 1.0)
 
 
+def clipped_surrogate(logp: jax.Array, old_logp: jax.Array, adv: jax.Array, clip: float) -> jax.Array:
+    """PPO's per-sample policy loss ``-min(r A, clip(r, 1 - clip, 1 + clip) A)``, ``r`` the probability ratio."""
+    ratio = jnp.exp(logp - old_logp)
+    return -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - clip, 1 + clip) * adv)
+
+
+def value_error(value: jax.Array, old_value: jax.Array, ret: jax.Array, clip: float | None) -> jax.Array:
+    """The per-sample squared error ``(V - R)^2``; with ``clip`` the larger of it and the clipped one
+    (``old_value + clip(V - old_value, -clip, clip)``)."""
+    err = (value - ret) ** 2
+    if clip is None:
+        return err
+    return jnp.maximum(err, (old_value + jnp.clip(value - old_value, -clip, clip) - ret) ** 2)
+
+
 def ppo_loss(logp: jax.Array, ent: jax.Array, value: jax.Array, old_logp: jax.Array, old_value: jax.Array,
              adv: jax.Array, ret: jax.Array, active: jax.Array, *, clip: float, clip_value: bool, vf_coef: float,
              ent_coef: float) -> tuple[jax.Array, dict]:
@@ -45,16 +62,32 @@ def ppo_loss(logp: jax.Array, ent: jax.Array, value: jax.Array, old_logp: jax.Ar
     the advantages are standardised over the active slots; with ``clip_value`` the value loss is the
     larger of the plain and the clipped one (``old_value + clip(V - old_value)``).
     """
-    adv = masked_normalise(adv, active)
-    ratio = jnp.exp(logp - old_logp)
-    pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - clip, 1 + clip) * adv)
-    v_loss = (value - ret) ** 2
-    if clip_value:
-        v_clip = old_value + jnp.clip(value - old_value, -clip, clip)
-        v_loss = jnp.maximum(v_loss, (v_clip - ret) ** 2)
+    pg = clipped_surrogate(logp, old_logp, masked_normalise(adv, active), clip)
+    v_loss = value_error(value, old_value, ret, clip if clip_value else None)
     pg_l, v_l, ent_l = masked_mean(pg, active), 0.5 * masked_mean(v_loss, active), masked_mean(ent, active)
     total = pg_l + vf_coef * v_l - ent_coef * ent_l
     return total, {"policy_loss": pg_l, "value_loss": v_l, "entropy": ent_l}
+
+
+def poca_loss(logp: jax.Array, ent: jax.Array, value: jax.Array, baseline: jax.Array, old_logp: jax.Array,
+              old_value: jax.Array, old_baseline: jax.Array, adv: jax.Array, ret: jax.Array, active: jax.Array, *,
+              clip: float, clip_value: bool, vf_coef: float, baseline_coef: float, ent_coef: float
+              ) -> tuple[jax.Array, dict]:
+    """MA-POCA's loss (ml-agents): ``policy + vf_coef (value + baseline_coef baseline) - ent_coef H``.
+
+    Per agent ``[..., n]``: ``logp``, ``ent``, the ``baseline`` and its ``old_baseline``, the advantages
+    ``adv`` (the group's lambda-return less the baseline, standardised over the active slots) and ``active``;
+    per group ``[...]``: the ``value``, its ``old_value`` and the lambda-return ``ret``, which both the value
+    (over the groups with an active agent) and every active agent's baseline regress on, each with a
+    (clipped) half squared error.
+    """
+    vclip = clip if clip_value else None
+    pg = clipped_surrogate(logp, old_logp, masked_normalise(adv, active), clip)
+    v_l = 0.5 * masked_mean(value_error(value, old_value, ret, vclip), active.any(-1))
+    b_l = 0.5 * masked_mean(value_error(baseline, old_baseline, ret[..., None], vclip), active)
+    pg_l, ent_l = masked_mean(pg, active), masked_mean(ent, active)
+    total = pg_l + vf_coef * (v_l + baseline_coef * b_l) - ent_coef * ent_l
+    return total, {"policy_loss": pg_l, "value_loss": v_l, "baseline_loss": b_l, "entropy": ent_l}
 
 
 def counterfactual_advantage(pi: jax.Array, q: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:

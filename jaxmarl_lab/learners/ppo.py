@@ -48,7 +48,7 @@ passes of ``minibatches`` clipped-surrogate steps.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -95,6 +95,7 @@ TRAINED = ("actor", "critic")  # the entries of params the optimiser updates ("n
 class PPOConfig:
     """Hyperparameters of IPPO/MAPPO (MAPPO-repository-like defaults)."""
 
+    algos: ClassVar[tuple[str, ...]] = ALGOS  # the algorithms of this config class
     algo: str = "ippo"
     num_envs: int = 16
     rollout_len: int = 32
@@ -121,8 +122,8 @@ class PPOConfig:
     recurrent: str = "none"  # none | gru: GRU actor and critic, re-unrolled over each env's rollout
 
     def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        if self.algo not in self.algos:
+            raise ValueError(f"algo must be one of {self.algos}, got {self.algo!r}")
         for f in ("num_envs", "rollout_len", "total_steps", "epochs", "minibatches", "hidden"):
             v = getattr(self, f)
             if not isinstance(v, int) or v < 1:
@@ -316,15 +317,14 @@ class PPOTrainer(TrainerBase):
         cfg = self.config
         hp, k_a, k_c, key, env_state, ts = self.begin(key, hp, {"lr": cfg.lr}, ("gamma",))
         if params is None:
-            obs1 = self._prep(ts.obs[0])
-            state1 = None if ts.state is None else ts.state[0]
-            crit1 = self.critic_input(ts.obs[0], state1, ts.active[0])
+            ts1 = jax.tree.map(lambda x: x[0], ts)  # one env's first time step
             if self.recurrent:
                 h1, first1 = self.initial_carry((self.n,)), jnp.ones((1,), bool)  # a one-step sequence
-                params = {"actor": self.actor.init(k_a, h1["actor"], obs1[None], first1),
+                crit1 = self.critic_input(ts1.obs, ts1.state, ts1.active)
+                params = {"actor": self.actor.init(k_a, h1["actor"], self._prep(ts1.obs)[None], first1),
                           "critic": self.critic.init(k_c, h1["critic"], crit1[None], first1)}
             else:
-                params = {"actor": self.actor.init(k_a, obs1), "critic": self.critic.init(k_c, crit1)}
+                params = {"actor": self.actor.init(k_a, self._prep(ts1.obs)), "critic": self.init_critic(k_c, ts1)}
         if (cfg.norm_obs or cfg.norm_value) and "norm" not in params:
             params = {**params, "norm": self.init_norm(ts)}
         opt = set_hyperparam(self.tx.init(self.trained(params)), learning_rate=hp["lr"])
@@ -332,6 +332,10 @@ class PPOTrainer(TrainerBase):
         first = jnp.ones(cfg.num_envs, bool) if self.recurrent else None
         return self.start_state(PPOState, params=params, opt=opt, env_state=env_state, ts=ts, key=key, hp=hp,
                                 hidden=hidden, first=first)
+
+    def init_critic(self, key: jax.Array, ts: Any) -> Any:
+        """The feed-forward critic's parameters, built on one env's time step ``ts``."""
+        return self.critic.init(key, self.critic_input(ts.obs, ts.state, ts.active))
 
     def init_norm(self, ts) -> dict:
         """Normalisation statistics: those of the inputs from the active slots of the time steps ``ts``

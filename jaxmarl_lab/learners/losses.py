@@ -6,18 +6,22 @@ not act contributes nothing.
 * :func:`td_loss`: the masked squared TD error of the value learners (per agent or of a mixed value);
 * :func:`ppo_loss`: the clipped surrogate, the (clipped) value loss and the entropy bonus;
 * :func:`poca_loss`: MA-POCA's, the same with a group value and per-agent counterfactual baselines;
+* :func:`bc_loss`: behaviour cloning's (ml-agents'), of a policy on demonstrated actions;
 * :func:`counterfactual_advantage`, :func:`coma_actor_loss`: COMA's baseline and actor loss.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
 from jaxmarl_lab.learners.onpolicy import masked_mean, masked_normalise
+from jaxmarl_lab.networks.policy import Categorical, is_dist
 
-__all__ = ["clipped_surrogate", "coma_actor_loss", "counterfactual_advantage", "greedy_next", "poca_loss", "ppo_loss",
-           "taken", "td_loss", "value_error"]
+__all__ = ["bc_loss", "clipped_surrogate", "coma_actor_loss", "counterfactual_advantage", "greedy_next", "poca_loss",
+           "ppo_loss", "taken", "td_loss", "value_error"]
 
 
 def taken(values: jax.Array, action: jax.Array) -> jax.Array:
@@ -110,3 +114,18 @@ def coma_actor_loss(logp_all: jax.Array, q: jax.Array, action: jax.Array, active
     ent = masked_mean(-(pi * logp_all).sum(-1), active)
     return pg - ent_coef * ent, {"policy_loss": pg, "entropy": ent,
                                  "advantage": masked_mean(jnp.abs(adv), active)}
+
+
+def bc_loss(dists: Any, expert: Any, active: jax.Array, key: jax.Array) -> jax.Array:
+    """Behaviour cloning's loss (ml-agents' ``BCModule``) over the active slots: per agent, the sum over the
+    action leaves of ``-log pi(a*)`` for a categorical leaf and the mean squared error between a (reparameterised)
+    sample and ``a*`` for a Gaussian one; ``dists`` are the policy's, ``expert`` the demonstrated actions."""
+    leaves = jax.tree.leaves(dists, is_leaf=is_dist)
+    keys = jax.random.split(key, len(leaves))
+    per_agent = 0.0
+    for d, a, k in zip(leaves, jax.tree.leaves(expert), keys, strict=True):
+        if isinstance(d, Categorical):
+            per_agent = per_agent - d.log_prob(a)
+        else:
+            per_agent = per_agent + ((d.sample(k) - a) ** 2).mean(tuple(range(-d.log_std.ndim, 0)))
+    return masked_mean(per_agent, active)

@@ -52,12 +52,14 @@ from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
 from envs_jax.core import Discrete, Env, mask_size
+from jaxmarl_lab import demos
 from jaxmarl_lab.learners.common import LoopState, TrainerBase, global_state, set_hyperparam
-from jaxmarl_lab.learners.losses import ppo_loss
+from jaxmarl_lab.learners.losses import bc_loss, ppo_loss
 from jaxmarl_lab.learners.onpolicy import (
     RunningStats,
     agent_ends,
@@ -120,6 +122,13 @@ class PPOConfig:
     norm_obs: bool = False  # standardise actor/critic inputs with masked running statistics
     norm_value: bool = False  # the critic learns returns standardised with masked running statistics
     recurrent: str = "none"  # none | gru: GRU actor and critic, re-unrolled over each env's rollout
+    bc_demos: str = ""  # behaviour cloning from this demonstrations file (jaxmarl_lab.demos); "" for none
+    bc_strength: float = 0.5  # BC's learning rate as a fraction of lr (bc_combined: the BC loss's weight)
+    bc_steps: int = 0  # env-steps over which the strength anneals linearly to 0 (0: constant)
+    bc_epochs: int = 3  # BC steps per update: bc_epochs x bc_minibatches Adam steps on bc_batch random demo rows
+    bc_minibatches: int = 4
+    bc_batch: int = 64
+    bc_combined: bool = False  # one loss, RL + strength x BC, instead of ml-agents' separate BC step
 
     def __post_init__(self) -> None:
         if self.algo not in self.algos:
@@ -141,6 +150,13 @@ class PPOConfig:
                 raise ValueError(f"{f} must be True or False, got {getattr(self, f)!r}")
         if self.recurrent not in RECURRENT:
             raise ValueError(f"recurrent must be one of {RECURRENT}, got {self.recurrent!r}")
+        for f in ("bc_epochs", "bc_minibatches", "bc_batch"):
+            if not isinstance(getattr(self, f), int) or getattr(self, f) < 1:
+                raise ValueError(f"{f} must be a positive integer, got {getattr(self, f)!r}")
+        if self.bc_strength < 0 or self.bc_steps < 0:
+            raise ValueError(f"bc_strength and bc_steps must be >= 0, got {self.bc_strength}, {self.bc_steps}")
+        if self.bc_demos and self.recurrent != "none":
+            raise ValueError("behaviour cloning (bc_demos) is for feed-forward actors, not recurrent='gru'")
         if self.recurrent != "none" and self.num_envs % self.minibatches:
             raise ValueError(f"recurrent PPO splits minibatches over envs: num_envs ({self.num_envs}) must be "
                              f"divisible by minibatches ({self.minibatches})")
@@ -168,7 +184,10 @@ class Rollout:
 @struct.dataclass
 class PPOState(LoopState):
     """The loop state; ``hidden`` holds ``{"actor", "critic"}`` carries ``[E, n, H]`` and ``first`` the
-    episode starts of recurrent networks (both None otherwise)."""
+    episode starts of recurrent networks (both None otherwise); ``bc_opt`` the BC optimiser's state (None
+    without a separate BC step)."""
+
+    bc_opt: Any = None
 
 
 def masked_logits(logits, mask):
@@ -195,8 +214,6 @@ class PPOTrainer(TrainerBase):
             self.actor = SpecActor(self.spec, obs_shape, cfg.torso, cfg.hidden, cfg.agent_id, cfg.log_std_init)
         critic_cls = RecurrentCritic if self.recurrent else Critic
         if cfg.algo == "mappo":
-            import numpy as np
-
             s = int(np.prod(env.state_shape)) if env.state_shape else int(np.prod(obs_shape))
             self.critic_shape = (s + int(np.prod(obs_shape)),)
             self.critic = critic_cls(self.critic_shape, cfg.critic_torso or "mlp", cfg.hidden, cfg.agent_id)
@@ -215,6 +232,10 @@ class PPOTrainer(TrainerBase):
 
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                               optax.inject_hyperparams(make_opt)(learning_rate=cfg.lr))
+        # behaviour cloning: the demonstrations (constants of the programs) and, for ml-agents' separate step, its
+        # own Adam on the actor
+        self.demos = jax.tree.map(jnp.asarray, demos.load(cfg.bc_demos, env)) if cfg.bc_demos else None
+        self.bc_tx = self.tx if self.demos is not None and not cfg.bc_combined else None
 
     @property
     def info(self) -> LearnerInfo:
@@ -330,8 +351,9 @@ class PPOTrainer(TrainerBase):
         opt = set_hyperparam(self.tx.init(self.trained(params)), learning_rate=hp["lr"])
         hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
         first = jnp.ones(cfg.num_envs, bool) if self.recurrent else None
+        bc_opt = None if self.bc_tx is None else self.bc_tx.init(params["actor"])
         return self.start_state(PPOState, params=params, opt=opt, env_state=env_state, ts=ts, key=key, hp=hp,
-                                hidden=hidden, first=first)
+                                hidden=hidden, first=first, bc_opt=bc_opt)
 
     def init_critic(self, key: jax.Array, ts: Any) -> Any:
         """The feed-forward critic's parameters, built on one env's time step ``ts``."""
@@ -443,30 +465,41 @@ class PPOTrainer(TrainerBase):
         h0 = jax.tree.map(lambda x: x[perm].reshape(m, e // m, *x.shape[1:]), batch.h0)
         return jax.tree.map(time_major, batch.replace(h0=None)).replace(h0=h0)
 
-    def learn(self, params, opt, batch: Rollout, key: jax.Array):
+    def learn(self, params, opt, batch: Rollout, key: jax.Array, bc: tuple[jax.Array, jax.Array] | None = None):
         """The learning half of an update on a time-major rollout ``[T, E, ...]``: the return statistics
         take in the rollout's active slots (``norm_value``), ``epochs`` passes of ``minibatches``
-        gradient steps, then the input statistics take in its active slots (``norm_obs``).
+        gradient steps, then the input statistics take in its active slots (``norm_obs``). ``bc = (key,
+        weight)``: every step's loss adds ``weight`` x the BC loss of fresh demonstration rows (``bc_combined``).
         Returns ``(params, opt, info)``."""
         cfg = self.config
         if cfg.norm_value:
             params = {**params, "norm": {**params["norm"],
                                          "ret": update_stats(params["norm"]["ret"], batch.ret, batch.active)}}
 
-        def epoch(carry, key):
-            params, opt = carry
+        def total_loss(params, mb, demo):
+            loss, aux = self.loss(params, mb)
+            if demo is None:
+                return loss, aux
+            bc_l = self.bc_loss(params, demo)
+            return loss + bc[1] * bc_l, {**aux, "bc_loss": bc_l}
 
-            def mb_step(carry, mb):
+        def epoch(carry, xs):
+            params, opt = carry
+            key, demo = xs
+
+            def mb_step(carry, xs):
                 params, opt = carry
+                mb, demo = xs
                 trained = self.trained(params)
-                (loss, aux), grads = jax.value_and_grad(lambda p: self.loss({**params, **p}, mb),
+                (loss, aux), grads = jax.value_and_grad(lambda p: total_loss({**params, **p}, mb, demo),
                                                         has_aux=True)(trained)
                 updates, opt = self.tx.update(grads, opt, trained)
                 return ({**params, **optax.apply_updates(trained, updates)}, opt), {"loss": loss, **aux}
 
-            return jax.lax.scan(mb_step, (params, opt), self._minibatches(batch, key))
+            return jax.lax.scan(mb_step, (params, opt), (self._minibatches(batch, key), demo))
 
-        (params, opt), info = jax.lax.scan(epoch, (params, opt), jax.random.split(key, cfg.epochs))
+        demo = None if bc is None else self.demo_batches(bc[0], (cfg.epochs, cfg.minibatches))
+        (params, opt), info = jax.lax.scan(epoch, (params, opt), (jax.random.split(key, cfg.epochs), demo))
         if cfg.norm_obs:
             norm = dict(params["norm"])
             norm["obs"] = update_stats(norm["obs"], self._prep(batch.obs), batch.active)
@@ -478,12 +511,62 @@ class PPOTrainer(TrainerBase):
 
     def update(self, s: PPOState) -> tuple[PPOState, dict]:
         """One update: rollout and GAE, ``epochs`` x ``minibatches`` gradient steps (the learning rate annealed
-        with ``anneal_lr``)."""
+        with ``anneal_lr``), then, with demonstrations, ml-agents' separate BC step (:meth:`bc_update`), or the
+        BC loss in every gradient step's (``bc_combined``)."""
+        cfg = self.config
         s, batch, ended = self._rollout(self.anneal(s))
         key, sub = jax.random.split(s.key)
-        params, opt, info = self.learn(s.params, s.opt, batch, sub)
-        s, common = self.advance(s, ended, params=params, opt=opt, key=key)
+        bc = None
+        if self.demos is not None:
+            sub, k_bc = jax.random.split(sub)
+            bc = (k_bc, self.bc_weight(s.steps))
+        params, opt, info = self.learn(s.params, s.opt, batch, sub, bc if cfg.bc_combined else None)
+        bc_opt = s.bc_opt
+        if self.bc_tx is not None:
+            params, bc_opt, bc_info = self.bc_update(params, bc_opt, bc[0], s.hp["lr"] * bc[1])
+            info = {**info, **bc_info}
+        if bc is not None:
+            info = {**info, "bc_weight": bc[1]}
+        s, common = self.advance(s, ended, params=params, opt=opt, key=key, bc_opt=bc_opt)
         return s, {**{k: v.mean() for k, v in info.items()}, **common}
+
+    # ----- behaviour cloning ----------------------------------------------------------
+    def bc_weight(self, steps: jax.Array) -> jax.Array:
+        """The BC strength after ``steps`` env-steps: ``bc_strength``, annealed linearly to 0 over ``bc_steps``."""
+        cfg = self.config
+        if cfg.bc_steps == 0:
+            return jnp.asarray(cfg.bc_strength, jnp.float32)
+        return cfg.bc_strength * jnp.clip(1.0 - steps.astype(jnp.float32) / cfg.bc_steps, 0.0, 1.0)
+
+    def demo_batches(self, key: jax.Array, lead: tuple[int, ...]) -> dict:
+        """``lead`` minibatches of ``bc_batch`` demonstration rows drawn uniformly (``[*lead, bc_batch, n, ...]``),
+        each with a key of its own for the Gaussian samples of the BC loss."""
+        k_idx, k_s = jax.random.split(key)
+        rows = self.demos["active"].shape[0]
+        idx = jax.random.randint(k_idx, (*lead, self.config.bc_batch), 0, rows)
+        keys = jax.random.split(k_s, int(np.prod(lead))).reshape(lead)
+        return {**jax.tree.map(lambda x: x[idx], self.demos), "key": keys}
+
+    def bc_loss(self, params, demo: dict) -> jax.Array:
+        """The BC loss of the actor on demonstration rows (:func:`~jaxmarl_lab.learners.losses.bc_loss`)."""
+        dist = self.policy(params, demo["obs"], demo["mask"])
+        return bc_loss(dist, demo["action"], demo["active"], demo["key"])
+
+    def bc_update(self, params, bc_opt, key: jax.Array, lr: jax.Array):
+        """ml-agents' BC step after an RL update: ``bc_epochs`` x ``bc_minibatches`` Adam steps of the actor alone
+        on the BC loss at learning rate ``lr``; ``(params, bc_opt, {"bc_loss": ...})``."""
+        cfg = self.config
+        bc_opt = set_hyperparam(bc_opt, learning_rate=lr)
+
+        def step(carry, demo):
+            actor, opt = carry
+            loss, grads = jax.value_and_grad(lambda a: self.bc_loss({**params, "actor": a}, demo))(actor)
+            updates, opt = self.bc_tx.update(grads, opt, actor)
+            return (optax.apply_updates(actor, updates), opt), loss
+
+        demo = self.demo_batches(key, (cfg.bc_epochs * cfg.bc_minibatches,))
+        (actor, bc_opt), loss = jax.lax.scan(step, (params["actor"], bc_opt), demo)
+        return {**params, "actor": actor}, bc_opt, {"bc_loss": loss}
 
     def act(self, params, ts, key: jax.Array, carry: Any = None, first: jax.Array | None = None, *,
             greedy: bool = False) -> tuple[Any, Any]:

@@ -2,6 +2,7 @@
 
     python -m jaxmarl_lab train --env pursuit --algo qmix --seeds 4 --set lr=5e-4
     python -m jaxmarl_lab eval --checkpoint runs/pursuit_qmix --episodes 64 --gif wolves.gif
+    python -m jaxmarl_lab eval --checkpoint runs/swarm_poca --demos expert.npz   # demonstrations for BC
     python -m jaxmarl_lab results [PATH ...] [--json]
 
 ``train`` shows a progress bar, writes per-seed metrics (CSV and JSONL, and TensorBoard event
@@ -10,7 +11,8 @@ under ``--out`` (default ``runs/<env>_<algo>``);
 ``--resume`` continues a killed run from its last checkpoint with the same result.
 ``eval`` restores the last checkpoint of a run and reports the greedy per-agent return
 of every seed, optionally on other world settings (``--env-set n_wolves=(8,20)``), and
-can render a GIF of seed 0's greedy policy (recurrent agents carry their state through it).
+can render a GIF of seed 0's greedy policy (recurrent agents carry their state through it) and record its play
+as demonstrations for behaviour cloning (``--demos``, :mod:`jaxmarl_lab.demos`).
 ``results`` lists train runs and experiment results with their summaries (:mod:`jaxmarl_lab.results`).
 Every learner is driven through the learner protocol (:mod:`jaxmarl_lab.learners.protocol`).
 """
@@ -167,6 +169,17 @@ def evaluate(args: argparse.Namespace) -> dict:
         n = save_gif([frame(env, s, cell=args.cell) for s in states], args.gif)
         con.print(f"wrote {args.gif}: {n} frames")
         out["gif"] = args.gif
+    if args.demos:
+        from jaxmarl_lab import demos
+
+        params = jax.tree.map(lambda x: x[0], state.params)
+        rec = demos.record(trainer, params, jax.random.key(args.seed), args.demo_steps, args.demos, env=env,
+                           greedy=not args.sample)
+        how = "sampled" if args.sample else "greedy"
+        con.print(f"wrote {args.demos}: {len(rec['active'])} steps of seed 0's {how} play, {rec['episodes']} "
+                  f"episodes ended, mean return per agent {rec['returns']:.3f}")
+        out["demos"] = {"path": args.demos, "steps": len(rec["active"]), "episodes": rec["episodes"],
+                        "returns": rec["returns"]}
     return out
 
 
@@ -196,6 +209,9 @@ def main(argv: list[str] | None = None) -> dict:
     e.add_argument("--steps", type=int, default=100, help="GIF length")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--cell", type=int, default=4)
+    e.add_argument("--demos", help="also record seed 0's play as demonstrations to this .npz (jaxmarl_lab.demos)")
+    e.add_argument("--demo-steps", type=int, default=20_000, help="env-steps of play to record")
+    e.add_argument("--sample", action="store_true", help="record sampled actions instead of greedy ones")
     results.add_arguments(sub.add_parser("results", help="list train runs and experiments with their summaries"))
     args = p.parse_args(argv)
     try:

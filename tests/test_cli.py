@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 import envs_jax
-from jaxmarl_lab import checkpoint
+from jaxmarl_lab import checkpoint, demos
 from jaxmarl_lab.cli import greedy_policy, main
 from jaxmarl_lab.config import learner_config, parse_overrides
 from jaxmarl_lab.learners import make_train
@@ -60,9 +60,13 @@ def test_train_writes_results_metrics_and_checkpoints(vdn_run):
     assert len(csv) == 1 + UPDATES and csv[0].startswith("update,env_steps,")
 
 
-def test_eval_restores_the_checkpoint_and_reports_greedy_returns(vdn_run):
+def test_eval_restores_the_checkpoint_and_reports_greedy_returns(vdn_run, tmp_path):
     out, res = vdn_run
-    ev = main(["eval", "--checkpoint", str(out), "--episodes", "8"])
+    demo_file = tmp_path / "demos.npz"
+    ev = main(["eval", "--checkpoint", str(out), "--episodes", "8", "--demos", str(demo_file), "--demo-steps", "64"])
+    # --demos: seed 0's greedy play, 64 steps of 16 envs x 4 (two_step's episodes are 2 steps), loadable for the world
+    rec = demos.load(demo_file, envs_jax.make("two_step"))
+    assert len(rec["active"]) == 64 and ev["demos"]["episodes"] == 32
     assert len(ev["greedy_return"]) == 2
     # two_step is deterministic and eval uses the same keys as train's evaluation: the same numbers
     np.testing.assert_allclose(ev["greedy_return"], res["greedy_return"], rtol=1e-6)

@@ -120,6 +120,7 @@ def train(args: argparse.Namespace) -> dict:
     meta = {"env": args.env, "algo": args.algo, "env_overrides": world, "learner": cfg.to_dict(),
             "seeds": args.seeds, "base_seed": args.seed}
     out.mkdir(parents=True, exist_ok=True)
+    (out / "run.json").write_text(json.dumps(meta, indent=2))  # from the start: eval reads a run in progress too
     chunk = args.chunk or max(1, trainer.num_updates // 20)
     con.print(f"[bold]{args.algo}[/] on [bold]{args.env}[/] {env!r}: {trainer.num_updates} updates of "
               f"{trainer.steps_per_update} env-steps, {args.seeds} seed(s), chunks of {chunk} -> {out}")
@@ -139,7 +140,6 @@ def train(args: argparse.Namespace) -> dict:
         greedy = {"greedy_return": returns.tolist(), "greedy_return_mean": float(returns.mean())}
     results = {**meta, **greedy, "final_train_return": np.asarray(metrics["return"])[:, -1].tolist()}
     write_json(out / "results.json", results)
-    (out / "run.json").write_text(json.dumps(meta, indent=2))
     return results
 
 

@@ -65,6 +65,14 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "ppo": dict(num_envs=64, rollout_len=20, total_steps=60_000, epochs=8, lr=5e-3, gamma=0.9, ent_coef=0.0,
                     log_std_init=-0.5, torso="mlp"),
     },
+    # the swarm paper's MA-POCA (its Table 5: 3 epochs, gamma 0.99, entropy 0.005; batch 1024 of a 20480 buffer, lr
+    # 1e-4, 3 x 512 units), scaled to 2 CPU cores: 32 envs x 64 steps (a 2048-step buffer) in 4 minibatches of 512,
+    # lr 3e-4 (ml-agents' example), 128 units; no agent ids (ml-agents has none: a tank knows its place from its
+    # observation)
+    "swarm": {
+        "poca": dict(num_envs=32, rollout_len=64, epochs=3, minibatches=4, lr=3e-4, ent_coef=0.005, gamma=0.99,
+                     gae_lambda=0.95, hidden=128, embed=64, torso="mlp", agent_id=False),
+    },
 }
 
 # the paper's other MAgent-style worlds (Fig. 5(b), 5(c)) start from pursuit's settings: MLP torsos, the same

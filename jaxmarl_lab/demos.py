@@ -31,6 +31,8 @@ from envs_jax.wrappers import AutoReset, EpisodeStats
 
 __all__ = ["load", "record", "save"]
 
+ROOT = Path(__file__).resolve().parents[1]  # the project's folder: relative paths are tried there after the cwd
+
 
 def record(trainer: Any, params: Any, key: jax.Array, steps: int, path: str | Path | None = None,
            env: Env | None = None, greedy: bool = True, num_envs: int = 16) -> dict:
@@ -90,8 +92,11 @@ def save(path: str | Path, demos: dict, env: Env) -> None:
 
 def load(path: str | Path, env: Env) -> dict:
     """The demonstrations of ``path`` for ``env``: ``{"obs", "active", "mask", "action"}`` (the action tree
-    of the world's spec) as arrays with the recorded rows first; ``ValueError`` if they do not fit ``env``."""
+    of the world's spec) as arrays with the recorded rows first; ``ValueError`` if they do not fit ``env``. A
+    relative ``path`` is looked for in the working directory, then in the project's folder."""
     path = Path(path)
+    if not path.is_absolute() and not path.is_file() and (ROOT / path).is_file():
+        path = ROOT / path  # a path inside the project (a declaration's committed demonstrations)
     if not path.is_file():
         raise ValueError(f"no demonstrations file {str(path)!r}")
     with np.load(path) as f:

@@ -235,7 +235,7 @@ def play(trainer: Any, params: Any, env: Any, key: jax.Array, steps: int, fast_c
         k_act, k_env = jax.random.split(key)
         batch = jax.tree.map(lambda x: x[None], ts)
         action, carry = trainer.act(params, batch, k_act, carry, first[None], greedy=True)
-        state, ts = env.step(k_env, state, action[0])
+        state, ts = env.step(k_env, state, jax.tree.map(lambda a: a[0], action))  # any action spec's tree
         return state, ts, carry
 
     k_reset, key = jax.random.split(key)

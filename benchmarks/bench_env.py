@@ -12,7 +12,9 @@ All in one run on this machine:
 
 Then Cooperative Tiger (map 50, 20 tigers + 20 deer, 4% walls) the same way against MAgent2's
 tiger-deer game at the same settings (``peers.magent2_tiger``), Cooperative Queue (map 30,
-3-5 agents on 5 slots), which has no MAgent2 game to compare with (no ratio), and the
+3-5 agents on 5 slots), which has no MAgent2 game to compare with (no ratio), the swarm's 3 v 3 tank fight
+(random opponents, a linear policy on the float views, at 1024+ envs; no peer: the paper's Unity scene is not
+public), and the
 intersection (4 controlled vehicles in IDM traffic, 1 Hz decisions, a linear policy on the
 float views) against highway-env's multi-agent intersection at the same settings with random
 actions (``peers.highway_intersection``; ``--intersection-only`` runs just this part).
@@ -44,6 +46,7 @@ from rich.table import Table  # noqa: E402
 import envs_jax  # noqa: E402
 from benchmarks import peers  # noqa: E402
 from benchmarks.common import keep_skipped, write_json  # noqa: E402
+from envs_jax.core import Discrete  # noqa: E402
 from envs_jax.wrappers import AutoReset  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "env.json"
@@ -56,6 +59,8 @@ def _linear_policy(env, key):
     int8 weights on the view's bytes read as int8 (255 reads as -1), an int8 dot with
     int32 sums: the quantised layout a CPU inference policy uses (half the cost of bf16 here).
     """
+    if isinstance(env.action_spec, dict):
+        return _linear_mixed_policy(env, key)
     floating = jnp.issubdtype(env.obs_dtype, jnp.floating)  # float views (the intersection): a float32 dot
     shape = (int(np.prod(env.obs_shape)), env.num_actions)
     w = jax.random.normal(key, shape) if floating else jax.random.randint(key, shape, -127, 128).astype(jnp.int8)
@@ -75,6 +80,22 @@ def _linear_policy(env, key):
     return act
 
 
+def _linear_mixed_policy(env, key):
+    """A linear policy over the float views for a mixed action spec (the swarm's tanks): per Box leaf ``tanh`` of a
+    linear map, per Discrete leaf the argmax of masked linear logits."""
+    leaves, tree = jax.tree.flatten(env.action_spec)
+    sizes = [leaf.n if isinstance(leaf, Discrete) else int(np.prod(leaf.shape)) for leaf in leaves]
+    w = jax.random.normal(key, (int(np.prod(env.obs_shape)), sum(sizes))) * 0.1
+
+    def act(key, ts):
+        out = jnp.split(jnp.dot(ts.obs.reshape(ts.obs.shape[0], -1), w), np.cumsum(sizes)[:-1], -1)
+        return jax.tree.unflatten(tree, [
+            jnp.argmax(jnp.where(ts.action_mask, o, -jnp.inf), -1).astype(jnp.int32) if isinstance(leaf, Discrete)
+            else jnp.tanh(o).reshape(o.shape[0], *leaf.shape) for leaf, o in zip(leaves, out, strict=True)])
+
+    return act
+
+
 def _random_policy(env, key):
     def act(key, ts):
         return jax.random.randint(key, (env.n_max,), 0, env.num_actions)
@@ -85,6 +106,7 @@ WORLDS = {  # world -> its make() overrides at the benchmark's settings (n sets 
     "pursuit": {"map_size": 100, "n": 20},  # 20 wolves + 20 sheep, 1% walls
     "tiger": {"map_size": 50, "n": 20},  # 20 tigers + 20 deer, 4% walls (the world's default)
     "queue": {"map_size": 30, "n": 5},  # 3-5 agents (the world's default) on 5 slots
+    "swarm": {"map_size": None, "n": 3},  # 3 v 3 tanks, 200 m x 160 m, against random tanks
 }
 # the intersection at highway-env's intersection settings: 4 controlled vehicles, 10 initial IDM vehicles, spawns
 INTERSECTION = {"n_agents": 4, "n_max": 4, "initial_vehicle_count": 10, "spawn_probability": 0.6,
@@ -95,6 +117,8 @@ def _world(world: str, map_size: int | None, n: int | None, opponent: str) -> en
     """``world`` at the benchmark's settings: ``n`` slots per team, two-team worlds filled with ``n`` per team."""
     if world == "intersection":  # no grid: its own settings
         return envs_jax.make(world, **INTERSECTION)
+    if world == "swarm":  # no grid: its default arena and teams
+        return envs_jax.make(world, opponent=opponent)
     map_size = WORLDS[world]["map_size"] if map_size is None else map_size
     n = WORLDS[world]["n"] if n is None else n
     if world == "queue":  # one group, its drawn count kept; no opponent
@@ -107,7 +131,9 @@ def _acting(state, ts) -> jax.Array:
     """Bodies of every team that act on a step from ``state`` (a two-team match or a one-group grid world; in other
     worlds the active agents of the time step ``ts``)."""
     world = getattr(state, "world", state)
-    return world.bodies.alive.sum() if hasattr(world, "bodies") else ts.active.sum()
+    if hasattr(world, "bodies"):
+        return world.bodies.alive.sum()
+    return world.alive.sum() if hasattr(world, "alive") else ts.active.sum()  # the swarm's tanks of both teams
 
 
 def time_ours(batch: int, map_size: int | None = None, n: int | None = None, opponent: str = "random",
@@ -169,9 +195,12 @@ def time_ours(batch: int, map_size: int | None = None, n: int | None = None, opp
             "compile_plus_first_s": compile_s, "seconds": wall}
 
 
-SETTINGS = {"pursuit": "map 100, 20v20, 1% walls", "tiger": "map 50, 20v20, 4% walls", "queue": "map 30, 3-5 of 5"}
-MAGENT2_NO_QUEUE = ("MAgent2 has no queue game (its builtin configs: battle, double_attack, forest, pursuit), "
-                    "so the queue has no MAgent2 figure and no ratio")
+SETTINGS = {"pursuit": "map 100, 20v20, 1% walls", "tiger": "map 50, 20v20, 4% walls", "queue": "map 30, 3-5 of 5",
+            "swarm": "3v3 tanks, 200 x 160 m"}
+NO_PEER = {  # the worlds without a peer to compare with, and why
+    "queue": "MAgent2 has no queue game (its builtin configs: battle, double_attack, forest, pursuit), so the queue "
+             "has no MAgent2 figure and no ratio",
+    "swarm": "the swarm paper's Unity scene is not public and MAgent2 has no tank game: no peer, no ratio"}
 
 
 def _sweep(con: Console, batches: list[int], world: str, steps: int = 100) -> tuple[list[dict], dict]:
@@ -237,12 +266,13 @@ def main(argv: list[str] | None = None) -> dict:
     pz = peers.pettingzoo_sisl_pursuit(seconds=secs)
     con.print(f"  PettingZoo SISL {pz['version']}: {pz['agent_steps_per_s']:,.0f} agent-steps/s")
     worlds = {}  # the other worlds, each against MAgent2's engine at the same settings where it has the game
-    for world, peer in (("tiger", peers.magent2_tiger), ("queue", None)):
-        runs, top = _sweep(con, batches, world)
+    for world, peer in (("tiger", peers.magent2_tiger), ("queue", None), ("swarm", None)):
+        # the swarm at 1024+ envs (its issue's setting): its batches are the others' times four
+        runs, top = _sweep(con, [4 * b for b in batches] if world == "swarm" else batches, world)
         w = worlds[world] = {"ours": runs, "best": top, "magent2": None, "ratio_magent2": None}
         if peer is None:
-            w["magent2_note"] = MAGENT2_NO_QUEUE
-            con.print(f"  MAgent2 {world}: none ({MAGENT2_NO_QUEUE})")
+            w["magent2_note"] = NO_PEER[world]
+            con.print(f"  MAgent2 {world}: none ({NO_PEER[world]})")
             continue
         w["magent2"] = peer(seconds=secs)
         w["ratio_magent2"] = top["agent_steps_per_s"] / w["magent2"]["agent_steps_per_s"]

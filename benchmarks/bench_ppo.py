@@ -12,7 +12,9 @@ a. IPPO (:mod:`jaxmarl_lab.learners.ppo`, ``algo="ippo"``) on Cooperative Pursui
    RSS is its own. Reported as :func:`benchmarks.bench_train.time_learner` reports the value
    learners: agent-steps/s including learning (env-steps x active wolves / s, summed over
    the seeds), updates/s (of each seed), compile time, XLA's memory analysis of the compiled
-   chunk and the child's peak RSS (``ru_maxrss``);
+   chunk and the child's peak RSS (``ru_maxrss``). Then MA-POCA (:mod:`jaxmarl_lab.learners.poca`)
+   on the swarm's 3 v 3 tank fight against random tanks, the swarm preset with 256 envs x 64 steps
+   (``--skip-poca`` leaves it out), measured the same way (no peer: JaxMARL has no MA-POCA);
 b. JaxMARL's own ``baselines/IPPO/ippo_ff_mpe.py`` (from a checkout given with
    ``--jaxmarl-repo``) with its ``ippo_ff_mpe.yaml`` config on ``MPE_simple_spread_v3``, run
    as a subprocess (a small runner written to a temporary folder composes the config with
@@ -78,8 +80,33 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
             "grad_steps_per_update": cfg.epochs * cfg.minibatches}
 
 
+def time_poca(num_envs: int = 256, rollout_len: int = 64, chunk: int = 1, repeats: int = 2,
+              seeds: int | None = None) -> dict:
+    """MA-POCA's throughput on the swarm (3 v 3 tanks against random ones, the group reward apart), the swarm
+    preset's settings with ``num_envs`` envs; timed as :func:`time_ippo`."""
+    from jaxmarl_lab.learners import poca
+
+    seeds = jax.device_count() if seeds is None else seeds
+    env = envs_jax.make("swarm", group_in_reward=False)
+    cfg = learner_config("swarm", "poca", dict(num_envs=num_envs, rollout_len=rollout_len,
+                                               total_steps=num_envs * rollout_len * chunk * (repeats + 1)))
+    figures, metrics = common.time_trainer(poca.make_train(cfg, env), seeds, chunk, repeats)
+    for k in ("loss", "baseline_loss", "entropy"):
+        if not np.isfinite(np.asarray(metrics[k])).all():
+            raise FloatingPointError(f"{POCA}: non-finite {k} in the timed updates")
+    return {"learner": POCA, "config": cfg.to_dict(), **figures, "grad_steps_per_update": cfg.epochs * cfg.minibatches}
+
+
+POCA = "poca-swarm"  # the MA-POCA row of part a
+
+
+def time_part_a(name: str, **kw: Any) -> dict:
+    """A row of part a: IPPO with the torso ``name``, or MA-POCA on the swarm (:data:`POCA`)."""
+    return time_poca(**kw) if name == POCA else time_ippo(name, **kw)
+
+
 def time_ippo_in_child(torso: str, **kw: Any) -> dict:
-    """:func:`time_ippo` in a fresh process (its own peak RSS, no compilations of the others)."""
+    """:func:`time_part_a` in a fresh process (its own peak RSS, no compilations of the others)."""
     return common.run_child("benchmarks.bench_ppo", torso, kw)
 
 
@@ -320,10 +347,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--profile", type=int, default=0, metavar="STEPS",
                    help="part b: also split each side's update time into rollout+GAE and epochs, from 1-seed runs "
                         "of STEPS env-steps with 1 and 4 epochs (e.g. 409600; default off)")
+    p.add_argument("--skip-poca", action="store_true", help="part a without MA-POCA on the swarm")
     common.add_part_args(p)
     args, _ = p.parse_known_args(argv)  # make bench-train passes bench_train's BENCH_ARGS to both modules
     note = common.memory_note("torso", "timed chunk")
-    return common.bench_main(args, time_ippo, "bench-train (PPO)", note, RESULTS, _parts)
+    return common.bench_main(args, time_part_a, "bench-train (PPO)", note, RESULTS, _parts)
 
 
 def _parts(con: Console, results: dict, args: Any) -> None:
@@ -341,6 +369,15 @@ def _parts(con: Console, results: dict, args: Any) -> None:
         con.print(common.pursuit_table(
             f"IPPO on pursuit, 20 wolves, {c['num_envs']} envs x {rows[0]['seeds']} seeds (one per device), rollout "
             f"{c['rollout_len']}, {c['epochs']} epochs x {c['minibatches']} minibatches", rows, 3))
+
+    if not args.skip_a and not args.skip_poca:
+        swarm = results["swarm"] = common.time_all(con, [POCA], (POCA,), "learner", lambda name: {
+            **time_ippo_in_child(name, repeats=repeats), "load_average": os.getloadavg()}, 3)
+        _write(results)
+        c = swarm[0]["config"]
+        con.print(common.pursuit_table(
+            f"MA-POCA on the swarm, 3 v 3 tanks, {c['num_envs']} envs x {swarm[0]['seeds']} seeds (one per device), "
+            f"rollout {c['rollout_len']}, {c['epochs']} epochs x {c['minibatches']} minibatches", swarm, 3))
 
     if not args.skip_b:
         runs = args.runs or (1 if args.quick else 2)

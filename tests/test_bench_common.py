@@ -106,7 +106,7 @@ def test_the_magent2_peer_runs_the_tiger_game_and_counts_both_groups():
     assert r["agent_steps_per_s"] > 0 and r["seconds"] >= 1.0
 
 
-@pytest.mark.parametrize("world", ["tiger", "queue"])
+@pytest.mark.parametrize("world", ["tiger", "queue", "swarm"])
 def test_time_ours_times_every_benchmarked_world_on_a_tiny_batch(world):
     import jax
 
@@ -115,5 +115,6 @@ def test_time_ours_times_every_benchmarked_world_on_a_tiny_batch(world):
     r = time_ours(2 * jax.device_count(), world=world, steps=2, repeats=1)
     assert r["world"] == world and r["map"] == WORLDS[world]["map_size"]
     assert r["agent_steps_per_s"] > 0 and r["env_steps_per_s"] > 0
-    lo, hi = (3, 5) if world == "queue" else (30, 40)  # queue draws 3-5 agents; tiger: 20 tigers + 20 deer (alive)
+    # queue draws 3-5 agents; tiger: 20 tigers + 20 deer (alive); the swarm's 3 + 3 tanks (none dies in 2 steps)
+    lo, hi = {"queue": (3, 5), "swarm": (6, 6)}.get(world, (30, 40))
     assert lo <= r["acting_per_env_step"] <= hi

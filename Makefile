@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 export XLA_FLAGS ?= --xla_force_host_platform_device_count=2
 
 .PHONY: install test lint bench bench-env bench-train gif exp-list exp-pursuit exp-queue exp-tiger exp-surround exp-findwater \
-	exp-hole exp-takeout exp-intersection clean
+	exp-hole exp-takeout exp-intersection exp-swarm clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) (set PY=...)"; exit 1; }
@@ -42,12 +42,12 @@ gif: $(STAMP)
 # full profile, FAST=1 at its fast one: exp-pursuit (Table II of the GCTDE-UDAN paper), exp-queue (its
 # Fig. 5(b)), exp-tiger (Fig. 5(c)), exp-surround (Table V, Fig. 7), exp-findwater (Table VI, Fig. 8),
 # exp-hole (the hole paper's Figs. 4-7), exp-takeout (the takeout paper's Table 2), exp-intersection (the
-# intersection paper's Table 4).
+# intersection paper's Table 4), exp-swarm (the swarm-fighting paper's Figs. 4-5).
 # EXP_ARGS, e.g. "--algos qmix,udan --seeds 4 --out /tmp/pursuit" (python -m jaxmarl_lab exp run NAME --help)
 exp-list: $(STAMP)
 	$(BIN)/python -m jaxmarl_lab exp list
 
-EXPERIMENTS := pursuit queue tiger surround findwater hole takeout intersection
+EXPERIMENTS := pursuit queue tiger surround findwater hole takeout intersection swarm
 $(addprefix exp-,$(EXPERIMENTS)): exp-%: $(STAMP)
 	$(BIN)/python -m jaxmarl_lab exp run $* $(if $(FAST),--profile fast,) $(EXP_ARGS)
 

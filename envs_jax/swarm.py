@@ -547,11 +547,11 @@ class Swarm(TwoTeamEnv):
         return View(obs=obs, active=alive, action_mask=mask, state=self.global_state(world, team), pos=pos)
 
     # ----- scripted opponents -------------------------------------------------------
-    def charge(self, key: Array, view: View, world: SwarmWorld) -> dict[str, Array]:
+    def charge(self, key: Array, view: View, world: SwarmWorld, team: int | None = None) -> dict[str, Array]:
         """Turn toward the nearest enemy in sight, hold at ``shell_range``, fire when aimed; none in sight: drive
-        to the centre at half speed."""
+        to the centre at half speed. Drives the opponent team, or ``team`` (0 red, 1 green) when given."""
         cfg = self.cfg
-        team = self.opponent_index
+        team = self.opponent_index if team is None else team
         sl, en = self._slots(team), self._slots(1 - team)
         seen = self.seen(world, team)
         rel = world.pos[en][None, :, :] - world.pos[sl][:, None, :]
@@ -569,9 +569,10 @@ class Swarm(TwoTeamEnv):
         hold = jnp.where(dist > rng + 5, 1.0, jnp.where(dist < rng - 5, -1.0, self._drive_value(0.0)))
         forward = jnp.where(sight, hold, self._drive_value(0.5 * cfg.speed_range[1]))
         fire = sight & (jnp.abs(err) < AIM_TOLERANCE) & (jnp.abs(dist - rng) < cfg.blast_radius)
+        fire = fire & view.action_mask[:, FIRE]  # only when it may (else the world holds anyway): legal actions
         return {"drive": jnp.stack([forward, turn], -1).astype(jnp.float32), "fire": fire.astype(jnp.int32)}
 
-    def idle(self, key: Array, view: View, world: SwarmWorld) -> dict[str, Array]:
+    def idle(self, key: Array, view: View, world: SwarmWorld, team: int | None = None) -> dict[str, Array]:
         """Stand still and never fire."""
         n = self.cfg.n_max
         drive = jnp.zeros((n, 2), jnp.float32).at[:, 0].set(self._drive_value(0.0))

@@ -209,6 +209,20 @@ class TwoTeamEnv(Env):
         else:
             raise ValueError(f"opponent must be one of {['random', *own]} or an Opponent, got {opponent!r}")
 
+    def scripted_policy(self, name: str) -> Callable[[Array, Any], Any]:
+        """The scripted policy ``name`` (of :attr:`scripted`, one written for either team) driving the learning
+        team: ``fn(key, world) -> actions`` on a world state (``Match.world``), e.g. a demonstrator for behaviour
+        cloning (:func:`jaxmarl_lab.demos.record_scripted`)."""
+        either = [k for k, (t, _) in self.scripted.items() if t is None]
+        if name not in either:
+            raise ValueError(f"{self.name} has no scripted policy {name!r} for either team; it has {either}")
+        method = getattr(self, self.scripted[name][1])
+
+        def act(key: Array, world: Any) -> Any:
+            return method(key, self.observe_team(world, self.learner_index), world, team=self.learner_index)
+
+        return act
+
     # --- to implement -----------------------------------------------------------
     def init_world(self, key: Array) -> Any:
         raise NotImplementedError

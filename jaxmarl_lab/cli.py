@@ -3,6 +3,7 @@
     python -m jaxmarl_lab train --env pursuit --algo qmix --seeds 4 --set lr=5e-4
     python -m jaxmarl_lab eval --checkpoint runs/pursuit_qmix --episodes 64 --gif wolves.gif
     python -m jaxmarl_lab eval --checkpoint runs/swarm_poca --demos expert.npz   # demonstrations for BC
+    python -m jaxmarl_lab demos --env swarm --scripted charge --out charge.npz    # a scripted policy's, for BC
     python -m jaxmarl_lab results [PATH ...] [--json]
 
 ``train`` shows a progress bar, writes per-seed metrics (CSV and JSONL, and TensorBoard event
@@ -183,6 +184,19 @@ def evaluate(args: argparse.Namespace) -> dict:
     return out
 
 
+def record_demos(args: argparse.Namespace) -> dict:
+    """``demos``: the world's scripted policy ``--scripted`` playing the learning team, recorded to ``--out``."""
+    from jaxmarl_lab import demos
+
+    env = envs_jax.make(args.env, **parse_overrides(args.env_set))
+    rec = demos.record_scripted(env, args.scripted, jax.random.key(args.seed), args.steps, args.out, args.envs)
+    metrics = ", ".join(f"{k} {v:.3f}" for k, v in rec["metrics"].items())
+    Console().print(f"wrote {args.out}: {len(rec['active'])} steps of {args.scripted!r} on {args.env}, "
+                    f"{rec['episodes']} episodes ended (per episode: return per agent {rec['returns']:.3f}, {metrics})")
+    return {"path": args.out, "steps": len(rec["active"]), "episodes": rec["episodes"], "returns": rec["returns"],
+            "metrics": rec["metrics"]}
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m jaxmarl_lab", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -212,11 +226,21 @@ def main(argv: list[str] | None = None) -> dict:
     e.add_argument("--demos", help="also record seed 0's play as demonstrations to this .npz (jaxmarl_lab.demos)")
     e.add_argument("--demo-steps", type=int, default=20_000, help="env-steps of play to record")
     e.add_argument("--sample", action="store_true", help="record sampled actions instead of greedy ones")
+    d = sub.add_parser("demos", help="record a two-team world's scripted policy as demonstrations (BC)")
+    d.add_argument("--env", required=True, choices=envs_jax.list_envs())
+    d.add_argument("--scripted", required=True, help="the world's scripted policy for the learning team (charge)")
+    d.add_argument("--env-set", action="append", metavar="KEY=VALUE", help="world option (repeatable)")
+    d.add_argument("--steps", type=int, default=20_000, help="env-steps to record")
+    d.add_argument("--envs", type=int, default=16, help="parallel envs")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", required=True, help="the .npz to write (jaxmarl_lab.demos)")
     results.add_arguments(sub.add_parser("results", help="list train runs and experiments with their summaries"))
     args = p.parse_args(argv)
     try:
         if args.command == "results":
             return results.run(args)
+        if args.command == "demos":
+            return record_demos(args)
         return train(args) if args.command == "train" else evaluate(args)
     except (UsageError, results.NotFound) as err:
         print(f"{p.prog} {args.command}: error: {err}", file=sys.stderr)

@@ -101,3 +101,29 @@ def test_bad_bc_configs_are_refused(expert):
             PPOConfig(**kw)
     with pytest.raises(ValueError, match="no demonstrations file"):
         make_train(PPOConfig(bc_demos="/nonexistent.npz"), expert["env"])
+
+
+def test_a_scripted_policy_is_recorded_driving_the_learning_team(tmp_path):
+    env = envs_jax.make("swarm", opponent="idle", max_steps=8)
+    rec = demos.record_scripted(env, "charge", jax.random.key(0), steps=32, path=tmp_path / "charge.npz", num_envs=4)
+    back = demos.load(tmp_path / "charge.npz", env)
+    assert back["obs"].shape == (32, 3, env.obs_shape[0]) and set(back["action"]) == {"drive", "fire"}
+    # the script's actions: the drive within its box, fire only where the mask allows it; 4 fights of 8 steps, ties
+    assert np.abs(back["action"]["drive"]).max() <= 1.0
+    assert np.take_along_axis(back["mask"], back["action"]["fire"][..., None], -1).all()
+    assert rec["episodes"] == 4 and rec["metrics"]["tie"] == 1.0
+    with pytest.raises(ValueError, match="no scripted policy 'flee' for either team"):
+        demos.record_scripted(envs_jax.make("pursuit", map_size=20, n_wolves=2, n_max=2), "flee", jax.random.key(0), 8)
+    with pytest.raises(ValueError, match="not a two-team world"):
+        demos.record_scripted(_reach(), "charge", jax.random.key(0), 8)
+
+
+def test_bc_leaves_out_demonstrated_actions_the_mask_forbids():
+    import jax.numpy as jnp
+
+    from jaxmarl_lab.learners.losses import bc_loss
+    from jaxmarl_lab.networks.policy import NEG, Categorical
+
+    dist = Categorical.from_logits(jnp.array([[0.0, NEG], [0.0, 0.0]]))  # agent 0 may not fire
+    loss = bc_loss(dist, jnp.array([1, 1]), jnp.array([True, True]), jax.random.key(0))
+    np.testing.assert_allclose(loss, np.log(2.0) / 2, rtol=1e-6)  # agent 1's -log 0.5, agent 0's left out

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxmarl_lab.learners.onpolicy import masked_mean, masked_normalise
-from jaxmarl_lab.networks.policy import Categorical, is_dist
+from jaxmarl_lab.networks.policy import NEG, Categorical, is_dist
 
 __all__ = ["bc_loss", "clipped_surrogate", "coma_actor_loss", "counterfactual_advantage", "greedy_next", "poca_loss",
            "ppo_loss", "taken", "td_loss", "value_error"]
@@ -118,14 +118,16 @@ def coma_actor_loss(logp_all: jax.Array, q: jax.Array, action: jax.Array, active
 
 def bc_loss(dists: Any, expert: Any, active: jax.Array, key: jax.Array) -> jax.Array:
     """Behaviour cloning's loss (ml-agents' ``BCModule``) over the active slots: per agent, the sum over the
-    action leaves of ``-log pi(a*)`` for a categorical leaf and the mean squared error between a (reparameterised)
-    sample and ``a*`` for a Gaussian one; ``dists`` are the policy's, ``expert`` the demonstrated actions."""
+    action leaves of ``-log pi(a*)`` for a categorical leaf (0 where the action mask forbids ``a*``) and the mean
+    squared error between a (reparameterised) sample and ``a*`` for a Gaussian one; ``dists`` are the policy's,
+    ``expert`` the demonstrated actions."""
     leaves = jax.tree.leaves(dists, is_leaf=is_dist)
     keys = jax.random.split(key, len(leaves))
     per_agent = 0.0
     for d, a, k in zip(leaves, jax.tree.leaves(expert), keys, strict=True):
-        if isinstance(d, Categorical):
-            per_agent = per_agent - d.log_prob(a)
+        if isinstance(d, Categorical):  # a demonstrated action the mask forbids (the world ignored it) is left out
+            legal = taken(d.logits, a) > NEG / 2
+            per_agent = per_agent - jnp.where(legal, d.log_prob(a), 0.0)
         else:
             per_agent = per_agent + ((d.sample(k) - a) ** 2).mean(tuple(range(-d.log_std.ndim, 0)))
     return masked_mean(per_agent, active)

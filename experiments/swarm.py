@@ -1,0 +1,106 @@
+"""Figs. 4-5 of the swarm-fighting paper: MA-POCA (MARL) against MA-POCA with behaviour cloning (MARL-BC), 3 v 3.
+
+    python -m jaxmarl_lab exp run swarm                   # full: 2.5M env-steps x 4 seeds per method
+    python -m jaxmarl_lab exp run swarm --profile fast    # a first look in minutes
+    python -m jaxmarl_lab exp run swarm --profile smoke   # CI: tiny budget, checks the pipeline
+    make exp-swarm                                        # = full; FAST=1 make exp-swarm = fast
+
+Three red tanks (``envs_jax/swarm.py``) learn to fight three green ones that follow the scripted ``charge``
+policy, a fixed reference opponent (turn to the nearest enemy in sight, hold at shell range, fire when aimed).
+Both methods are MA-POCA (``jaxmarl_lab/learners/poca.py``, the preset ``PRESETS["swarm"]``) with the same budget
+and seeds; ``MARL-BC`` adds ml-agents' behaviour cloning (a separate Adam step of the actor after every update,
+strength 0.5 for the whole run, as the paper's "first 100M steps" of its 100M) on the demonstrations in
+``experiments/published/swarm/demos.npz``: the scripted reference itself driving the red team (12,800 steps, 70
+fights, 47% won; ``demos.json`` says how they were made, so ``make exp-swarm`` needs no expert of its own). The
+paper's expert was a MA-POCA model from 100M self-play steps; ours, trained against the same reference, won 3.7%
+of its fights after 2.5M env-steps (one seed, the full profile's settings), too few to teach anything. The group
+reward (the paper's Table 4) reaches MA-POCA through ``info["group_reward"]`` (``group_in_reward=False``); the
+agents' rewards are its Table 3.
+
+The table is the greedy policy's win rate against the reference after training (and against random tanks);
+the curves are, per training episode, the win rate against the reference (the paper's Fig. 4 has the two
+methods' models play each other instead: not built here), the team's summed agent reward and its group reward
+(Fig. 5). Not built: self-play against past checkpoints and the paper's head-to-head; the paper's three phases are
+judged from the curves.
+"""
+
+from __future__ import annotations
+
+from jaxmarl_lab.experiment import Algo, Experiment, MetricTable, Profile, TableSpec, Test
+
+SETTINGS = ("MARL", "MARL-BC")
+# recorded by: python -m jaxmarl_lab demos --env swarm --scripted charge --env-set opponent=charge
+#   --env-set group_in_reward=false --env-set max_steps=600 --steps 12800 --envs 32 --out <this file> (demos.json)
+DEMOS = "experiments/published/swarm/demos.npz"
+# ml-agents' BC step: 3 epochs over the demonstration buffer (samples_per_update 0: all of it) in batches of the
+# trainer's; here 3 epochs of 4 batches of 512 demonstration steps (1,536 tank-steps each): about half the buffer
+BC = dict(bc_demos=DEMOS, bc_strength=0.5, bc_steps=0, bc_epochs=3, bc_minibatches=4, bc_batch=512)
+# every profile's world: the group reward apart for MA-POCA's group value, 60-second fights (the paper's 8000 frames
+# are 160 s); both methods train against the scripted reference opponent
+WORLD = dict(group_in_reward=False, max_steps=600)
+REFERENCE = dict(opponent="charge")
+ROWS = (("win", "win"), ("loss", "loss"), ("tie", "tie"), ("enemy tanks hit", "hits"), ("enemy tanks killed", "kills"),
+        ("hp taken from own tanks", "friendly_damage"), ("group reward", "group_reward"))
+CHOICES = (
+    "the reference opponent: the world's scripted 'charge' policy; the paper trains by self-play and reports the "
+    "two methods' models against each other",
+    "the demonstrator: the scripted reference policy driving the red team (demos.json), not a trained MA-POCA "
+    "model (the paper's: 100M self-play steps and a curriculum of ever stronger opponents; ours won 3.7% after 2.5M "
+    "env-steps)",
+    "BC at strength 0.5 for the whole run (the paper's: the first 100M of 100M steps), ml-agents' separate BC step "
+    "(3 epochs of 4 minibatches of 512 demonstration steps after every update, about half the demonstrations)",
+    "60-second fights (600 steps of 0.1 s; the paper's 8000 Unity frames, 160 s) on 2 CPU cores",
+)
+
+
+def setting_world(algo: str, setting: str, slot_dependent: bool) -> dict | None:
+    """The two methods train in the same world: the profile's, against the reference opponent."""
+    return dict(REFERENCE) if setting in SETTINGS else None
+
+
+def setting_learner(algo: str, setting: str) -> dict:
+    """``MARL-BC`` is MA-POCA with behaviour cloning from the committed demonstrations."""
+    return dict(BC) if setting == "MARL-BC" else {}
+
+
+FULL = dict(total_steps=2_500_000)
+FAST = dict(total_steps=300_000)
+SMOKE = dict(total_steps=512, num_envs=4, rollout_len=16, minibatches=2, epochs=1, hidden=16, embed=8, heads=2,
+             bc_epochs=1, bc_minibatches=1, bc_batch=8)
+
+EXPERIMENT = Experiment(
+    name="swarm", title="Figs. 4-5 of the swarm-fighting paper, MA-POCA with and without behaviour cloning",
+    world_name="swarm",
+    algos=(Algo("poca", "MA-POCA", "tab:pink", emphasis=True),),
+    tests=(Test("charge", REFERENCE, seed=90_000), Test("random", {"opponent": "random"}, seed=90_001)),
+    table=TableSpec(
+        title="Win rate of the greedy red team against the scripted reference (charge), 3 v 3",
+        test="charge", columns=SETTINGS, metric="win", label="win rate (wins per test episode)",
+        paper={"poca": {"MARL": "slow start, behind MARL-BC from 5M to 50M steps, ahead (52.7%) at 100M",
+                        "MARL-BC": "ahead from 5M steps, 87.4% at 20M, then caught up"}},
+        caption="Columns: MA-POCA alone (MARL) and with behaviour cloning (MARL-BC), the same budget and seeds. "
+                "Paper: Fig. 4, the two methods' models against each other (self-play training), in words.",
+        observations=("Three phases: both learn slowly at first; MARL-BC then leads; MARL catches up and passes",
+                      "it as the demonstrations stop fitting the stronger opponents.")),
+    metric_tables=(MetricTable(name="outcomes", title="The greedy red team against the reference, per episode",
+                               test="charge", rows=ROWS,
+                               caption="Means over the test episodes of each seed's model; hits count damaged "
+                                       "enemy tanks per shooter and step."),),
+    profiles={
+        # 4 seeds: 2 per host device (3 would not divide over the 2 devices and run on one)
+        "full": Profile(name="full", seeds=4, settings={"poca": SETTINGS}, eval_episodes=200, budget_s=3600,
+                        tests=("charge", "random"), gif_steps=600, world=WORLD, learner={"poca": FULL}),
+        "fast": Profile(name="fast", seeds=2, settings={"poca": SETTINGS}, eval_episodes=64, budget_s=300,
+                        tests=("charge",), gif_steps=300, world=WORLD, learner={"poca": FAST},
+                        note="300K env-steps per seed: the start of the curves, not the paper's budget"),
+        "smoke": Profile(name="smoke", seeds=2, settings={"poca": SETTINGS}, eval_episodes=2, budget_s=60,
+                         tests=("charge",), gif_steps=10, world=dict(WORLD, max_steps=20), fast_compile=True,
+                         learner={"poca": SMOKE}, note="a tiny budget that checks the pipeline; its numbers mean "
+                                                       "nothing"),
+    },
+    setting_world=setting_world, setting_learner=setting_learner, unit="method", metric="win rate",
+    curve_metrics={"win": "win rate against the reference (training episodes)",
+                   "team_return": "the team's summed agent reward per episode",
+                   "group_reward": "group reward per episode", "train/bc_loss": "BC loss"},
+    gif="swarm.gif", choices=CHOICES, line_styles={"MARL": "-", "MARL-BC": "--"},
+)

@@ -98,7 +98,8 @@ EXPERIMENT = Experiment(
                          learner={"poca": SMOKE}, note="a tiny budget that checks the pipeline; its numbers mean "
                                                        "nothing"),
     },
-    setting_world=setting_world, setting_learner=setting_learner, unit="method", metric="win rate",
+    setting_world=setting_world, setting_learner=setting_learner, unit="method",
+    metric="average per-tank episode reward",
     curve_metrics={"win": "win rate against the reference (training episodes)",
                    "team_return": "the team's summed agent reward per episode",
                    "group_reward": "group reward per episode", "train/bc_loss": "BC loss"},

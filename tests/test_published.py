@@ -1,6 +1,7 @@
 """The README's tables of published full profiles come from the committed files: every number of its Tables V and
 VI table (score per agent count), of its hole table (greedy score per view) and of its Table 4 (success rate and
-agents at goal per intersection model) is the one in ``experiments/published/<experiment>/table.md``."""
+agents at goal per intersection model) and of its swarm table (outcomes per method) is the one in
+``experiments/published/<experiment>/table.md``."""
 
 from __future__ import annotations
 
@@ -97,3 +98,19 @@ def test_the_readmes_table_4_is_the_published_one():
         cells = _cells(ln)
         readme[cells[0]] = {"success rate": cells[1], "agents at goal": cells[3]}
     assert readme == published and len(readme) == 9
+
+
+def test_the_readmes_swarm_table_is_the_published_one():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    title = "| swarm, full profile (4 seeds, 200 test episodes) |"
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(title))
+    head = _cells(lines[start])[1:]
+    published = _metric_table("swarm", "The greedy red team against the reference, per episode")
+    readme = {}
+    for ln in lines[start + 2:]:
+        if not ln.startswith("|"):
+            break
+        cells = _cells(ln)
+        readme[f"MA-POCA {cells[0]}"] = dict(zip(head, cells[1:], strict=True))
+    picked = {model: {row: rows[row] for row in head} for model, rows in published.items()}
+    assert readme == picked and sorted(readme) == ["MA-POCA MARL", "MA-POCA MARL-BC"]

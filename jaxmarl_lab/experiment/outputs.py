@@ -611,8 +611,11 @@ def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: P
     done = [r for r in runs if r.status == "done"]
     names = list(exp.curve_metrics)
     rows = [["algo", "train", "seed", "update", "episodes", "ended", *names]]
-    curves = {r.name: {n: per_episode(r, n) for n in names} for r in done
-              if all(k in r.metrics for n in names for k in curve_sources(n))}  # runs saved before they were kept
+    # each run's curves of the metrics it has: a trainer metric only some learners report (BC's loss), or a run
+    # saved before its metrics were kept, leaves that curve blank for the run (a run with none is left out)
+    curves = {r.name: {n: per_episode(r, n) for n in names if all(k in r.metrics for k in curve_sources(n))}
+              for r in done}
+    curves = {name: c for name, c in curves.items() if c}
     x = {r.name: _curve(r, env_steps_per_episode)[1] for r in done if r.name in curves}  # episodes at each update
     for r in done:
         if r.name not in curves:
@@ -622,14 +625,14 @@ def write_episode_curves(out: Path, exp: Experiment, runs: list[Run], profile: P
         for sd in range(counts.shape[0]):
             for u in np.flatnonzero(counts[sd] > 0):
                 rows.append([r.algo, r.train, sd, u + 1, f"{episodes[u]:.4f}", int(counts[sd, u]),
-                             *(f"{curves[r.name][n][0][sd, u]:.6g}" for n in names)])
+                             *(f"{curves[r.name][n][0][sd, u]:.6g}" if n in curves[r.name] else "" for n in names)])
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerows(rows)
     (out / "episode_curves.csv").write_text(buf.getvalue())
     for n, label in exp.curve_metrics.items():
         fig, ax = plt.subplots(figsize=(9, 5.5))
         for r in done:
-            if r.name in curves:
+            if n in curves.get(r.name, {}):
                 _band(ax, exp, r, x[r.name], *curves[r.name][n])
         _save_curves(fig, ax, out / f"curves_{curve_stem(n)}.png", exp, profile, done, env_steps_per_episode, label,
                      f"{label}, ")

@@ -48,7 +48,10 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
         ep = list(csv.DictReader((tmp_path / "episode_curves.csv").open()))
         assert ep and set(exp.curve_metrics) <= set(ep[0]) and all(int(r["ended"]) > 0 for r in ep)
         ratios = [n for n in exp.curve_metrics if "/" in n and not n.startswith("train/")]  # undefined before a divisor
-        assert all(math.isfinite(float(r[n])) for r in ep for n in exp.curve_metrics if n not in ratios)
+        # a trainer metric only some runs report (BC's loss) is blank in the others' rows; world metrics never are
+        assert all(r[n] != "" for r in ep for n in exp.curve_metrics if not n.startswith("train/"))
+        assert all(any(r[n] != "" for r in ep) for n in exp.curve_metrics)
+        assert all(math.isfinite(float(r[n])) for r in ep for n in exp.curve_metrics if n not in ratios and r[n])
         assert all((tmp_path / f"curves_{outputs.curve_stem(n)}.png").stat().st_size > 0 for n in exp.curve_metrics)
     for name in exp.maps:  # heat maps of a 2-D world metric over the test episodes
         assert (tmp_path / f"maps_{name}.png").stat().st_size > 0

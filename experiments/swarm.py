@@ -17,7 +17,8 @@ of its fights after 2.5M env-steps (one seed, the full profile's settings), too 
 reward (the paper's Table 4) reaches MA-POCA through ``info["group_reward"]`` (``group_in_reward=False``); the
 agents' rewards are its Table 3.
 
-The table is the greedy policy's win rate against the reference after training (and against random tanks);
+The table is the greedy policy's win rate against the reference after training (its reward against random tanks
+in the table of every test);
 the curves are, per training episode, the win rate against the reference (the paper's Fig. 4 has the two
 methods' models play each other instead: not built here), the team's summed agent reward and its group reward
 (Fig. 5). Not built: self-play against past checkpoints and the paper's head-to-head; the paper's three phases are

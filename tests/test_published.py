@@ -87,30 +87,24 @@ def _metric_table(folder: str, title: str) -> dict[str, dict[str, str]]:
     return out
 
 
-def test_the_readmes_table_4_is_the_published_one():
+def _readme_table(heading: str) -> tuple[list[str], list[list[str]]]:
+    """``(header cells, body rows' cells)`` of the README's table whose header line starts with ``heading``."""
     lines = (ROOT / "README.md").read_text().splitlines()
-    start = next(i for i, ln in enumerate(lines) if ln.startswith("| full profile (5 seeds, 100 test episodes) |"))
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(heading))
+    body = itertools.takewhile(lambda ln: ln.startswith("|"), lines[start + 2:])
+    return _cells(lines[start]), [_cells(ln) for ln in body]
+
+
+def test_the_readmes_table_4_is_the_published_one():
+    _, rows = _readme_table("| full profile (5 seeds, 100 test episodes) |")
     published = _metric_table("intersection", "Table 4: success rate and agents reaching their goal per episode")
-    readme = {}
-    for ln in lines[start + 2:]:
-        if not ln.startswith("|"):
-            break
-        cells = _cells(ln)
-        readme[cells[0]] = {"success rate": cells[1], "agents at goal": cells[3]}
+    readme = {cells[0]: {"success rate": cells[1], "agents at goal": cells[3]} for cells in rows}
     assert readme == published and len(readme) == 9
 
 
 def test_the_readmes_swarm_table_is_the_published_one():
-    lines = (ROOT / "README.md").read_text().splitlines()
-    title = "| swarm, full profile (4 seeds, 200 test episodes) |"
-    start = next(i for i, ln in enumerate(lines) if ln.startswith(title))
-    head = _cells(lines[start])[1:]
+    head, rows = _readme_table("| swarm, full profile (4 seeds, 200 test episodes) |")
     published = _metric_table("swarm", "The greedy red team against the reference, per episode")
-    readme = {}
-    for ln in lines[start + 2:]:
-        if not ln.startswith("|"):
-            break
-        cells = _cells(ln)
-        readme[f"MA-POCA {cells[0]}"] = dict(zip(head, cells[1:], strict=True))
-    picked = {model: {row: rows[row] for row in head} for model, rows in published.items()}
+    readme = {f"MA-POCA {cells[0]}": dict(zip(head[1:], cells[1:], strict=True)) for cells in rows}
+    picked = {model: {row: rows_[row] for row in head[1:]} for model, rows_ in published.items()}
     assert readme == picked and sorted(readme) == ["MA-POCA MARL", "MA-POCA MARL-BC"]

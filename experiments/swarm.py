@@ -10,10 +10,9 @@ policy, a fixed reference opponent (turn to the nearest enemy in sight, hold at 
 Both methods are MA-POCA (``jaxmarl_lab/learners/poca.py``, the preset ``PRESETS["swarm"]``) with the same budget
 and seeds; ``MARL-BC`` adds ml-agents' behaviour cloning (a separate Adam step of the actor after every update,
 strength 0.5 for the whole run, as the paper's "first 100M steps" of its 100M) on the demonstrations in
-``experiments/published/swarm/demos.npz``: the scripted reference itself driving the red team (12,800 steps, 70
-fights, 47% won; ``demos.json`` says how they were made, so ``make exp-swarm`` needs no expert of its own). The
-paper's expert was a MA-POCA model from 100M self-play steps; ours, trained against the same reference, won 3.7%
-of its fights after 2.5M env-steps (one seed, the full profile's settings), too few to teach anything. The group
+``experiments/published/swarm/demos.npz``: the scripted reference itself driving the red team (``demos.json``
+says how they were made and how well the demonstrator fights; the README's swarm section why it is not a trained
+MA-POCA model, as the paper's was), so ``make exp-swarm`` needs no expert of its own. The group
 reward (the paper's Table 4) reaches MA-POCA through ``info["group_reward"]`` (``group_in_reward=False``); the
 agents' rewards are its Table 3.
 
@@ -46,8 +45,8 @@ CHOICES = (
     "the reference opponent: the world's scripted 'charge' policy; the paper trains by self-play and reports the "
     "two methods' models against each other",
     "the demonstrator: the scripted reference policy driving the red team (demos.json), not a trained MA-POCA "
-    "model (the paper's: 100M self-play steps and a curriculum of ever stronger opponents; ours won 3.7% after 2.5M "
-    "env-steps)",
+    "model (the paper's: 100M self-play steps and a curriculum of ever stronger opponents; ours had not learned to "
+    "win: README, swarm section)",
     "BC at strength 0.5 for the whole run (the paper's: the first 100M of 100M steps), ml-agents' separate BC step "
     "(3 epochs of 4 minibatches of 512 demonstration steps after every update, about half the demonstrations)",
     "60-second fights (600 steps of 0.1 s; the paper's 8000 Unity frames, 160 s) on 2 CPU cores",

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs_jax.core import Env, action_shapes
+from envs_jax.core import Env, action_shapes, check_int
 from jaxmarl_lab.learners.losses import poca_loss
 from jaxmarl_lab.learners.onpolicy import gae
 from jaxmarl_lab.learners.ppo import PPOConfig, PPOState, PPOTrainer
@@ -62,8 +62,7 @@ class POCAConfig(PPOConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         for f in ("embed", "heads"):
-            if not isinstance(getattr(self, f), int) or getattr(self, f) < 1:
-                raise ValueError(f"{f} must be a positive integer, got {getattr(self, f)!r}")
+            check_int(f, getattr(self, f), 1)
         if self.embed % self.heads:
             raise ValueError(f"embed ({self.embed}) must be divisible by heads ({self.heads})")
         if self.baseline_coef < 0:

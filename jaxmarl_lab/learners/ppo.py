@@ -133,7 +133,8 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.algo not in self.algos:
             raise ValueError(f"algo must be one of {self.algos}, got {self.algo!r}")
-        for f in ("num_envs", "rollout_len", "total_steps", "epochs", "minibatches", "hidden"):
+        for f in ("num_envs", "rollout_len", "total_steps", "epochs", "minibatches", "hidden", "bc_epochs",
+                  "bc_minibatches", "bc_batch"):
             v = getattr(self, f)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{f} must be a positive integer, got {v!r}")
@@ -150,9 +151,6 @@ class PPOConfig:
                 raise ValueError(f"{f} must be True or False, got {getattr(self, f)!r}")
         if self.recurrent not in RECURRENT:
             raise ValueError(f"recurrent must be one of {RECURRENT}, got {self.recurrent!r}")
-        for f in ("bc_epochs", "bc_minibatches", "bc_batch"):
-            if not isinstance(getattr(self, f), int) or getattr(self, f) < 1:
-                raise ValueError(f"{f} must be a positive integer, got {getattr(self, f)!r}")
         if self.bc_strength < 0 or self.bc_steps < 0:
             raise ValueError(f"bc_strength and bc_steps must be >= 0, got {self.bc_strength}, {self.bc_steps}")
         if self.bc_demos and self.recurrent != "none":

@@ -84,7 +84,10 @@ speed), ``"idle"`` (stand still, never fire) or any :class:`~envs_jax.teams.Oppo
 actions, such as a :class:`~envs_jax.teams.PolicyOpponent` (self-play: ``apply_fn(params, obs, action_mask,
 key)`` returning ``{"drive", "fire"}``).
 
-Observation per tank, flat ``float32`` (``obs_channels`` name every entry; zero for dead and inactive slots):
+Observation per tank, flat ``float32`` (``obs_channels`` name every entry; zero for dead and inactive slots), in
+its team's frame: red's positions, velocities and headings are the arena's, green's are turned half a circle
+about the arena's centre (``x -> width - x``, ``y -> height - y``, velocities negated, headings plus ``pi``), so
+each team sees itself start at the west wall and one policy can play either side (self-play):
 
 * ``n_rays`` 14 rays of ``ray_length`` 35 m, evenly over 360 degrees from the heading (ray 0 straight ahead,
   anticlockwise), cast analytically against the 4 walls and the live tanks' discs: per ray the hit distance
@@ -101,8 +104,8 @@ Observation per tank, flat ``float32`` (``obs_channels`` name every entry; zero 
   do not hide each other.
 
 Global state (``View.state``): per tank, the observing team's slots first then the enemy's, ``alive, hp, x,
-y, vx, vy, cos_h, sin_h, reload`` scaled as above (zero when dead), then ``T / M``: ``[18 n_max + 1]``.
-``TimeStep.pos``: the team's ``(x, y) / 200`` (``pos_extent`` 200 m, the longer side).
+y, vx, vy, cos_h, sin_h, reload`` scaled as above in the team's frame (zero when dead), then ``T / M``: ``[18 n_max +
+1]``. ``TimeStep.pos``: the team's ``(x, y) / 200`` in the arena's frame (``pos_extent`` 200 m, the longer side).
 
 Metrics (``info``, per step, from the learning team's side): ``win``, ``loss``, ``tie`` (1 on the step the
 fight ends that way), ``hits`` (enemy tanks its shells damaged, counted per shooter and enemy), ``kills``
@@ -506,19 +509,28 @@ class Swarm(TwoTeamEnv):
         near = (rel * rel).sum(-1) <= cfg.view_range**2
         return world.alive[sl][:, None] & world.alive[en][None, :] & near & (ahead | world.lucky[sl])
 
-    def features(self, world: SwarmWorld) -> Array:
-        """Per tank ``[N, 5]``: ``hp, x, y, vx, vy`` scaled as observed."""
+    def team_frame(self, world: SwarmWorld, team: int) -> tuple[Array, Array, Array]:
+        """Every tank's ``(pos, vel, heading)`` in ``team``'s frame: the arena's own for red, turned half a circle
+        about the arena's centre for green, so that each team sees itself start at the west wall."""
+        if team == 0:
+            return world.pos, world.vel, world.heading
+        size = jnp.asarray([self.cfg.width, self.cfg.height], jnp.float32)
+        return size - world.pos, -world.vel, jnp.mod(world.heading + np.pi, 2 * np.pi)
+
+    def features(self, world: SwarmWorld, team: int) -> Array:
+        """Per tank ``[N, 5]``: ``hp, x, y, vx, vy`` scaled as observed, in ``team``'s frame."""
         cfg = self.cfg
+        pos, vel, _ = self.team_frame(world, team)
         scale = jnp.asarray([cfg.width, cfg.height], jnp.float32)
-        return jnp.concatenate([(world.hp / cfg.full_hp)[:, None], world.pos / scale, world.vel / self.top_speed], -1)
+        return jnp.concatenate([(world.hp / cfg.full_hp)[:, None], pos / scale, vel / self.top_speed], -1)
 
     def team_obs(self, world: SwarmWorld, team: int) -> Array:
         cfg, n = self.cfg, self.cfg.n_max
         sl, en = self._slots(team), self._slots(1 - team)
         dist, tags = self.rays(world, team)
         ray = jnp.concatenate([dist[..., None], tags.astype(jnp.float32)], -1).reshape(n, -1)
-        feat = self.features(world)
-        h = world.heading[sl]
+        feat = self.features(world, team)
+        h = self.team_frame(world, team)[2][sl]
         own = jnp.concatenate([feat[sl], jnp.cos(h)[:, None], jnp.sin(h)[:, None],
                                (world.cooldown[sl] / cfg.reload_steps)[:, None]], -1)
         mates = team * n + self.mates
@@ -531,8 +543,9 @@ class Swarm(TwoTeamEnv):
     def global_state(self, world: SwarmWorld, team: int) -> Array:
         cfg, n = self.cfg, self.cfg.n_max
         order = np.concatenate([np.arange(n) + team * n, np.arange(n) + (1 - team) * n])
-        per = jnp.concatenate([world.alive[:, None].astype(jnp.float32), self.features(world),
-                               jnp.cos(world.heading)[:, None], jnp.sin(world.heading)[:, None],
+        heading = self.team_frame(world, team)[2]
+        per = jnp.concatenate([world.alive[:, None].astype(jnp.float32), self.features(world, team),
+                               jnp.cos(heading)[:, None], jnp.sin(heading)[:, None],
                                (world.cooldown / cfg.reload_steps)[:, None]], -1)
         per = jnp.where(world.alive[:, None], per, 0.0)[order]
         return jnp.concatenate([per.reshape(-1), (world.t / cfg.max_steps)[None]]).astype(jnp.float32)

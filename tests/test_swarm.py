@@ -114,6 +114,25 @@ def test_rays_against_walls_and_tanks():
     assert at(obs, "ray0_none") == 1.0 and at(obs, "ray0_dist") == 1.0
 
 
+def test_green_sees_the_fight_turned_half_a_circle():
+    """A fight and its half-turn about the arena's centre with the teams swapped look the same to each side."""
+    pos = {0: (30.0, 50.0), 1: (60.0, 120.0), 3: (70.0, 60.0), 4: (150.0, 100.0)}
+    heading = {0: 0.3, 1: 2.0, 3: 4.0, 4: 5.5}
+    w = fight(pos, heading)
+    w = w.replace(vel=jnp.asarray(np.float32([[3, 1], [-2, 4], [0, 0], [1, -5], [6, 2], [0, 0]])),
+                  cooldown=jnp.asarray([2, 0, 0, 5, 7, 0], jnp.int32))
+    swap = np.array([3, 4, 5, 0, 1, 2])  # red slot k becomes green slot k and back
+    size = np.float32([CFG.width, CFG.height])
+    turned = w.replace(pos=jnp.asarray(np.where(np.asarray(w.alive)[:, None], size - np.asarray(w.pos), 0.0)[swap]),
+                       vel=-w.vel[swap], heading=jnp.mod(w.heading + np.pi, 2 * np.pi)[swap], hp=w.hp[swap],
+                       alive=w.alive[swap], cooldown=w.cooldown[swap], lucky=w.lucky[swap])
+    for team in (0, 1):
+        a, b = OBSERVE(w, team), OBSERVE(turned, 1 - team)
+        np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a.state), np.asarray(b.state), atol=1e-5)
+    assert at(OBSERVE(w, 1).obs[0], "x") == pytest.approx(1 - 70.0 / CFG.width)  # green 3, 130 m from the east wall
+
+
 def test_enemies_behind_are_seen_one_step_in_five():
     w = fight({0: (40.0, 80.0), 3: (20.0, 80.0), 4: (60.0, 80.0), 5: (190.0, 80.0)})  # behind, ahead, out of range
     a = orders()

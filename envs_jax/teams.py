@@ -25,7 +25,9 @@ Rules of the mechanism:
   when it does not need them);
 * the state is a :class:`Match`: the world and the opponent's parameters, which survive
   automatic resets. :meth:`TwoTeamEnv.with_opponent_params` swaps them (self-play) and
-  :meth:`TwoTeamEnv.opponent_params` reads them; the wrappers forward both.
+  :meth:`TwoTeamEnv.opponent_params` reads them; the wrappers forward both;
+  :meth:`TwoTeamEnv.against` gives the world with another opponent, and ``symmetric`` says whether
+  one policy can play either team.
 
 :class:`GridTeamsEnv` is the machinery of the hunting worlds on :mod:`envs_jax.grid`
 (pursuit, tiger): the first team attacks the second on a walled square map with random
@@ -35,6 +37,7 @@ constructor, the spawn, the end of a step and the team views.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -208,6 +211,21 @@ class TwoTeamEnv(Env):
                              f" team is the {team}")
         else:
             raise ValueError(f"opponent must be one of {['random', *own]} or an Opponent, got {opponent!r}")
+
+    def against(self, opponent: str | Opponent) -> TwoTeamEnv:
+        """A copy of this world whose other team follows ``opponent`` (a name, as the constructor's, or an
+        :class:`Opponent`); this world is unchanged."""
+        env = copy.copy(self)
+        env._set_opponent(opponent)
+        return env
+
+    @property
+    def symmetric(self) -> bool:
+        """Whether the two teams have the same slots, observations and actions, so that one policy can play
+        either side (self-play)."""
+        a, b = self.teams
+        return (a.n_max, a.obs_shape, a.obs_channels, a.num_actions, a.action_spec) == (
+            b.n_max, b.obs_shape, b.obs_channels, b.num_actions, b.action_spec)
 
     def scripted_policy(self, name: str) -> Callable[[Array, Any], Any]:
         """The scripted policy ``name`` (of :attr:`scripted`, one written for either team) driving the learning

@@ -26,7 +26,7 @@ judged from the curves.
 
 from __future__ import annotations
 
-from jaxmarl_lab.experiment import Algo, Experiment, MetricTable, Profile, TableSpec, Test
+from jaxmarl_lab.experiment import Algo, Checkpoints, Experiment, MetricTable, Profile, TableSpec, Test
 
 SETTINGS = ("MARL", "MARL-BC")
 # recorded by: python -m jaxmarl_lab demos --env swarm --scripted charge --env-set opponent=charge
@@ -35,6 +35,9 @@ DEMOS = "experiments/published/swarm/demos.npz"
 # ml-agents' BC step: 3 epochs over the demonstration buffer (samples_per_update 0: all of it) in batches of the
 # trainer's; here 3 epochs of 4 batches of 512 demonstration steps (1,536 tank-steps each): about half the buffer
 BC = dict(bc_demos=DEMOS, bc_strength=0.5, bc_steps=0, bc_epochs=3, bc_minibatches=4, bc_batch=512)
+# self-play as ml-agents' defaults (window 10, save_steps 20000, swap_steps 2000, half the games against the
+# current policy); the opponents of each env drawn per swap (ml-agents: one for all)
+SELF_PLAY = dict(self_play=10, self_play_save=20_000, self_play_swap=2_000, self_play_latest=0.5)
 # every profile's world: the group reward apart for MA-POCA's group value, 60-second fights (the paper's 8000 frames
 # are 160 s); both methods train against the scripted reference opponent
 WORLD = dict(group_in_reward=False, max_steps=600)
@@ -59,8 +62,8 @@ def setting_world(algo: str, setting: str, slot_dependent: bool) -> dict | None:
 
 
 def setting_learner(algo: str, setting: str) -> dict:
-    """``MARL-BC`` is MA-POCA with behaviour cloning from the committed demonstrations."""
-    return dict(BC) if setting == "MARL-BC" else {}
+    """Both train by self-play; ``MARL-BC`` adds behaviour cloning from the committed demonstrations."""
+    return {**SELF_PLAY, **(BC if setting == "MARL-BC" else {})}
 
 
 FULL = dict(total_steps=2_500_000)
@@ -89,14 +92,15 @@ EXPERIMENT = Experiment(
     profiles={
         # 4 seeds: 2 per host device (3 would not divide over the 2 devices and run on one)
         "full": Profile(name="full", seeds=4, settings={"poca": SETTINGS}, eval_episodes=200, budget_s=3600,
-                        tests=("charge", "random"), gif_steps=600, world=WORLD, learner={"poca": FULL}),
+                        tests=("charge", "random"), gif_steps=600, world=WORLD, learner={"poca": FULL},
+                        checkpoints=10),
         "fast": Profile(name="fast", seeds=2, settings={"poca": SETTINGS}, eval_episodes=64, budget_s=300,
-                        tests=("charge",), gif_steps=300, world=WORLD, learner={"poca": FAST},
+                        tests=("charge",), gif_steps=300, world=WORLD, learner={"poca": FAST}, checkpoints=6,
                         note="300K env-steps per seed: the start of the curves, not the paper's budget"),
         "smoke": Profile(name="smoke", seeds=2, settings={"poca": SETTINGS}, eval_episodes=2, budget_s=60,
                          tests=("charge",), gif_steps=10, world=dict(WORLD, max_steps=20), fast_compile=True,
-                         learner={"poca": SMOKE}, note="a tiny budget that checks the pipeline; its numbers mean "
-                                                       "nothing"),
+                         checkpoints=2, learner={"poca": SMOKE},
+                         note="a tiny budget that checks the pipeline; its numbers mean nothing"),
     },
     setting_world=setting_world, setting_learner=setting_learner, unit="method",
     metric="average per-tank episode reward",
@@ -104,4 +108,7 @@ EXPERIMENT = Experiment(
                    "team_return": "the team's summed agent reward per episode",
                    "group_reward": "group reward per episode", "train/bc_loss": "BC loss"},
     gif="swarm.gif", choices=CHOICES, line_styles={"MARL": "-", "MARL-BC": "--"},
+    # Fig. 4: snapshots through training against the reference, and MARL-BC's against MARL's with the sides swapped
+    checkpoints=Checkpoints(test="charge", head_to_head=("MARL-BC", "MARL"), sides=({}, {"learner_team": "green"}),
+                            episodes=32),
 )

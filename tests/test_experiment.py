@@ -578,6 +578,13 @@ def test_progress_is_shown_while_an_unsharded_program_runs():
     progress, seen = programs.Progress(), []
     fn, keys = programs.train_program(Slow(), 3, progress=progress)
     compiled = fn.lower(keys).compile()
-    params, metrics, _ = programs.run_training(compiled, keys, Slow(), progress, lambda d, t: seen.append(d))
-    assert np.asarray(params).tolist() == [100.0] * 3 and metrics["return"].shape == (3, 100)
+    params, metrics, _, snaps = programs.run_training(compiled, keys, Slow(), progress, lambda d, t: seen.append(d))
+    assert np.asarray(params).tolist() == [100.0] * 3 and metrics["return"].shape == (3, 100) and snaps is None
     assert any(0 < d < 100 for d in seen)  # shown mid-run
+    # snapshots: the parameters after updates 33, 66 and 99 of 100, the same metrics and progress
+    progress, seen = programs.Progress(), []
+    fn, keys = programs.train_program(Slow(), 2, progress=progress, checkpoints=3)
+    params, metrics, _, snaps = programs.run_training(fn.lower(keys).compile(), keys, Slow(), progress,
+                                                      lambda d, t: seen.append(d))
+    assert np.asarray(snaps).tolist() == [[33.0, 66.0, 99.0]] * 2 and np.asarray(params).tolist() == [100.0] * 2
+    assert metrics["return"].tolist() == [list(range(100))] * 2 and any(0 < d < 100 for d in seen)

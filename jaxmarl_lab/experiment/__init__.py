@@ -14,6 +14,7 @@ from jaxmarl_lab.experiment.registry import experiments, get
 from jaxmarl_lab.experiment.spec import (
                                          Algo,
                                          CellTable,
+                                         Checkpoints,
                                          Experiment,
                                          MetricTable,
                                          Profile,
@@ -24,5 +25,5 @@ from jaxmarl_lab.experiment.spec import (
                                          parse_count,
 )
 
-__all__ = ["Algo", "CellTable", "Experiment", "MetricTable", "Options", "Profile", "TableSpec", "Test", "Variant",
-           "count_settings", "execute", "experiments", "get", "parse_count", "plan_runs", "reevaluate"]
+__all__ = ["Algo", "CellTable", "Checkpoints", "Experiment", "MetricTable", "Options", "Profile", "TableSpec", "Test",
+           "Variant", "count_settings", "execute", "experiments", "get", "parse_count", "plan_runs", "reevaluate"]

@@ -33,6 +33,12 @@ import envs_jax
 from jaxmarl_lab.config import learner_config, parse_overrides
 from jaxmarl_lab.curriculum import stage_trainer
 from jaxmarl_lab.experiment import outputs
+from jaxmarl_lab.experiment.checkpoints import (
+    checkpoint_markdown,
+    checkpoints_csv,
+    evaluate_checkpoints,
+    plot_checkpoints,
+)
 from jaxmarl_lab.experiment.outputs import fmt, hms, seed_rows, seeds_text, summary
 from jaxmarl_lab.experiment.programs import (
     Compiler,
@@ -265,11 +271,11 @@ def schedule(r: Run) -> dict[str, float]:
             "episodes": updates * spu / ep, "updates_per_episode": ep / spu, "grad_steps_per_episode": grad * ep / spu}
 
 
-def test_world(exp: Experiment, r: Run, profile: Profile, name: str) -> Any:
+def test_world(exp: Experiment, r: Run, profile: Profile, name: str, extra: dict | None = None) -> Any:
     """The world of test ``name`` for run ``r``: the test's (over the run's training world for a test of its
-    ``own``), with at least the training world's slots."""
+    ``own``; ``extra`` over both), with at least the training world's slots."""
     spec = exp.test(name)
-    kwargs = {**(r.world if spec.own else {}), **spec.world}
+    kwargs = {**(r.world if spec.own else {}), **spec.world, **(extra or {})}
     if exp.slots_key in kwargs:
         kwargs[exp.slots_key] = max(int(kwargs[exp.slots_key]), int(r.env.n_max))
     return world(exp, profile, kwargs)
@@ -641,7 +647,7 @@ def estimate(exp: Experiment, runs: list[Run], profile: Profile, episodes: int, 
         group = by_algo[algo]
         compiled, t_train_compile = job["train"]
         with console.status(f"timing {job['k']} updates of {exp.label(algo)} ..."):
-            params, _, t = run_training(compiled, job["keys"], job["trainer"])
+            params, _, t, _ = run_training(compiled, job["keys"], job["trainer"])
         per_update = t["train_s"] / job["k"]
         full = int(group[-1].trainer.num_updates)
         models = stack([params] * len(group))
@@ -719,7 +725,8 @@ def _compile_all(exp: Experiment, runs: list[Run], profile: Profile, episodes: i
             for i in sorted(todo, key=lambda i: order.index(runs[i].algo)):
                 r = runs[i]
                 try:
-                    fn, keys[i] = train_program(r.trainer, r.seeds - r.base_seed, r.base_seed, progress)
+                    fn, keys[i] = train_program(r.trainer, r.seeds - r.base_seed, r.base_seed, progress,
+                                                profile.checkpoints if exp.checkpoints else 0)
                     futures[i] = compiler.submit(fn, keys[i])
                 except Exception as err:  # one broken learner must not stop the others
                     r.status = f"failed to trace: {type(err).__name__}: {err}"
@@ -884,11 +891,11 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
         with con.status(f"{tag} training {r.label}: {_seed_range(r)} in one call ...") as status:
             try:
                 show = _progress_printer(r, tag, status, con) if progress is not None else None
-                params, metrics, timing = run_training(compiled.pop(i), keys[i], r.trainer, progress, show)
+                params, metrics, timing, snaps = run_training(compiled.pop(i), keys[i], r.trainer, progress, show)
                 if r.base_seed:
-                    extend_run(r, params, metrics, timing, store)
+                    extend_run(r, params, metrics, timing, store, snaps, profile.checkpoints)
                 else:
-                    r.params, r.metrics = params, metrics
+                    r.params, r.metrics, r.snapshots = params, metrics, snaps
                     r.timing.update(timing)
                 r.status = "done"
             except FloatingPointError as err:
@@ -938,13 +945,23 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
     con.print(f"evaluated {n_new} (model, test) pairs in {hms(t_eval)}"
               + (f"; {len(results) - n_new} reused" if len(results) > n_new else ""))
     gen_rows = _print_tables(exp, con, runs, results, profile)
+    t0 = time.perf_counter()
+    through = evaluate_checkpoints(exp, runs, profile, store,
+                                   lambda r, test, extra: test_world(exp, r, profile, test, extra), con)
+    t_through = time.perf_counter() - t0
+    if through:
+        con.print(f"played {len(through)} (snapshot, match) pairs through training in {hms(t_through)}")
 
     # ---- files
     done = [r for r in runs if r.status == "done"]
     (out / "results.csv").write_text(outputs.results_csv(results))
     (out / "table.md").write_text(outputs.table_markdown(exp, runs, results, profile, episodes)
                                   + outputs.metric_markdown(exp, results, profile)
-                                  + outputs.cell_markdown(exp, cells, profile))
+                                  + outputs.cell_markdown(exp, cells, profile)
+                                  + checkpoint_markdown(exp, through, profile))
+    if through:
+        (out / "checkpoints.csv").write_text(checkpoints_csv(through))
+        plot_checkpoints(out, exp, through, profile)
     for m in exp.metric_tables:
         (out / f"metrics_{m.name}.csv").write_text(outputs.metrics_csv(m, results))
     if cells:
@@ -977,7 +994,7 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
         "world": {"name": exp.world_name, **profile.world}, "algorithms": algo_info,
         "runs": [{"algo": r.algo, "train": r.train, "world": r.world, "n_max": r.env.n_max,
                   "status": r.status, "reused": r.reused, **r.timing} for r in runs],
-        "compile_s": t_compile, "compile_thread_s": compiler.compile_s,
+        "compile_s": t_compile, "compile_thread_s": compiler.compile_s, "checkpoints_s": t_through,
         "evaluations": evals, "skipped": skipped, "gif": gif, "versions": outputs.versions(),
         "devices": [str(d) for d in devices], "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "compilation_cache": None if opts.cache is None else str(opts.cache), "progress_callbacks": opts.progress,
@@ -993,7 +1010,8 @@ def execute(exp: Experiment, opts: Options, console: Console | None = None) -> d
               + (" and the GIF" if gif else "") + f"; files in {out}")
     return {"out": str(out), "wall_s": wall, "runs_wall_s": runs_wall, "experiment_wall_s": experiment_wall,
             "budget_s": profile.budget_s, "results": results, "table": outputs.table_rows(exp, results),
-            "generalisation": gen_rows, "gif": gif, "runs": [(r.algo, r.train, r.status) for r in runs],
+            "generalisation": gen_rows, "checkpoints": through, "gif": gif,
+            "runs": [(r.algo, r.train, r.status) for r in runs],
             "reused": [r.name for r in runs if r.reused]}
 
 

@@ -30,7 +30,7 @@ from jaxmarl_lab.runner import check_metrics, seed_jit, seed_mesh, shard_seeds
 from jaxmarl_lab.sweep import seed_keys
 
 __all__ = ["Compiler", "Progress", "abstract_params", "enable_cache", "eval_program", "evaluate", "play",
-           "run_eval", "run_training", "train_program", "train_seeds"]
+           "run_eval", "run_training", "snapshot_updates", "train_program", "train_seeds"]
 
 
 def mesh_for(n: int) -> Mesh | None:
@@ -114,17 +114,42 @@ def abstract_params(trainer: Any) -> Any:
     return hit[1]
 
 
-def train_program(trainer: Any, seeds: int, base_seed: int = 0,
-                  progress: Progress | None = None) -> tuple[Any, jax.Array]:
-    """``(jitted fn, seed keys)``: seeds ``base_seed ..`` of the whole run in ONE call -> ``(params, metrics)``."""
-    mesh = mesh_for(seeds)
+def snapshot_updates(trainer: Any, checkpoints: int) -> list[int]:
+    """The updates after which :func:`train_program` keeps the parameters: ``checkpoints`` evenly spaced ones
+    (at most one per update), the last at or before the end."""
+    n = int(trainer.num_updates)
+    c = min(checkpoints, n)
+    return [(i + 1) * (n // c) for i in range(c)] if c else []
 
-    def one(key: jax.Array) -> tuple[Any, dict]:
-        if progress is None:
-            state, metrics = trainer.train(key)
-        else:
-            state, metrics = run_updates(trainer, trainer.init(key), int(trainer.num_updates), progress)
-        return state.params, metrics
+
+def train_program(trainer: Any, seeds: int, base_seed: int = 0, progress: Progress | None = None,
+                  checkpoints: int = 0) -> tuple[Any, jax.Array]:
+    """``(jitted fn, seed keys)``: seeds ``base_seed ..`` of the whole run in ONE call -> ``(params, metrics,
+    snapshots)``; ``snapshots`` (``checkpoints`` > 0) are the parameters after each of
+    :func:`snapshot_updates` (``[seeds, checkpoints, ...]``), else None."""
+    mesh = mesh_for(seeds)
+    n = int(trainer.num_updates)
+    at = snapshot_updates(trainer, checkpoints)
+
+    def one(key: jax.Array) -> tuple[Any, dict, Any]:
+        if not at:
+            if progress is None:
+                state, metrics = trainer.train(key)
+            else:
+                state, metrics = run_updates(trainer, trainer.init(key), n, progress)
+            return state.params, metrics, None
+        piece = at[0]
+
+        def segment(s: Any, i: jax.Array) -> tuple[Any, tuple[Any, dict]]:
+            s, m = run_updates(trainer, s, piece, progress, i * piece, n)
+            return s, (s.params, m)
+
+        state, (snaps, parts) = jax.lax.scan(segment, trainer.init(key), jnp.arange(len(at)))
+        metrics = {k: v.reshape(-1, *v.shape[2:]) for k, v in parts.items()}
+        if at[-1] < n:
+            state, rest = run_updates(trainer, state, n - at[-1], progress, at[-1], n)
+            metrics = {k: jnp.concatenate([v, rest[k]]) for k, v in metrics.items()}
+        return state.params, metrics, snaps
 
     return seed_jit(one, mesh), shard_seeds(seed_keys(seeds, base_seed), mesh)
 
@@ -143,8 +168,9 @@ def _wait(run: Any, progress: Progress | None, total: int, show: Any) -> Any:
 
 
 def run_training(compiled: Any, keys: jax.Array, trainer: Any, progress: Progress | None = None,
-                 show: Any = None) -> tuple[Any, dict[str, np.ndarray], dict]:
-    """Run a compiled :func:`train_program`: host ``(params [S, ...], {metric: [S, updates]}, timing)``.
+                 show: Any = None) -> tuple[Any, dict[str, np.ndarray], dict, Any]:
+    """Run a compiled :func:`train_program`: host ``(params [S, ...], {metric: [S, updates]}, timing, snapshots
+    [S, checkpoints, ...] or None)``.
 
     ``show(done, total)`` is called while it runs (with the ``progress`` the program was built with).
     Raises ``FloatingPointError`` naming the first update with a non-finite metric.
@@ -154,11 +180,12 @@ def run_training(compiled: Any, keys: jax.Array, trainer: Any, progress: Progres
     t0 = time.perf_counter()
     out = _wait(lambda: compiled(keys), progress, int(trainer.num_updates), show)
     t_train = time.perf_counter() - t0
-    params, metrics = jax.device_get(out)
+    params, metrics, snaps = jax.device_get(out)
     metrics = {k: np.asarray(v) for k, v in metrics.items()}
     check_metrics(metrics, 1)
     steps = int(keys.shape[0]) * int(trainer.num_updates) * int(trainer.steps_per_update)
-    return params, metrics, {"train_s": t_train, "env_steps": steps, "env_steps_per_s": steps / max(t_train, 1e-9)}
+    timing = {"train_s": t_train, "env_steps": steps, "env_steps_per_s": steps / max(t_train, 1e-9)}
+    return params, metrics, timing, snaps
 
 
 def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
@@ -170,7 +197,7 @@ def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
         compiled, t_compile = compiler.submit(fn, keys).result()
     finally:
         compiler.close()
-    params, metrics, timing = run_training(compiled, keys, trainer)
+    params, metrics, timing, _ = run_training(compiled, keys, trainer)
     return params, metrics, {"compile_s": t_compile, **timing}
 
 

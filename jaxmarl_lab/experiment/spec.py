@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Algo", "CellTable", "Experiment", "MetricTable", "Profile", "TableSpec", "Test", "Variant",
+__all__ = ["Algo", "CellTable", "Checkpoints", "Experiment", "MetricTable", "Profile", "TableSpec", "Test", "Variant",
            "count_settings", "parse_count"]
 
 
@@ -118,6 +118,21 @@ class MetricTable:
 
 
 @dataclass(frozen=True)
+class Checkpoints:
+    """Models through training (the profile's :attr:`Profile.checkpoints` snapshots of every seed, evenly spaced):
+    each plays the ``test`` setting (a fixed reference opponent), and with ``head_to_head``, a pair of training
+    settings of one algorithm, the first's snapshot plays the second's of the same seed and checkpoint (greedy
+    both, in the test's world with the opponent replaced) once per world override of ``sides`` (e.g. the two
+    teams swapped). The number is the table's metric (or the return) of the learning team, per episode;
+    ``checkpoints.csv``, ``checkpoints.png`` and a table in ``table.md``."""
+
+    test: str
+    head_to_head: tuple[str, str] | None = None
+    sides: tuple[Mapping[str, Any], ...] = ({},)
+    episodes: int = 32  # test episodes per snapshot (and per side of a head-to-head match)
+
+
+@dataclass(frozen=True)
 class CellTable:
     """A paper table over one test's cells (:attr:`Test.cells`): a row per value of the field ``rows``, a
     column per value of ``columns``, one table per trained model, ours beside ``paper`` (algo -> ``{(row
@@ -155,6 +170,7 @@ class Profile:
     fast_compile: bool = False  # programs.FAST_COMPILE: about a third of the compile time, slower code
     algo_seeds: Mapping[str, int] = field(default_factory=dict)
     note: str = ""  # said in table.md (e.g. "not the paper's setting")
+    checkpoints: int = 0  # snapshots of every seed through training, for the experiment's Checkpoints (0: none)
 
     def seeds_of(self, algo: str) -> int:
         """Seeds per run of ``algo``."""
@@ -211,6 +227,7 @@ class Experiment:
     # jaxmarl_lab.curriculum.Stage: env-steps, world and learner options over the setting's), or None: no curriculum
     setting_stages: Callable[[str, str, Any], Any] | None = None
     default_profile: str = "full"
+    checkpoints: Checkpoints | None = None  # models through training against a reference and each other
 
     def __post_init__(self) -> None:
         names = [a.name for a in self.algos]
@@ -237,6 +254,11 @@ class Experiment:
             bad = [t for t in p.tests if t not in tests] + [a for a in p.settings if a not in names]
             if bad:
                 raise ValueError(f"experiment {self.name!r}, profile {p.name!r}: unknown test(s)/algo(s) {bad}")
+        c = self.checkpoints
+        if c is not None and (c.test not in tests or c.episodes < 1 or not c.sides or (
+                c.head_to_head is not None and (len(c.head_to_head) != 2 or len(set(c.head_to_head)) != 2))):
+            raise ValueError(f"experiment {self.name!r}: checkpoints need a test of the experiment (got {c.test!r}), "
+                             f"episodes >= 1, at least one side and a head-to-head of two training settings")
         if self.default_profile not in self.profiles:
             raise ValueError(f"experiment {self.name!r}: no profile {self.default_profile!r}")
 

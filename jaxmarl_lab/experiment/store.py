@@ -3,11 +3,13 @@
 ``<out>/runs/<algo>_<setting>/`` holds ``run.json`` (the run's config as :func:`run_config`,
 schedule, timings, per-seed test returns, evaluations, skipped tests), ``results.csv`` and
 ``curves.csv`` (its rows of the experiment's files), ``metrics.npz`` (every training metric,
-``[seeds, updates]``, readable by numpy without this package) and ``params/`` (every seed's
+``[seeds, updates]``, readable by numpy without this package), ``params/`` (every seed's
 parameters, leading axis seeds, as an orbax checkpoint through :mod:`jaxmarl_lab.checkpoint`:
 the CLI's format, restored against the trainer's parameter shapes with a clear error on any
-mismatch). A run is written to a hidden temporary directory and renamed when complete, so a
-killed experiment loses at most the run in progress; :func:`load_saved` removes the leftovers.
+mismatch) and, with the profile's ``checkpoints``, ``snapshots/`` (the parameters through
+training, ``[seeds, checkpoints, ...]``). A run is written to a hidden temporary directory and
+renamed when complete, so a killed experiment loses at most the run in progress;
+:func:`load_saved` removes the leftovers.
 
 Reuse: a saved run is reused when its :func:`run_config` equals this command's, evaluated again
 when only :data:`RETEST_KEYS` differ, extended when it has fewer seeds, and is an error otherwise
@@ -30,10 +32,10 @@ import numpy as np
 from rich.console import Console
 
 from jaxmarl_lab import checkpoint
-from jaxmarl_lab.experiment.programs import abstract_params
+from jaxmarl_lab.experiment.programs import abstract_params, snapshot_updates
 
 __all__ = ["RUNS_DIR", "RUN_FILES", "Run", "config_diff", "how_to_reuse", "load_params", "load_run", "load_saved",
-           "run_config", "save_run"]
+           "load_snapshots", "run_config", "save_run"]
 
 RUNS_DIR = "runs"
 RUN_FILES = ("run.json", "results.csv", "curves.csv", "metrics.npz", "params")
@@ -55,6 +57,7 @@ class Run:
     seeds: int = 2  # seeds 0 .. seeds - 1
     base_seed: int = 0  # the first seed to train now: > 0 when a saved run of fewer seeds is extended
     params: Any = None  # host numpy pytree, leading axis seeds
+    snapshots: Any = None  # the parameters through training (Profile.checkpoints), [seeds, checkpoints, ...]
     metrics: dict[str, np.ndarray] | None = None
     timing: dict[str, float] = field(default_factory=dict)
     status: str = "planned"
@@ -94,7 +97,8 @@ def run_config(r: Run, profile: Any, episodes: int, experiment: str) -> dict:
     """What a finished run was trained and evaluated with; a saved run is reused only if this is equal."""
     return plain({"experiment": experiment, "profile": profile.name, "world": dict(profile.world), "algo": r.algo,
                   "train": r.train, "train_world": r.world, "learner": config_dict(r.config), "seeds": r.seeds,
-                  "base_seed": 0, "eval_episodes": episodes, "tests": list(profile.tests)})
+                  "base_seed": 0, "eval_episodes": episodes, "tests": list(profile.tests),
+                  **({"checkpoints": profile.checkpoints} if profile.checkpoints else {})})
 
 
 def with_new_defaults(saved: dict, cfg: Any) -> dict:
@@ -184,6 +188,8 @@ def save_run(r: Run, store: Path, meta: dict, results_csv: str, curves_csv: str)
         shutil.rmtree(tmp)
     tmp.mkdir()
     checkpoint.save(tmp / "params", 0, r.params, {"seeds": r.seeds}, max_to_keep=None)
+    if r.snapshots is not None:
+        checkpoint.save(tmp / "snapshots", 0, r.snapshots, {"seeds": r.seeds}, max_to_keep=None)
     with (tmp / "metrics.npz").open("wb") as f:
         np.savez(f, **{k: np.asarray(v) for k, v in r.metrics.items()})
     (tmp / "results.csv").write_text(results_csv)
@@ -216,10 +222,28 @@ def load_params(r: Run, directory: Path, seeds: int | None = None) -> Any:
     return jax.device_get(params)
 
 
-def extend_run(r: Run, params: Any, metrics: dict[str, np.ndarray], timing: dict, store: Path) -> None:
-    """Put the seeds just trained (``base_seed`` on) after the saved run's: parameters, metrics and times."""
-    saved = load_params(r, store / r.name, r.base_seed)
-    r.params = jax.tree.map(lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)]), saved, params)
+def load_snapshots(r: Run, directory: Path, checkpoints: int, seeds: int | None = None) -> Any:
+    """Every seed's saved snapshots (``[seeds, checkpoints, ...]``, :attr:`Run.snapshots`) as host arrays."""
+    n = r.seeds if seeds is None else seeds
+    c = len(snapshot_updates(r.trainer, checkpoints))
+    like = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n, c, *x.shape), x.dtype), abstract_params(r.trainer))
+    try:
+        snaps, _ = checkpoint.restore(directory / "snapshots", like=like)
+    except checkpoint.CheckpointError as err:
+        raise ValueError(f"{directory}: the saved snapshots do not fit the trainer: {err}") from None
+    return jax.device_get(snaps)
+
+
+def extend_run(r: Run, params: Any, metrics: dict[str, np.ndarray], timing: dict, store: Path,
+               snapshots: Any = None, checkpoints: int = 0) -> None:
+    """Put the seeds just trained (``base_seed`` on) after the saved run's: parameters, snapshots (of
+    ``checkpoints``), metrics and times."""
+    def join(a: Any, b: Any) -> Any:
+        return jax.tree.map(lambda x, y: np.concatenate([np.asarray(x), np.asarray(y)]), a, b)
+
+    r.params = join(load_params(r, store / r.name, r.base_seed), params)
+    if snapshots is not None:
+        r.snapshots = join(load_snapshots(r, store / r.name, checkpoints, r.base_seed), snapshots)
     r.metrics = {k: np.concatenate([r.metrics[k], v]) for k, v in metrics.items() if k in r.metrics}
     t = r.timing
     t["extended"] = {"from_seeds": r.base_seed, "to_seeds": r.seeds, "saved_train_s": t.get("train_s", 0.0),

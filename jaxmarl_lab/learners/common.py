@@ -71,22 +71,24 @@ def check_hp(hp: dict | None, allowed: Iterable[str]) -> None:
         raise ValueError(f"hyperparameter(s) {unknown} cannot be swept (traced): only {names} can")
 
 
-def run_updates(trainer: Any, state: Any, length: int, report: Any = None) -> tuple[Any, dict]:
+def run_updates(trainer: Any, state: Any, length: int, report: Any = None, start: Any = 0,
+                total: int | None = None) -> tuple[Any, dict]:
     """``length`` updates of one seed as one ``lax.scan``: ``(state, metrics [length])``.
 
     ``report(i)`` (a host callback) gets the 0-based index of every 1% of the updates once it is done;
-    it reads only the (unbatched) update counter, so the numbers are those without it.
+    it reads only the (unbatched) update counter, so the numbers are those without it. A piece of a longer
+    run gives its first update's index ``start`` (may be traced) and the run's ``total`` updates.
     """
     if report is None:
         return jax.lax.scan(lambda s, _: trainer.update(s), state, None, length)
-    every = max(1, length // 100)
+    every = max(1, (length if total is None else total) // 100)
 
     def body(s: Any, i: jax.Array) -> tuple[Any, dict]:
         s, m = trainer.update(s)
         jax.lax.cond((i + 1) % every == 0, lambda: jax.debug.callback(report, i), lambda: None)
         return s, m
 
-    return jax.lax.scan(body, state, jnp.arange(length))
+    return jax.lax.scan(body, state, start + jnp.arange(length))
 
 
 @struct.dataclass
@@ -120,11 +122,17 @@ class TrainerBase:
         time step in ``info["final"]`` and episode statistics), ``n`` slots, the update counts."""
         self.config = config
         self.base = env
-        self.env = EpisodeStats(AutoReset(env, final=True))
+        self.train_in(env)
         self.n = env.n_max
         self.steps_per_update = config.num_envs * config.rollout_len
         self.num_updates = max(1, config.total_steps // self.steps_per_update)
         self.update_offset = 0  # where this trainer's updates start in a longer run (a curriculum stage)
+
+    def train_in(self, env: Env) -> None:
+        """Train in ``env`` (as ``env``: auto-resetting, with the true last time step and episode statistics);
+        ``base`` stays the world as given, the default of evaluation (self-play trains against itself, but is
+        tested against the world's own opponent)."""
+        self.env = EpisodeStats(AutoReset(env, final=True))
 
     def _prep(self, obs: jax.Array) -> jax.Array:
         """Observations as the networks' float input (scaled by the world's ``obs_scale``)."""

@@ -57,6 +57,7 @@ import optax
 from flax import struct
 
 from envs_jax.core import Discrete, Env, mask_size
+from envs_jax.teams import PolicyOpponent
 from jaxmarl_lab import demos
 from jaxmarl_lab.learners.common import LoopState, TrainerBase, global_state, set_hyperparam
 from jaxmarl_lab.learners.losses import bc_loss, ppo_loss
@@ -129,19 +130,25 @@ class PPOConfig:
     bc_minibatches: int = 4
     bc_batch: int = 64
     bc_combined: bool = False  # one loss, RL + strength x BC, instead of ml-agents' separate BC step
+    self_play: int = 0  # self-play: past policies kept as opponents (ml-agents' window); 0: the world's own opponent
+    self_play_save: int = 20_000  # env-steps between snapshots of the policy into that pool (ml-agents' save_steps)
+    self_play_swap: int = 2_000  # env-steps between draws of every env's opponent (ml-agents' swap_steps)
+    self_play_latest: float = 0.5  # chance that a draw is the current policy (play_against_latest_model_ratio)
 
     def __post_init__(self) -> None:
         if self.algo not in self.algos:
             raise ValueError(f"algo must be one of {self.algos}, got {self.algo!r}")
         for f in ("num_envs", "rollout_len", "total_steps", "epochs", "minibatches", "hidden", "bc_epochs",
-                  "bc_minibatches", "bc_batch"):
+                  "bc_minibatches", "bc_batch", "self_play_save", "self_play_swap"):
             v = getattr(self, f)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{f} must be a positive integer, got {v!r}")
+        if not isinstance(self.self_play, int) or self.self_play < 0:
+            raise ValueError(f"self_play must be an integer >= 0 (past policies kept), got {self.self_play!r}")
         if (self.num_envs * self.rollout_len) % self.minibatches:
             raise ValueError(f"num_envs * rollout_len ({self.num_envs * self.rollout_len}) must be divisible by "
                              f"minibatches ({self.minibatches})")
-        for f, lo, hi in (("gamma", 0, 1), ("gae_lambda", 0, 1), ("reward_alpha", 0, 1)):
+        for f, lo, hi in (("gamma", 0, 1), ("gae_lambda", 0, 1), ("reward_alpha", 0, 1), ("self_play_latest", 0, 1)):
             if not lo <= getattr(self, f) <= hi:
                 raise ValueError(f"{f} must be in [{lo}, {hi}], got {getattr(self, f)}")
         if self.lr <= 0 or self.clip <= 0:
@@ -153,8 +160,9 @@ class PPOConfig:
             raise ValueError(f"recurrent must be one of {RECURRENT}, got {self.recurrent!r}")
         if self.bc_strength < 0 or self.bc_steps < 0:
             raise ValueError(f"bc_strength and bc_steps must be >= 0, got {self.bc_strength}, {self.bc_steps}")
-        if self.bc_demos and self.recurrent != "none":
-            raise ValueError("behaviour cloning (bc_demos) is for feed-forward actors, not recurrent='gru'")
+        if (self.bc_demos or self.self_play) and self.recurrent != "none":
+            raise ValueError("behaviour cloning (bc_demos) and self-play are for feed-forward actors, not "
+                             "recurrent='gru'")
         if self.recurrent != "none" and self.num_envs % self.minibatches:
             raise ValueError(f"recurrent PPO splits minibatches over envs: num_envs ({self.num_envs}) must be "
                              f"divisible by minibatches ({self.minibatches})")
@@ -186,6 +194,7 @@ class PPOState(LoopState):
     without a separate BC step)."""
 
     bc_opt: Any = None
+    pool: Any = None  # self-play: {"params": the past policies [self_play, ...], "count": snapshots taken}
 
 
 def masked_logits(logits, mask):
@@ -234,6 +243,24 @@ class PPOTrainer(TrainerBase):
         # own Adam on the actor
         self.demos = jax.tree.map(jnp.asarray, demos.load(cfg.bc_demos, env)) if cfg.bc_demos else None
         self.bc_tx = self.tx if self.demos is not None and not cfg.bc_combined else None
+        self.self_play = False
+        if cfg.self_play:
+            self._train_against_self(env)
+
+    def _train_against_self(self, env: Env) -> None:
+        """Train in ``env`` with its other team driven by the pool of past policies (:meth:`_draw_opponents`)."""
+        if not callable(getattr(env, "against", None)) or not getattr(env, "symmetric", False):
+            raise ValueError(f"self_play needs a two-team world whose teams are alike (envs_jax.teams, symmetric); "
+                             f"{env.name} is not")
+        like = {"actor": jax.eval_shape(self.actor.init, jax.random.key(0),
+                                        jnp.zeros((self.n, *env.obs_shape), jnp.float32))}
+        if self.config.norm_obs:
+            like["norm"] = {"obs": jax.eval_shape(lambda: running_stats(tuple(env.obs_shape)))}
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), like)  # a stand-in until init sets the pool's
+        self.train_in(env.against(PolicyOpponent(self.opponent_policy(), zeros)))
+        self.self_play = True
+        self.save_every = max(1, round(self.config.self_play_save / self.steps_per_update))
+        self.swap_every = max(1, round(self.config.self_play_swap / self.steps_per_update))
 
     @property
     def info(self) -> LearnerInfo:
@@ -350,8 +377,14 @@ class PPOTrainer(TrainerBase):
         hidden = self.initial_carry((cfg.num_envs, self.n)) if self.recurrent else None
         first = jnp.ones(cfg.num_envs, bool) if self.recurrent else None
         bc_opt = None if self.bc_tx is None else self.bc_tx.init(params["actor"])
+        pool = None
+        if self.self_play:  # the pool starts as the initial policy, which every env plays first
+            policy = self.policy_params(params)
+            pool = {"params": jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.self_play, *x.shape)), policy),
+                    "count": jnp.ones((), jnp.int32)}
+            env_state = jax.vmap(self.env.with_opponent_params, in_axes=(0, None))(env_state, policy)
         return self.start_state(PPOState, params=params, opt=opt, env_state=env_state, ts=ts, key=key, hp=hp,
-                                hidden=hidden, first=first, bc_opt=bc_opt)
+                                hidden=hidden, first=first, bc_opt=bc_opt, pool=pool)
 
     def init_critic(self, key: jax.Array, ts: Any) -> Any:
         """The feed-forward critic's parameters, built on one env's time step ``ts``."""
@@ -512,6 +545,8 @@ class PPOTrainer(TrainerBase):
         with ``anneal_lr``), then, with demonstrations, ml-agents' separate BC step (:meth:`bc_update`), or the
         BC loss in every gradient step's (``bc_combined``)."""
         cfg = self.config
+        if self.self_play:
+            s = self._draw_opponents(s)
         s, batch, ended = self._rollout(self.anneal(s))
         key, sub = jax.random.split(s.key)
         bc = None
@@ -527,6 +562,48 @@ class PPOTrainer(TrainerBase):
             info = {**info, "bc_weight": bc[1]}
         s, common = self.advance(s, ended, params=params, opt=opt, key=key, bc_opt=bc_opt)
         return s, {**{k: v.mean() for k, v in info.items()}, **common}
+
+    # ----- self-play --------------------------------------------------------------------
+    def policy_params(self, params: dict) -> dict:
+        """The entries of ``params`` the policy reads: the actor and, with ``norm_obs``, the observation
+        statistics (what a self-play opponent carries)."""
+        out = {"actor": params["actor"]}
+        if self.config.norm_obs:
+            out["norm"] = {"obs": params["norm"]["obs"]}
+        return out
+
+    def opponent_policy(self, greedy: bool = False) -> Any:
+        """This learner's policy as a :class:`~envs_jax.teams.PolicyOpponent`'s ``apply_fn(params, obs,
+        action_mask, key)``: sampled (``greedy``: the argmax / mean) actions, Box leaves clipped; ``params``
+        as :meth:`policy_params` gives them (or whole parameters)."""
+
+        def apply(params, obs, mask, key):
+            dist = self.policy(params, obs, mask)
+            return clip_to_spec(self.spec, mode(dist) if greedy else sample(dist, key))
+
+        return apply
+
+    def _draw_opponents(self, s: PPOState) -> PPOState:
+        """Self-play at the start of an update: every ``save_every`` updates the policy goes into the pool (the
+        oldest of ``self_play`` out); every ``swap_every`` updates each env draws its opponent: the current
+        policy with probability ``self_play_latest``, else one of the pool's uniformly (ml-agents draws one
+        opponent for every env at a time)."""
+        cfg = self.config
+        policy, pool = self.policy_params(s.params), s.pool
+        save = (s.update > 0) & (s.update % self.save_every == 0)
+        slot = pool["count"] % cfg.self_play
+        stored = jax.tree.map(lambda past, p: past.at[slot].set(jnp.where(save, p, past[slot])), pool["params"],
+                              policy)
+        count = pool["count"] + save.astype(jnp.int32)
+        key, k_latest, k_past = jax.random.split(s.key, 3)
+        latest = jax.random.uniform(k_latest, (cfg.num_envs,)) < cfg.self_play_latest
+        past = jax.random.randint(k_past, (cfg.num_envs,), 0, jnp.minimum(count, cfg.self_play))
+        drawn = jax.tree.map(lambda old, p: jnp.where(latest.reshape(-1, *(1,) * p.ndim), p[None], old[past]),
+                             stored, policy)
+        env_state = jax.lax.cond(s.update % self.swap_every == 0,
+                                 lambda: jax.vmap(self.env.with_opponent_params)(s.env_state, drawn),
+                                 lambda: s.env_state)
+        return s.replace(key=key, env_state=env_state, pool={"params": stored, "count": count})
 
     # ----- behaviour cloning ----------------------------------------------------------
     def bc_weight(self, steps: jax.Array) -> jax.Array:

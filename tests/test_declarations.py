@@ -61,6 +61,16 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
         assert m.title in table
         got = list(csv.DictReader((tmp_path / f"metrics_{m.name}.csv").open()))
         assert {r["row"] for r in got} == {label for label, _ in m.rows}
+    if exp.checkpoints is not None and smoke.checkpoints:  # snapshots against the reference (one algorithm's runs)
+        got = list(csv.DictReader((tmp_path / "checkpoints.csv").open()))
+        trained = {r["train"] for r in rows}
+        ref = [r for r in got if r["opponent"] == exp.checkpoints.test]
+        assert len(ref) == len(trained) * smoke.seeds_of(algo) * smoke.checkpoints
+        assert all(math.isfinite(float(r["value"])) for r in got) and "Through training" in table
+        assert (tmp_path / "checkpoints.png").stat().st_size > 0
+        if exp.checkpoints.head_to_head and set(exp.checkpoints.head_to_head) <= trained:  # every side played
+            pairs = [r for r in got if r["opponent"].endswith("(head to head)")]
+            assert len(pairs) == len(exp.checkpoints.sides) * smoke.seeds_of(algo) * smoke.checkpoints
     for c in exp.cell_tables:  # a test split into cells: cells.csv, the tables, a heat map and the bars
         assert c.title in table and (tmp_path / f"heatmap_{c.name}.png").stat().st_size > 0
         assert (tmp_path / f"bars_{c.name}.png").stat().st_size > 0

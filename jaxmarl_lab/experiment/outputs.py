@@ -692,7 +692,8 @@ def versions() -> dict[str, str]:
 
 
 # curves.csv (every seed's return per update, megabytes at the full budgets) stays with the saved runs
-PUBLISHED = ("table.md", "results.csv", "cells.csv", "curves.png", "episode_curves.csv", "config.json")
+PUBLISHED = ("table.md", "results.csv", "cells.csv", "curves.png", "episode_curves.csv", "config.json",
+             "checkpoints.csv", "checkpoints.png")
 GIF_LIMIT = 4 << 20  # bytes: a larger GIF stays in the results folder
 
 

@@ -132,24 +132,14 @@ def train_program(trainer: Any, seeds: int, base_seed: int = 0, progress: Progre
     at = snapshot_updates(trainer, checkpoints)
 
     def one(key: jax.Array) -> tuple[Any, dict, Any]:
-        if not at:
-            if progress is None:
-                state, metrics = trainer.train(key)
-            else:
-                state, metrics = run_updates(trainer, trainer.init(key), n, progress)
-            return state.params, metrics, None
-        piece = at[0]
-
-        def segment(s: Any, i: jax.Array) -> tuple[Any, tuple[Any, dict]]:
-            s, m = run_updates(trainer, s, piece, progress, i * piece, n)
-            return s, (s.params, m)
-
-        state, (snaps, parts) = jax.lax.scan(segment, trainer.init(key), jnp.arange(len(at)))
-        metrics = {k: v.reshape(-1, *v.shape[2:]) for k, v in parts.items()}
-        if at[-1] < n:
-            state, rest = run_updates(trainer, state, n - at[-1], progress, at[-1], n)
-            metrics = {k: jnp.concatenate([v, rest[k]]) for k, v in metrics.items()}
-        return state.params, metrics, snaps
+        if at:
+            state, metrics, snaps = run_updates(trainer, trainer.init(key), n, progress, len(at))
+            return state.params, metrics, snaps
+        if progress is None:
+            state, metrics = trainer.train(key)
+        else:
+            state, metrics = run_updates(trainer, trainer.init(key), n, progress)
+        return state.params, metrics, None
 
     return seed_jit(one, mesh), shard_seeds(seed_keys(seeds, base_seed), mesh)
 

@@ -71,24 +71,33 @@ def check_hp(hp: dict | None, allowed: Iterable[str]) -> None:
         raise ValueError(f"hyperparameter(s) {unknown} cannot be swept (traced): only {names} can")
 
 
-def run_updates(trainer: Any, state: Any, length: int, report: Any = None, start: Any = 0,
-                total: int | None = None) -> tuple[Any, dict]:
+def run_updates(trainer: Any, state: Any, length: int, report: Any = None, snapshots: int = 0) -> tuple:
     """``length`` updates of one seed as one ``lax.scan``: ``(state, metrics [length])``.
 
     ``report(i)`` (a host callback) gets the 0-based index of every 1% of the updates once it is done;
-    it reads only the (unbatched) update counter, so the numbers are those without it. A piece of a longer
-    run gives its first update's index ``start`` (may be traced) and the run's ``total`` updates.
+    it reads only the (unbatched) update counter, so the numbers are those without it. With ``snapshots``
+    (at most ``length``), also the parameters after every ``length // snapshots`` updates, ``[snapshots,
+    ...]``, as a third output (kept in the scan's carry, so the update is compiled once).
     """
-    if report is None:
+    if report is None and not snapshots:
         return jax.lax.scan(lambda s, _: trainer.update(s), state, None, length)
-    every = max(1, (length if total is None else total) // 100)
+    every = max(1, length // 100)
+    piece = length // snapshots if snapshots else 0
 
-    def body(s: Any, i: jax.Array) -> tuple[Any, dict]:
+    def body(carry: tuple, i: jax.Array) -> tuple[tuple, dict]:
+        s, kept = carry
         s, m = trainer.update(s)
-        jax.lax.cond((i + 1) % every == 0, lambda: jax.debug.callback(report, i), lambda: None)
-        return s, m
+        if report is not None:
+            jax.lax.cond((i + 1) % every == 0, lambda: jax.debug.callback(report, i), lambda: None)
+        if snapshots:
+            k = jnp.clip((i + 1) // piece - 1, 0, snapshots - 1)
+            take = ((i + 1) % piece == 0) & ((i + 1) // piece <= snapshots)
+            kept = jax.tree.map(lambda b, p: b.at[k].set(jnp.where(take, p, b[k])), kept, s.params)
+        return (s, kept), m
 
-    return jax.lax.scan(body, state, start + jnp.arange(length))
+    kept = jax.tree.map(lambda p: jnp.zeros((snapshots, *p.shape), p.dtype), state.params) if snapshots else None
+    (state, kept), metrics = jax.lax.scan(body, (state, kept), jnp.arange(length))
+    return (state, metrics, kept) if snapshots else (state, metrics)
 
 
 @struct.dataclass

@@ -5,30 +5,33 @@
     python -m jaxmarl_lab exp run swarm --profile smoke   # CI: tiny budget, checks the pipeline
     make exp-swarm                                        # = full; FAST=1 make exp-swarm = fast
 
-Three red tanks (``envs_jax/swarm.py``) learn to fight three green ones that follow the scripted ``charge``
-policy, a fixed reference opponent (turn to the nearest enemy in sight, hold at shell range, fire when aimed).
-Both methods are MA-POCA (``jaxmarl_lab/learners/poca.py``, the preset ``PRESETS["swarm"]``) with the same budget
-and seeds; ``MARL-BC`` adds ml-agents' behaviour cloning (a separate Adam step of the actor after every update,
-strength 0.5 for the whole run, as the paper's "first 100M steps" of its 100M) on the demonstrations in
-``experiments/published/swarm/demos.npz``: the scripted reference itself driving the red team (``demos.json``
-says how they were made and how well the demonstrator fights; the README's swarm section why it is not a trained
-MA-POCA model, as the paper's was), so ``make exp-swarm`` needs no expert of its own. The group
+Three red tanks (``envs_jax/swarm.py``) learn to fight three green ones. The profiles' settings train against the
+scripted ``charge`` policy, a fixed reference opponent (turn to the nearest enemy in sight, hold at shell range,
+fire when aimed); the ``-SP`` settings (``--train MARL-SP,MARL-BC-SP``) train by self-play, the paper's way,
+against a pool of their own past policies (``PPOConfig.self_play``, ml-agents' defaults), and are tested against
+the same reference. Every method is MA-POCA (``jaxmarl_lab/learners/poca.py``, the preset ``PRESETS["swarm"]``)
+with the same budget and seeds; ``MARL-BC`` adds ml-agents' behaviour cloning (a separate Adam step of the actor
+after every update, strength 0.5 for the whole run, as the paper's "first 100M steps" of its 100M) on the
+demonstrations in ``experiments/published/swarm/demos.npz``: the scripted reference itself driving the red team
+(``demos.json`` says how they were made and how well the demonstrator fights; the README's swarm section why it is
+not a trained MA-POCA model, as the paper's was), so ``make exp-swarm`` needs no expert of its own. The group
 reward (the paper's Table 4) reaches MA-POCA through ``info["group_reward"]`` (``group_in_reward=False``); the
 agents' rewards are its Table 3.
 
 The table is the greedy policy's win rate against the reference after training (its reward against random tanks
-in the table of every test);
-the curves are, per training episode, the win rate against the reference (the paper's Fig. 4 has the two
-methods' models play each other instead: not built here), the team's summed agent reward and its group reward
-(Fig. 5). Not built: self-play against past checkpoints and the paper's head-to-head; the paper's three phases are
-judged from the curves.
+in the table of every test). Fig. 4 is ``checkpoints.png``: snapshots of every seed through training play the
+reference, and MARL-BC's snapshots play MARL's of the same seed and checkpoint with the sides swapped (the
+paper's "two identical matches with sides swapped"), greedy both. The curves are, per training episode, the win
+rate in training fights, the team's summed agent reward and its group reward (Fig. 5). The paper's three phases
+are judged from these.
 """
 
 from __future__ import annotations
 
 from jaxmarl_lab.experiment import Algo, Checkpoints, Experiment, MetricTable, Profile, TableSpec, Test
 
-SETTINGS = ("MARL", "MARL-BC")
+SETTINGS = ("MARL", "MARL-BC")  # trained against the reference (every profile)
+SELF_PLAY_SETTINGS = ("MARL-SP", "MARL-BC-SP")  # trained by self-play, the paper's way (--train MARL-SP,MARL-BC-SP)
 # recorded by: python -m jaxmarl_lab demos --env swarm --scripted charge --env-set opponent=charge
 #   --env-set group_in_reward=false --env-set max_steps=600 --steps 12800 --envs 32 --out <this file> (demos.json)
 DEMOS = "experiments/published/swarm/demos.npz"
@@ -39,14 +42,17 @@ BC = dict(bc_demos=DEMOS, bc_strength=0.5, bc_steps=0, bc_epochs=3, bc_minibatch
 # current policy); the opponents of each env drawn per swap (ml-agents: one for all)
 SELF_PLAY = dict(self_play=10, self_play_save=20_000, self_play_swap=2_000, self_play_latest=0.5)
 # every profile's world: the group reward apart for MA-POCA's group value, 60-second fights (the paper's 8000 frames
-# are 160 s); both methods train against the scripted reference opponent
+# are 160 s); the profiles' settings train against the scripted reference opponent
 WORLD = dict(group_in_reward=False, max_steps=600)
 REFERENCE = dict(opponent="charge")
+PAPER_MARL = "slow start, behind MARL-BC from 5M to 50M steps, ahead (52.7%) at 100M"
+PAPER_BC = "ahead from 5M steps, 87.4% at 20M, then caught up"
 ROWS = (("win", "win"), ("loss", "loss"), ("tie", "tie"), ("enemy tanks hit", "hits"), ("enemy tanks killed", "kills"),
         ("hp taken from own tanks", "friendly_damage"), ("group reward", "group_reward"))
 CHOICES = (
-    "the reference opponent: the world's scripted 'charge' policy; the paper trains by self-play and reports the "
-    "two methods' models against each other",
+    "the training opponent: the world's scripted 'charge' policy, a fixed reference (2 cores do not give self-play "
+    "the budget to learn: the -SP settings train the paper's way); the tests play the reference, and MARL-BC's "
+    "snapshots play MARL's head to head with the sides swapped",
     "the demonstrator: the scripted reference policy driving the red team (demos.json), not a trained MA-POCA "
     "model (the paper's: 100M self-play steps and a curriculum of ever stronger opponents; ours had not learned to "
     "win: README, swarm section)",
@@ -57,13 +63,13 @@ CHOICES = (
 
 
 def setting_world(algo: str, setting: str, slot_dependent: bool) -> dict | None:
-    """The two methods train in the same world: the profile's, against the reference opponent."""
-    return dict(REFERENCE) if setting in SETTINGS else None
+    """Every setting's world is the profile's with the reference opponent (self-play replaces it in training)."""
+    return dict(REFERENCE) if setting in SETTINGS + SELF_PLAY_SETTINGS else None
 
 
 def setting_learner(algo: str, setting: str) -> dict:
-    """Both train by self-play; ``MARL-BC`` adds behaviour cloning from the committed demonstrations."""
-    return {**SELF_PLAY, **(BC if setting == "MARL-BC" else {})}
+    """``-BC`` adds behaviour cloning from the committed demonstrations, ``-SP`` self-play against past selves."""
+    return {**(BC if setting.startswith("MARL-BC") else {}), **(SELF_PLAY if setting.endswith("-SP") else {})}
 
 
 FULL = dict(total_steps=2_500_000)
@@ -78,10 +84,11 @@ EXPERIMENT = Experiment(
     tests=(Test("charge", REFERENCE, seed=90_000), Test("random", {"opponent": "random"}, seed=90_001)),
     table=TableSpec(
         title="Win rate of the greedy red team against the scripted reference (charge), 3 v 3",
-        test="charge", columns=SETTINGS, metric="win", label="win rate (wins per test episode)",
-        paper={"poca": {"MARL": "slow start, behind MARL-BC from 5M to 50M steps, ahead (52.7%) at 100M",
-                        "MARL-BC": "ahead from 5M steps, 87.4% at 20M, then caught up"}},
-        caption="Columns: MA-POCA alone (MARL) and with behaviour cloning (MARL-BC), the same budget and seeds. "
+        test="charge", columns=SETTINGS + SELF_PLAY_SETTINGS, metric="win", label="win rate (wins per test episode)",
+        paper={"poca": {**dict.fromkeys(("MARL", "MARL-SP"), PAPER_MARL),
+                        **dict.fromkeys(("MARL-BC", "MARL-BC-SP"), PAPER_BC)}},
+        caption="Columns: MA-POCA alone (MARL) and with behaviour cloning (MARL-BC), the same budget and seeds, "
+                "trained against the reference or (-SP) by self-play against past selves (empty where not run). "
                 "Paper: Fig. 4, the two methods' models against each other (self-play training), in words.",
         observations=("Three phases: both learn slowly at first; MARL-BC then leads; MARL catches up and passes",
                       "it as the demonstrations stop fitting the stronger opponents.")),
@@ -95,7 +102,7 @@ EXPERIMENT = Experiment(
                         tests=("charge", "random"), gif_steps=600, world=WORLD, learner={"poca": FULL},
                         checkpoints=10),
         "fast": Profile(name="fast", seeds=2, settings={"poca": SETTINGS}, eval_episodes=64, budget_s=300,
-                        tests=("charge",), gif_steps=300, world=WORLD, learner={"poca": FAST}, checkpoints=6,
+                        tests=("charge",), gif_steps=300, world=WORLD, learner={"poca": FAST}, checkpoints=4,
                         note="300K env-steps per seed: the start of the curves, not the paper's budget"),
         "smoke": Profile(name="smoke", seeds=2, settings={"poca": SETTINGS}, eval_episodes=2, budget_s=60,
                          tests=("charge",), gif_steps=10, world=dict(WORLD, max_steps=20), fast_compile=True,
@@ -104,11 +111,11 @@ EXPERIMENT = Experiment(
     },
     setting_world=setting_world, setting_learner=setting_learner, unit="method",
     metric="average per-tank episode reward",
-    curve_metrics={"win": "win rate against the reference (training episodes)",
+    curve_metrics={"win": "win rate in training fights (against the reference, or past selves for -SP)",
                    "team_return": "the team's summed agent reward per episode",
                    "group_reward": "group reward per episode", "train/bc_loss": "BC loss"},
     gif="swarm.gif", choices=CHOICES, line_styles={"MARL": "-", "MARL-BC": "--"},
     # Fig. 4: snapshots through training against the reference, and MARL-BC's against MARL's with the sides swapped
-    checkpoints=Checkpoints(test="charge", head_to_head=("MARL-BC", "MARL"), sides=({}, {"learner_team": "green"}),
-                            episodes=32),
+    checkpoints=Checkpoints(test="charge", head_to_head=(("MARL-BC", "MARL"), ("MARL-BC-SP", "MARL-SP")),
+                            sides=({}, {"learner_team": "green"}), episodes=32),
 )

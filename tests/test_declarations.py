@@ -68,8 +68,8 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
         assert len(ref) == len(trained) * smoke.seeds_of(algo) * smoke.checkpoints
         assert all(math.isfinite(float(r["value"])) for r in got) and "Through training" in table
         assert (tmp_path / "checkpoints.png").stat().st_size > 0
-        if exp.checkpoints.head_to_head and set(exp.checkpoints.head_to_head) <= trained:  # every side played
-            pairs = [r for r in got if r["opponent"].endswith("(head to head)")]
+        for first, second in (p for p in exp.checkpoints.head_to_head if set(p) <= trained):  # every side played
+            pairs = [r for r in got if r["opponent"] == f"{second} (head to head)" and r["train"] == first]
             assert len(pairs) == len(exp.checkpoints.sides) * smoke.seeds_of(algo) * smoke.checkpoints
     for c in exp.cell_tables:  # a test split into cells: cells.csv, the tables, a heat map and the bars
         assert c.title in table and (tmp_path / f"heatmap_{c.name}.png").stat().st_size > 0

@@ -111,10 +111,10 @@ def evaluate_checkpoints(exp: Experiment, runs: list[Run], profile: Profile, sto
             out, _ = evaluate(r.trainer, flat, world_of(r, spec.test, {}), spec.episodes, seed, profile.fast_compile,
                               per_episode=True)
         rows += _rows(r, _value(exp, out), r.seeds, spec.test, -1, spec.episodes)
-    if spec.head_to_head is not None and all(t in snaps for t in spec.head_to_head):
-        a, b = (done[t] for t in spec.head_to_head)
+    for pair in (p for p in spec.head_to_head if all(t in snaps for t in p)):
+        a, b = (done[t] for t in pair)
         seeds = min(a.seeds, b.seeds)
-        pa, pb = (_flat(snaps[t], seeds) for t in spec.head_to_head)
+        pa, pb = (_flat(snaps[t], seeds) for t in pair)
         for side, overrides in enumerate(spec.sides):
             with console.status(f"{a.label} against {b.label} through training, side {side} ..."):
                 out = play_matches(a.trainer, b.trainer, world_of(a, spec.test, dict(overrides)), pa, pb,

@@ -120,14 +120,14 @@ class MetricTable:
 @dataclass(frozen=True)
 class Checkpoints:
     """Models through training (the profile's :attr:`Profile.checkpoints` snapshots of every seed, evenly spaced):
-    each plays the ``test`` setting (a fixed reference opponent), and with ``head_to_head``, a pair of training
-    settings of one algorithm, the first's snapshot plays the second's of the same seed and checkpoint (greedy
-    both, in the test's world with the opponent replaced) once per world override of ``sides`` (e.g. the two
-    teams swapped). The number is the table's metric (or the return) of the learning team, per episode;
-    ``checkpoints.csv``, ``checkpoints.png`` and a table in ``table.md``."""
+    each plays the ``test`` setting (a fixed reference opponent), and for each pair of training settings of one
+    algorithm in ``head_to_head`` that both ran, the first's snapshot plays the second's of the same seed and
+    checkpoint (greedy both, in the test's world with the opponent replaced) once per world override of
+    ``sides`` (e.g. the two teams swapped). The number is the table's metric (or the return) of the learning
+    team, per episode; ``checkpoints.csv``, ``checkpoints.png`` and a table in ``table.md``."""
 
     test: str
-    head_to_head: tuple[str, str] | None = None
+    head_to_head: tuple[tuple[str, str], ...] = ()
     sides: tuple[Mapping[str, Any], ...] = ({},)
     episodes: int = 32  # test episodes per snapshot (and per side of a head-to-head match)
 
@@ -255,10 +255,10 @@ class Experiment:
             if bad:
                 raise ValueError(f"experiment {self.name!r}, profile {p.name!r}: unknown test(s)/algo(s) {bad}")
         c = self.checkpoints
-        if c is not None and (c.test not in tests or c.episodes < 1 or not c.sides or (
-                c.head_to_head is not None and (len(c.head_to_head) != 2 or len(set(c.head_to_head)) != 2))):
+        if c is not None and (c.test not in tests or c.episodes < 1 or not c.sides
+                              or any(len(p) != 2 or p[0] == p[1] for p in c.head_to_head)):
             raise ValueError(f"experiment {self.name!r}: checkpoints need a test of the experiment (got {c.test!r}), "
-                             f"episodes >= 1, at least one side and a head-to-head of two training settings")
+                             f"episodes >= 1, at least one side and head-to-head pairs of two training settings")
         if self.default_profile not in self.profiles:
             raise ValueError(f"experiment {self.name!r}: no profile {self.default_profile!r}")
 

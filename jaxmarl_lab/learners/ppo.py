@@ -42,7 +42,14 @@ passes of ``minibatches`` clipped-surrogate steps.
   the loss re-unrolls both networks over each env's whole rollout from that stored state
   (minibatches split over envs, not time steps, so ``num_envs`` must be divisible by
   ``minibatches``). Truncated episodes bootstrap from the critic stepped once more on
-  their true last observation. Greedy evaluation carries the actor's hidden state.
+  their true last observation. Greedy evaluation carries the actor's hidden state;
+* ``self_play=K`` (feed-forward, a two-team world whose teams are alike, ``env.symmetric``): the other team
+  is driven by this learner's own policy (:meth:`PPOTrainer.opponent_policy`, sampled) with parameters from a
+  pool of the ``K`` newest snapshots, ml-agents' ghost trainer without its team changes: every
+  ``self_play_save`` env-steps the current policy goes into the pool; every ``self_play_swap`` env-steps each
+  env draws its opponent, the current policy with probability ``self_play_latest``, else a snapshot of the
+  pool uniformly (ml-agents draws one opponent for all envs). The world's own ``opponent`` is kept for
+  evaluation (``base``), so a test measures the learner against a fixed reference.
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ from flax import struct
 import envs_jax
 from envs_jax.core import View
 from envs_jax.teams import Team, TeamStep, TwoTeamEnv
+from jaxmarl_lab.experiment.checkpoints import play_matches
 from jaxmarl_lab.learners.evaluate import state_field
 from jaxmarl_lab.learners.poca import POCAConfig
 from jaxmarl_lab.learners.poca import make_train as make_poca
@@ -130,3 +131,19 @@ def test_self_play_options_are_checked():
         make_train(PPOConfig(self_play=2), envs_jax.make("pursuit", map_size=12, n_max=2, n_wolves=2))
     with pytest.raises(ValueError, match="teams are alike"):
         make_train(PPOConfig(self_play=2), envs_jax.make("reach"))
+
+
+def test_head_to_head_matches_play_each_pair_of_policies():
+    """``play_matches``: pair m's first policy on the learning team, its second on the other, greedy both."""
+    tr = make_train(PPOConfig(**CFG, total_steps=1_000), Meet())
+    params = jax.jit(tr.init)(jax.random.key(0)).params
+
+    def door(d):  # the policy that always picks door d: a large bias on its logit
+        def set_bias(path, x):
+            last = x.shape == (DOORS,) and "bias" in jax.tree_util.keystr(path)
+            return x.at[d].add(20.0) if last else x
+        return jax.tree_util.tree_map_with_path(set_bias, params)
+
+    stack = lambda *ps: jax.tree.map(lambda *x: np.stack(x), *ps)  # noqa: E731
+    out = play_matches(tr, tr, Meet(), stack(door(0), door(1), door(2)), stack(door(0), door(2), door(2)), 4, 0)
+    np.testing.assert_array_equal(out["return"], [[1.0] * 4, [0.0] * 4, [1.0] * 4])

@@ -23,7 +23,7 @@ from rich.console import Console
 
 from envs_jax.teams import PolicyOpponent
 from jaxmarl_lab.experiment.outputs import ci95, fmt, markdown
-from jaxmarl_lab.experiment.programs import Compiler, abstract_params, evaluate, mesh_for, snapshot_updates
+from jaxmarl_lab.experiment.programs import abstract_params, compile_now, evaluate, mesh_for, snapshot_updates
 from jaxmarl_lab.experiment.spec import Experiment, Profile
 from jaxmarl_lab.experiment.store import Run, load_snapshots
 from jaxmarl_lab.learners.evaluate import trainer_episodes
@@ -56,12 +56,7 @@ def play_matches(trainer: Any, rival: Any, env: Any, params: Any, rival_params: 
                  fast_compile: bool = False) -> dict[str, np.ndarray]:
     """Compile and run :func:`match_program` on stacked host parameters (every pair plays the same episodes)."""
     m = int(jax.tree.leaves(params)[0].shape[0])
-    compiler = Compiler(fast_compile, workers=1)
-    try:
-        fn, args = match_program(trainer, rival, env, episodes, m)
-        compiled, _ = compiler.submit(fn, *args).result()
-    finally:
-        compiler.close()
+    compiled, _ = compile_now(*match_program(trainer, rival, env, episodes, m), fast_compile)
     mesh = mesh_for(m)
     keys = jax.vmap(jax.random.key)(jnp.full(m, seed))
     out = compiled(shard_seeds(params, mesh), shard_seeds(rival_params, mesh), shard_seeds(keys, mesh))

@@ -29,7 +29,7 @@ from jaxmarl_lab.learners.evaluate import trainer_episodes
 from jaxmarl_lab.runner import check_metrics, seed_jit, seed_mesh, shard_seeds
 from jaxmarl_lab.sweep import seed_keys
 
-__all__ = ["Compiler", "Progress", "abstract_params", "enable_cache", "eval_program", "evaluate", "play",
+__all__ = ["Compiler", "Progress", "abstract_params", "compile_now", "enable_cache", "eval_program", "evaluate", "play",
            "run_eval", "run_training", "snapshot_updates", "train_program", "train_seeds"]
 
 
@@ -85,6 +85,15 @@ class Compiler:
     def close(self) -> None:
         """Stop the worker threads (programs not yet compiled are dropped)."""
         self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def compile_now(fn: Any, args: tuple, fast_compile: bool = False) -> tuple[Any, float]:
+    """Lower and compile ``fn`` on ``args`` now (:class:`Compiler`, one worker): ``(compiled, seconds)``."""
+    compiler = Compiler(fast_compile, workers=1)
+    try:
+        return compiler.submit(fn, *args).result()
+    finally:
+        compiler.close()
 
 
 class Progress:
@@ -181,12 +190,8 @@ def run_training(compiled: Any, keys: jax.Array, trainer: Any, progress: Progres
 def train_seeds(trainer: Any, seeds: int, fast_compile: bool = False,
                 base_seed: int = 0) -> tuple[Any, dict[str, np.ndarray], dict[str, float]]:
     """Compile and run :func:`train_program` now: ``(params, metrics, {compile_s, train_s, env_steps, ...})``."""
-    compiler = Compiler(fast_compile, workers=1)
-    try:
-        fn, keys = train_program(trainer, seeds, base_seed)
-        compiled, t_compile = compiler.submit(fn, keys).result()
-    finally:
-        compiler.close()
+    fn, keys = train_program(trainer, seeds, base_seed)
+    compiled, t_compile = compile_now(fn, (keys,), fast_compile)
     params, metrics, timing, _ = run_training(compiled, keys, trainer)
     return params, metrics, {"compile_s": t_compile, **timing}
 
@@ -222,12 +227,8 @@ def evaluate(trainer: Any, params: Any, env: Any, episodes: int, seed: int, fast
              per_episode: bool = False) -> tuple[Any, dict[str, float]]:
     """Compile and run :func:`eval_program` now: ``(returns [M] or per_episode's dict, {compile_s, eval_s})``."""
     m = int(jax.tree.leaves(params)[0].shape[0])
-    compiler = Compiler(fast_compile, workers=1)
-    try:
-        fn, args = eval_program(trainer, env, episodes, m, per_episode)
-        compiled, t_compile = compiler.submit(fn, *args).result()
-    finally:
-        compiler.close()
+    fn, args = eval_program(trainer, env, episodes, m, per_episode)
+    compiled, t_compile = compile_now(fn, args, fast_compile)
     out, t_eval = run_eval(compiled, params, seed)
     return out, {"compile_s": t_compile, "eval_s": t_eval}
 

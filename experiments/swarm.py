@@ -117,5 +117,5 @@ EXPERIMENT = Experiment(
     gif="swarm.gif", choices=CHOICES, line_styles={"MARL": "-", "MARL-BC": "--"},
     # Fig. 4: snapshots through training against the reference, and MARL-BC's against MARL's with the sides swapped
     checkpoints=Checkpoints(test="charge", head_to_head=(("MARL-BC", "MARL"), ("MARL-BC-SP", "MARL-SP")),
-                            sides=({}, {"learner_team": "green"}), episodes=32),
+                            sides=({}, {"learner_team": "green"}), episodes=32, metrics=("loss", "tie")),
 )

@@ -108,3 +108,19 @@ def test_the_readmes_swarm_table_is_the_published_one():
     readme = {f"MA-POCA {cells[0]}": dict(zip(head[1:], cells[1:], strict=True)) for cells in rows}
     picked = {model: {row: rows_[row] for row in head[1:]} for model, rows_ in published.items()}
     assert readme == picked and sorted(readme) == ["MA-POCA MARL", "MA-POCA MARL-BC"]
+
+
+def test_the_swarm_snapshots_through_training_are_published():
+    """Fig. 4's numbers: every seed's 10 snapshots of both methods against the reference, and MARL-BC's against
+    MARL's on both sides; the README's figures are the published table's."""
+    import csv
+
+    rows = list(csv.DictReader((ROOT / "experiments/published/swarm/checkpoints.csv").open()))
+    ref = [r for r in rows if r["opponent"] == "charge"]
+    h2h = [r for r in rows if r["opponent"] == "MARL (head to head)"]
+    assert {r["train"] for r in ref} == {"MARL", "MARL-BC"} and len(ref) == 2 * 4 * 10
+    assert {(r["train"], r["side"]) for r in h2h} == {("MARL-BC", "0"), ("MARL-BC", "1")} and len(h2h) == 2 * 4 * 10
+    table = (ROOT / "experiments/published/swarm/table.md").read_text()
+    readme = (ROOT / "README.md").read_text()
+    assert "| 1,748,992 | 0.03 ± 0.10 | 0.01 ± 0.02 |" in table and "0.03 ± 0.10 at 1.75M" in readme
+    assert "| 999,424 | 0.02 ± 0.05 |" in table and "(0.02 ± 0.05 at 1M)" in readme

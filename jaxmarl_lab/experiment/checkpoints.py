@@ -4,9 +4,10 @@ against the experiment's reference test and, head to head, against another train
 
 A row of ``checkpoints.csv`` is one seed's snapshot in one match: ``algo, train, seed, checkpoint, env_steps,
 opponent`` (the reference test's name, or ``"<setting> (head to head)"``), ``side`` (which of the ``sides``
-overrides; ``-1`` for the reference), ``value`` (the learning team's mean per episode of the table's metric, or
-its mean per-agent return) and ``episodes``. ``checkpoints.png`` draws the seeds' mean and 95% interval against
-env-steps, a panel per opponent; ``table.md`` gets the same numbers as a table.
+overrides; ``-1`` for the reference), ``episodes``, ``value`` (the learning team's mean per episode of the
+table's metric, or its mean per-agent return) and a column per metric of ``Checkpoints.metrics``.
+``checkpoints.png`` draws the seeds' mean and 95% interval of ``value`` against env-steps, a panel per opponent;
+``table.md`` gets every column's as a table.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from jaxmarl_lab.runner import seed_jit, shard_seeds
 __all__ = ["checkpoint_markdown", "checkpoints_csv", "evaluate_checkpoints", "match_program", "play_matches",
            "plot_checkpoints"]
 
-HEAD = ("algo", "train", "seed", "checkpoint", "env_steps", "opponent", "side", "value", "episodes")
+HEAD = ("algo", "train", "seed", "checkpoint", "env_steps", "opponent", "side", "episodes", "value")
 
 
 def match_program(trainer: Any, rival: Any, env: Any, episodes: int, models: int) -> tuple[Any, tuple]:
@@ -63,9 +64,11 @@ def play_matches(trainer: Any, rival: Any, env: Any, params: Any, rival_params: 
     return jax.tree.map(np.asarray, jax.block_until_ready(out))
 
 
-def _value(exp: Experiment, out: dict) -> np.ndarray:
-    """Per model: the mean over its episodes of the table's metric (or the return)."""
-    return np.asarray(out[exp.table.metric]).mean(-1)
+def _values(exp: Experiment, out: dict) -> dict[str, np.ndarray]:
+    """Per model, the means over its episodes: ``value``, the table's metric (or the return), and every metric of
+    the experiment's :attr:`Checkpoints.metrics`."""
+    names = {"value": exp.table.metric, **{m: m for m in exp.checkpoints.metrics}}
+    return {k: np.asarray(out[m]).mean(-1) for k, m in names.items()}
 
 
 def _flat(tree: Any, seeds: int) -> Any:
@@ -73,12 +76,12 @@ def _flat(tree: Any, seeds: int) -> Any:
     return jax.tree.map(lambda x: np.asarray(x)[:seeds].reshape(-1, *np.shape(x)[2:]), tree)
 
 
-def _rows(r: Run, values: np.ndarray, seeds: int, opponent: str, side: int, episodes: int) -> list[dict]:
-    at = snapshot_updates(r.trainer, int(values.size // seeds))
+def _rows(r: Run, values: dict[str, np.ndarray], seeds: int, opponent: str, side: int, episodes: int) -> list[dict]:
+    at = snapshot_updates(r.trainer, int(values["value"].size // seeds))
     spu = int(r.trainer.steps_per_update)
-    grid = values.reshape(seeds, len(at))
+    grids = {k: v.reshape(seeds, len(at)) for k, v in values.items()}
     return [{"algo": r.algo, "train": r.train, "seed": s, "checkpoint": c, "env_steps": u * spu,
-             "opponent": opponent, "side": side, "value": float(grid[s, c]), "episodes": episodes}
+             "opponent": opponent, "side": side, "episodes": episodes, **{k: float(g[s, c]) for k, g in grids.items()}}
             for s in range(seeds) for c, u in enumerate(at)]
 
 
@@ -105,7 +108,7 @@ def evaluate_checkpoints(exp: Experiment, runs: list[Run], profile: Profile, sto
         with console.status(f"evaluating {r.label}'s snapshots on test {spec.test} ..."):
             out, _ = evaluate(r.trainer, flat, world_of(r, spec.test, {}), spec.episodes, seed, profile.fast_compile,
                               per_episode=True)
-        rows += _rows(r, _value(exp, out), r.seeds, spec.test, -1, spec.episodes)
+        rows += _rows(r, _values(exp, out), r.seeds, spec.test, -1, spec.episodes)
     for pair in (p for p in spec.head_to_head if all(t in snaps for t in p)):
         a, b = (done[t] for t in pair)
         seeds = min(a.seeds, b.seeds)
@@ -114,25 +117,27 @@ def evaluate_checkpoints(exp: Experiment, runs: list[Run], profile: Profile, sto
             with console.status(f"{a.label} against {b.label} through training, side {side} ..."):
                 out = play_matches(a.trainer, b.trainer, world_of(a, spec.test, dict(overrides)), pa, pb,
                                    spec.episodes, seed + 1 + side, profile.fast_compile)
-            rows += _rows(a, _value(exp, out), seeds, f"{b.train} (head to head)", side, spec.episodes)
+            rows += _rows(a, _values(exp, out), seeds, f"{b.train} (head to head)", side, spec.episodes)
     return rows
 
 
 def checkpoints_csv(rows: list[dict]) -> str:
-    """``checkpoints.csv``: one row per seed, snapshot and match (module docstring)."""
+    """``checkpoints.csv``: one row per seed, snapshot and match (module docstring), then a column per metric of
+    :attr:`Checkpoints.metrics`."""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=HEAD, lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=[*HEAD, *(k for k in rows[0] if k not in HEAD)], lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
     return buf.getvalue()
 
 
-def _series(rows: list[dict]) -> dict[tuple[str, str, str], dict[int, list[float]]]:
-    """``(opponent, algo, train) -> env_steps -> the seeds' values`` (a head-to-head's sides averaged per seed)."""
+def _series(rows: list[dict], field: str = "value") -> dict[tuple[str, str, str], dict[int, list[float]]]:
+    """``(opponent, algo, train) -> env_steps -> the seeds' values of field`` (a head-to-head's sides averaged per
+    seed)."""
     per: dict[tuple, dict[int, dict[int, list[float]]]] = {}
     for x in rows:
         per.setdefault((x["opponent"], x["algo"], x["train"]), {}).setdefault(x["env_steps"], {}).setdefault(
-            x["seed"], []).append(x["value"])
+            x["seed"], []).append(x[field])
     return {k: {steps: [float(np.mean(v)) for _, v in sorted(seeds.items())] for steps, seeds in sorted(d.items())}
             for k, d in per.items()}
 
@@ -151,11 +156,13 @@ def checkpoint_markdown(exp: Experiment, rows: list[dict], profile: Profile) -> 
            f"{profile.checkpoints} snapshots per seed, evenly through training; each plays {spec.episodes} "
            f"episodes against each opponent (head to head: the first setting's snapshot against the second's of "
            f"the same seed and checkpoint, greedy both, {len(spec.sides)} side(s) averaged).\n"]
+    fields = {"value": exp.table.metric, **{m: m for m in spec.metrics}}
+    columns = {f: _series(rows, f) for f in fields}
     for opponent in dict.fromkeys(k[0] for k in series):
         keys = [k for k in series if k[0] == opponent]
         steps = sorted({s for k in keys for s in series[k]})
-        head = ["env-steps", *(f"{exp.label(a)} ({t})" for _, a, t in keys)]
-        body = [[f"{s:,}", *(fmt(series[k].get(s)) for k in keys)] for s in steps]
+        head = ["env-steps", *(f"{exp.label(a)} ({t}): {m}" for _, a, t in keys for m in fields.values())]
+        body = [[f"{s:,}", *(fmt(columns[f][k].get(s)) for k in keys for f in fields)] for s in steps]
         out.append(f"\nAgainst {opponent}:\n\n" + markdown(head, body))
     return "\n".join(out)
 

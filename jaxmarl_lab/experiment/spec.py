@@ -124,12 +124,14 @@ class Checkpoints:
     algorithm in ``head_to_head`` that both ran, the first's snapshot plays the second's of the same seed and
     checkpoint (greedy both, in the test's world with the opponent replaced) once per world override of
     ``sides`` (e.g. the two teams swapped). The number is the table's metric (or the return) of the learning
-    team, per episode; ``checkpoints.csv``, ``checkpoints.png`` and a table in ``table.md``."""
+    team, per episode, and so are the world metrics of ``metrics`` (more columns: a head-to-head's losses are its
+    rival's wins); ``checkpoints.csv``, ``checkpoints.png`` (the table's metric) and a table in ``table.md``."""
 
     test: str
     head_to_head: tuple[tuple[str, str], ...] = ()
     sides: tuple[Mapping[str, Any], ...] = ({},)
     episodes: int = 32  # test episodes per snapshot (and per side of a head-to-head match)
+    metrics: tuple[str, ...] = ()  # world metrics recorded beside the table's (e.g. "loss", "tie")
 
 
 @dataclass(frozen=True)

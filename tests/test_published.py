@@ -122,5 +122,6 @@ def test_the_swarm_snapshots_through_training_are_published():
     assert {(r["train"], r["side"]) for r in h2h} == {("MARL-BC", "0"), ("MARL-BC", "1")} and len(h2h) == 2 * 4 * 10
     table = (ROOT / "experiments/published/swarm/table.md").read_text()
     readme = (ROOT / "README.md").read_text()
-    assert "| 1,748,992 | 0.03 ± 0.10 | 0.01 ± 0.02 |" in table and "0.03 ± 0.10 at 1.75M" in readme
-    assert "| 999,424 | 0.02 ± 0.05 |" in table and "(0.02 ± 0.05 at 1M)" in readme
+    assert "| 1,748,992 | 0.03 ± 0.10 | 0.20 ± 0.24 |" in table and "0.03 ± 0.10 at 1.75M" in readme
+    assert "| 249,856 | 0.01 ± 0.02 | 0.76 ± 0.14 |" in table and "0.76 ± 0.14 at 250K" in readme
+    assert "| 999,424 | 0.02 ± 0.05 | 0.00 ± 0.01 | 0.98 ± 0.05 |" in table and "(0.02 ± 0.05 at 1M)" in readme

@@ -22,7 +22,7 @@ import pytest
 from PIL import Image
 from rich.console import Console
 
-from jaxmarl_lab.experiment import cli, engine, outputs, programs, registry, store
+from jaxmarl_lab.experiment import Checkpoints, cli, engine, outputs, programs, registry, store
 from jaxmarl_lab.learners import algorithms
 
 EXP = registry.get("pursuit")
@@ -30,9 +30,9 @@ from experiments import udan_pursuit as decl  # noqa: E402  (importable once the
 
 SILENT = "8-20 silent"
 SMOKE = EXP.profiles["smoke"]
-# one algorithm per family (the value core, COMA's policy gradient, GCTDE-UDAN): DQN and VDN take
-# QMIX's path, and every training program is one more compile (~10 s) in CI
-ALGOS = [a for a in ("qmix", "coma", "udan") if a in algorithms()]
+# one algorithm per family (COMA's policy gradient, GCTDE-UDAN on the value core): every training program is
+# one more compile (~10 s) in CI, and tests/test_declarations.py runs the other declarations' value learners
+ALGOS = [a for a in ("coma", "udan") if a in algorithms()]
 SEEDS = SMOKE.seeds
 NAMES = [f"{a}_{'8-20' if a == 'udan' else '10'}" for a in ALGOS]  # the runs' directories under <out>/runs
 # the runs whose programs compile fastest, for the tests that retrain or re-evaluate (GCTDE-UDAN's evaluation
@@ -306,9 +306,9 @@ def test_an_option_whose_default_changed_the_behaviour_fills_saved_runs_with_the
 def test_algos_in_pieces_give_the_same_table_as_all_at_once(smoke, tmp_path):
     out, first = smoke
     pieces = tmp_path / "pieces"
-    rest = [n for n in NAMES if not n.startswith("qmix")]
+    rest = [n for n in NAMES if not n.startswith("coma")]
     _copy_runs(out, pieces, rest)  # the other runs, finished earlier
-    summary, text = _run(pieces, "--algos", "qmix", "--no-gif")  # trains QMIX alone
+    summary, text = _run(pieces, "--algos", "coma", "--no-gif")  # trains COMA alone
     assert sorted(summary["reused"]) == sorted(rest) and "reused (" in text
     assert [r[:2] for r in summary["runs"]] == [r[:2] for r in first["runs"]]
     assert _files(pieces) == _files(out)  # bitwise: training and evaluation are deterministic
@@ -322,15 +322,15 @@ def test_algos_in_pieces_give_the_same_table_as_all_at_once(smoke, tmp_path):
 def test_other_settings_are_an_error_unless_fresh(smoke, tmp_path, monkeypatch):
     out, _ = smoke
     d = tmp_path / "changed"
-    _copy_runs(out, d, ["qmix_10"])
-    with pytest.raises(ValueError, match=r"qmix_10: learner\.lr \(saved 0\.0005, now 0\.001\)(.|\n)*--fresh"):
-        _run(d, "--algos", "qmix", "--set", "qmix:lr=1e-3")
-    with pytest.raises(ValueError, match=r"qmix_10: learner\.lr"):  # a saved run outside --algos: --set reaches it
-        _run(d, "--algos", "coma", "--set", "lr=1e-3")
-    assert (d / "runs" / "qmix_10" / "run.json").is_file()  # nothing discarded
+    _copy_runs(out, d, ["coma_10"])
+    with pytest.raises(ValueError, match=r"coma_10: learner\.lr \(saved 0\.0005, now 0\.001\)(.|\n)*--fresh"):
+        _run(d, "--algos", "coma", "--set", "coma:lr=1e-3")
+    with pytest.raises(ValueError, match=r"coma_10: learner\.lr"):  # a saved run outside --algos: --set reaches it
+        _run(d, "--algos", "qmix", "--set", "lr=1e-3")
+    assert (d / "runs" / "coma_10" / "run.json").is_file()  # nothing discarded
     monkeypatch.setattr(engine, "train_program", _no_training)
-    with pytest.raises(_Trained):  # --fresh: no error, the saved runs are gone and QMIX trains again
-        _run(d, "--algos", "qmix", "--set", "qmix:lr=1e-3", "--fresh", "--no-gif")
+    with pytest.raises(_Trained):  # --fresh: no error, the saved runs are gone and COMA trains again
+        _run(d, "--algos", "coma", "--set", "coma:lr=1e-3", "--fresh", "--no-gif")
     assert not (d / "runs").exists()
 
 
@@ -419,13 +419,13 @@ def test_seeds_per_algorithm():
 def test_unfinished_saves_are_not_reused(smoke, tmp_path):
     out, _ = smoke
     runs = tmp_path / "runs"
-    _copy_runs(out, tmp_path, ["qmix_10"])
-    (runs / ".coma_10.tmp-12345").mkdir()  # a save killed before its rename
-    (runs / ".coma_10.tmp-12345" / "params").write_bytes(b"")
-    (runs / "coma_10").mkdir()  # a directory without run.json
+    _copy_runs(out, tmp_path, ["coma_10"])
+    (runs / ".qmix_10.tmp-12345").mkdir()  # a save killed before its rename
+    (runs / ".qmix_10.tmp-12345" / "params").write_bytes(b"")
+    (runs / "qmix_10").mkdir()  # a directory without run.json
     buf = io.StringIO()
-    assert list(store.load_saved(runs, Console(file=buf, width=200))) == ["qmix_10"]
-    assert not (runs / ".coma_10.tmp-12345").exists() and "not a finished run" in buf.getvalue()
+    assert list(store.load_saved(runs, Console(file=buf, width=200))) == ["coma_10"]
+    assert not (runs / ".qmix_10.tmp-12345").exists() and "not a finished run" in buf.getvalue()
 
 
 def test_config_diff_names_the_dotted_keys():
@@ -456,6 +456,10 @@ def test_train_settings_go_to_the_algorithms_that_have_them():
 def test_declarations_are_checked():
     with pytest.raises(ValueError, match="table's test"):
         dataclasses.replace(EXP, table=dataclasses.replace(EXP.table, test="nope"))
+    with pytest.raises(ValueError, match="need the experiment's Checkpoints"):  # snapshots that nothing would play
+        dataclasses.replace(EXP, profiles={**EXP.profiles, "smoke": dataclasses.replace(SMOKE, checkpoints=2)})
+    with pytest.raises(ValueError, match="head-to-head pairs"):
+        dataclasses.replace(EXP, checkpoints=Checkpoints(test=EXP.table.test, head_to_head=(("qmix", "qmix"),)))
 
 
 def test_confidence_intervals_use_students_t():

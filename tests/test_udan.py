@@ -45,6 +45,12 @@ def step_inputs(key, n, n_live, obs_dim=3):
     return SimpleNamespace(obs=obs, pos=pos, active=active)
 
 
+def init_params(tr, a: int, b: int, ts):
+    """``tr.init_params`` from ``key(a)``, ``key(b)`` as one program (op by op, the initialisation takes longer
+    than its compile)."""
+    return jax.jit(lambda ka, kb: tr.init_params(ka, kb, ts))(jax.random.key(a), jax.random.key(b))
+
+
 def forward(tr, params, ts):
     """One jitted step of ``tr`` from fresh carries (compiled once per trainer and shapes: the eager ops, one by
     one, take longer than the compile)."""
@@ -61,7 +67,7 @@ def _forward(tr):
 def test_permuting_the_agents_permutes_every_output():
     tr = trainer(6, group_size=3, max_groups=3)
     ts = step_inputs(jax.random.key(0), 6, 6)
-    params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
+    params = init_params(tr, 1, 2, ts)
     perm = np.array([3, 0, 5, 1, 4, 2])
     q, carry = forward(tr, params, ts)
     ts_p = SimpleNamespace(obs=ts.obs[perm], pos=ts.pos[perm], active=ts.active[perm])
@@ -86,7 +92,7 @@ def test_padding_with_inactive_slots_changes_nothing():
     ts = step_inputs(jax.random.key(0), 3, 3)
     pad = lambda x: jnp.concatenate([x, jnp.zeros((4, *x.shape[1:]), x.dtype)])  # noqa: E731
     ts_big = SimpleNamespace(obs=pad(ts.obs), pos=pad(ts.pos), active=pad(ts.active))
-    params = small.init_params(jax.random.key(1), jax.random.key(2), ts)
+    params = init_params(small, 1, 2, ts)
     q, carry = forward(small, params, ts)
     q_big, carry_big = forward(big, params, ts_big)  # the same parameters serve any n_max
     np.testing.assert_allclose(np.asarray(q_big)[:3], np.asarray(q), rtol=1e-5, atol=1e-6)
@@ -199,7 +205,8 @@ def online_and_target():
     """Parameters for any ``trainer(n)`` (none depends on the slot count or the group size), and other ones as the
     target network's."""
     tr, ts = trainer(4), step_inputs(jax.random.key(0), 4, 4)
-    return tuple(tr.init_params(jax.random.key(a), jax.random.key(b), ts) for a, b in ((1, 2), (3, 4)))
+    init = jax.jit(lambda ka, kb: tr.init_params(ka, kb, ts))  # one program for both
+    return tuple(init(jax.random.key(a), jax.random.key(b)) for a, b in ((1, 2), (3, 4)))
 
 
 def test_group_mixing_with_one_group_of_every_active_agent_is_global_mixing():
@@ -264,8 +271,8 @@ def test_silenced_udan_has_the_same_parameters_and_every_code_0():
     tr = trainer(6, group_size=3, max_groups=3)
     mute = trainer(6, group_size=3, max_groups=3, communicate=False)
     ts = step_inputs(jax.random.key(0), 6, 5)
-    params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
-    assert jax.tree.structure(params) == jax.tree.structure(mute.init_params(jax.random.key(1), jax.random.key(2), ts))
+    params = init_params(tr, 1, 2, ts)
+    assert jax.tree.structure(params) == jax.tree.structure(init_params(mute, 1, 2, ts))
     q_talk, carry = forward(tr, params, ts)
     q_mute, carry_mute = forward(mute, params, ts)
     _, e = tr._net(params, UDANNet.encode, tr.initial_carry((6,))["lstm"], tr._prep(ts.obs), jnp.asarray(True))
@@ -278,7 +285,7 @@ def test_silenced_udan_has_the_same_parameters_and_every_code_0():
 def test_quiet_init_starts_with_a_silent_channel_that_learns():
     tr = trainer(6, group_size=3, max_groups=3, quiet_init=True)
     ts = step_inputs(jax.random.key(0), 6, 5)
-    params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
+    params = init_params(tr, 1, 2, ts)
     e = jax.random.normal(jax.random.key(3), (6, 16))
     code = jax.random.normal(jax.random.key(4), (6, SMALL["code"]))
     q = lambda p, c: tr._net(p, UDANNet.q, e, c)  # noqa: E731
@@ -291,7 +298,7 @@ def test_without_talk_grad_the_codes_train_the_group_lstm_but_not_the_encoder():
     ts = step_inputs(jax.random.key(0), 6, 5)
     for talk_grad in (True, False):
         tr = trainer(6, group_size=3, max_groups=3, talk_grad=talk_grad)
-        params = tr.init_params(jax.random.key(1), jax.random.key(2), ts)
+        params = init_params(tr, 1, 2, ts)
         _, e = tr._net(params, UDANNet.encode, tr.initial_carry((6,))["lstm"], tr._prep(ts.obs), jnp.asarray(True))
         members, valid = tr.step_groups(params, e, ts, tr.initial_carry((6,)), jnp.asarray(True))[:2]
 
@@ -299,7 +306,7 @@ def test_without_talk_grad_the_codes_train_the_group_lstm_but_not_the_encoder():
             _, e = tr._net(p, UDANNet.encode, tr.initial_carry((6,))["lstm"], tr._prep(ts.obs), jnp.asarray(True))
             return tr._talk(p, e, members, valid).sum()
 
-        g = jax.grad(codes)(params)["agent"]["params"]
+        g = jax.jit(jax.grad(codes))(params)["agent"]["params"]
         size = lambda t: max(float(jnp.abs(x).max()) for x in jax.tree.leaves(t))  # noqa: E731
         assert size(g["group_talk"]) > 0
         assert (size(g["encoder"]) > 0) == talk_grad
@@ -312,13 +319,13 @@ def test_shifted_targets_give_the_exact_loss_where_no_time_limit_cuts_a_sequence
     exact, shifted = (make_train(UDANConfig(**{**SMALL, "rollout_len": 6, "buffer_size": 120, "group_size": 2,
                                                "max_groups": 2, "seq_targets": st}), env)
                       for st in ("exact", "shifted"))
-    s = exact.init(jax.random.key(0))
+    s = jax.jit(exact.init)(jax.random.key(0))  # one program each, not hundreds of single operations
     buffer = s.buffer
-    rollout = jax.jit(exact._rollout)
+    rollout, add = jax.jit(exact._rollout), jax.jit(exact.buffer.add)
     for _ in range(4):  # 24 steps: episodes end at the last step of a sequence (12) or inside one (9)
         s, trans, _ = rollout(s)
-        buffer = exact.buffer.add(buffer, trans)
-    batch = exact.buffer.sample(buffer, jax.random.key(1)).experience
+        buffer = add(buffer, trans)
+    batch = jax.jit(exact.buffer.sample)(buffer, jax.random.key(1)).experience
     loss = lambda tr: jax.jit(lambda b: tr.loss(s.params, s.target, b, 0.99)[0])(batch)  # noqa: E731  (one program)
     cut = 1.0 - shifted_ok(batch.trans.first, batch.trans.terminated)
     if max_steps % 6 == 0:

@@ -246,9 +246,11 @@ def test_padding_with_inactive_slots_changes_nothing(goal_batch, algo, with_stat
     batch = goal_batch if with_state else goal_batch.replace(state=None, next_state=None)
     padded = _pad(batch, K, _goal(N).noop)
     small, big, (p, t), (pb, tb) = _pair(algo, with_state)
+    # one program each (op by op, the losses and their gradients take most of this test's time)
+    grad_small, grad_big = (jax.jit(jax.value_and_grad(m.loss, has_aux=True)) for m in (small, big))
     for gamma in (0.95, 1.0):
-        (l1, q1), g1 = jax.value_and_grad(small.loss, has_aux=True)(p, t, batch, gamma)
-        (l2, q2), g2 = jax.value_and_grad(big.loss, has_aux=True)(pb, tb, padded, gamma)
+        (l1, q1), g1 = grad_small(p, t, batch, gamma)
+        (l2, q2), g2 = grad_big(pb, tb, padded, gamma)
         assert float(l1) > 0
         np.testing.assert_allclose(l2, l1, rtol=1e-5)
         np.testing.assert_allclose(q2[:, :N], q1, rtol=1e-5, atol=1e-6)

@@ -726,7 +726,7 @@ def _compile_all(exp: Experiment, runs: list[Run], profile: Profile, episodes: i
                 r = runs[i]
                 try:
                     fn, keys[i] = train_program(r.trainer, r.seeds - r.base_seed, r.base_seed, progress,
-                                                profile.checkpoints if exp.checkpoints else 0)
+                                                profile.checkpoints)
                     futures[i] = compiler.submit(fn, keys[i])
                 except Exception as err:  # one broken learner must not stop the others
                     r.status = f"failed to trace: {type(err).__name__}: {err}"

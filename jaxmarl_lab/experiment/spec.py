@@ -256,6 +256,9 @@ class Experiment:
             bad = [t for t in p.tests if t not in tests] + [a for a in p.settings if a not in names]
             if bad:
                 raise ValueError(f"experiment {self.name!r}, profile {p.name!r}: unknown test(s)/algo(s) {bad}")
+            if p.checkpoints and self.checkpoints is None:
+                raise ValueError(f"experiment {self.name!r}, profile {p.name!r}: checkpoints={p.checkpoints} need "
+                                 f"the experiment's Checkpoints (what the snapshots play)")
         c = self.checkpoints
         if c is not None and (c.test not in tests or c.episodes < 1 or not c.sides
                               or any(len(p) != 2 or p[0] == p[1] for p in c.head_to_head)):

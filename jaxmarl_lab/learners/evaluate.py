@@ -120,5 +120,5 @@ def state_field(state: Any, name: str) -> Any:
 def episode_draws(env: Env, key: jax.Array, episodes: int, fields: tuple[str, ...]) -> dict[str, jax.Array]:
     """``{field: [episodes]}``: the world state fields (counts drawn per episode) of the episodes that
     :func:`greedy_returns` plays from ``key``: the same resets, ``env.reset`` of ``split(key, episodes)``."""
-    states, _ = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    states, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(key, episodes))  # one program, not op by op
     return {f: state_field(states, f) for f in fields}

@@ -104,7 +104,7 @@ def test_spec_actor_heads_follow_the_spec():
 def test_rollout_stores_the_unclipped_action_tree_and_masks_the_discrete_leaf():
     env = envs_jax.make("reach", n_agents=(1, 2), n_max=3)
     tr = make_train(PPOConfig(num_envs=8, rollout_len=6, total_steps=48, minibatches=2, log_std_init=0.5), env)
-    s = tr.init(jax.random.key(0))
+    s = jax.jit(tr.init)(jax.random.key(0))  # one program, not op by op
     _, batch, _ = jax.jit(tr._rollout)(s)
     move, stop = batch.action["move"], batch.action["stop"]
     assert move.shape == (6, 8, 3, 2) and move.dtype == jnp.float32

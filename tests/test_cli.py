@@ -158,7 +158,7 @@ def test_greedy_policy_of_a_recurrent_learner_carries_its_state():
     env = envs_jax.make("pursuit", **parse_overrides(GRU_WORLD))
     tr = make_train(learner_config("pursuit", "qmix", parse_overrides(GRU_TINY)), env)
     assert tr.info.recurrent
-    state = tr.init(jax.random.key(0))
+    state = jax.jit(tr.init)(jax.random.key(0))  # one program, not op by op
     policy, carry = greedy_policy(tr, state.params, env.n_max)
     assert carry[0].shape == (1, 3, 8) and bool(carry[1][0])  # zero GRU state, the first step
     ts = jax.tree.map(lambda x: x[0], state.ts)
@@ -173,7 +173,7 @@ def test_greedy_policy_of_a_recurrent_learner_carries_its_state():
 def test_greedy_policy_of_coma_is_the_policy_argmax_not_a_sample():
     env = envs_jax.make("goal", n_agents=(1, 2), n_max=2)
     tr = make_train(learner_config("goal", "coma", {"num_envs": 4}), env)
-    state = tr.init(jax.random.key(0))
+    state = jax.jit(tr.init)(jax.random.key(0))  # one program, not op by op
     policy, carry = greedy_policy(tr, state.params, env.n_max)
     ts = jax.tree.map(lambda x: x[0], state.ts)  # the GIF's one episode
     want = jnp.argmax(tr.policy(state.params, ts.obs, ts.action_mask), -1)

@@ -323,7 +323,7 @@ def test_the_recurrent_loss_replays_the_rollout():
     # re-unrolled from the stored hidden states, the networks give the rollout's own log-probabilities
     # and values (ratio 1 at the first epoch), also in a second rollout that starts mid-carry
     tr = make_train(_cue_config(recurrent="gru", rollout_len=5, norm_obs=True, norm_value=True), Cue())
-    s = tr.init(jax.random.key(0))
+    s = jax.jit(tr.init)(jax.random.key(0))  # one program, not op by op
     rollout = jax.jit(tr._rollout)
     for _ in range(2):
         s, batch, _ = rollout(s)

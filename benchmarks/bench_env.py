@@ -17,7 +17,8 @@ tiger-deer game at the same settings (``peers.magent2_tiger``), Cooperative Queu
 public), and the
 intersection (4 controlled vehicles in IDM traffic, 1 Hz decisions, a linear policy on the
 float views) against highway-env's multi-agent intersection at the same settings with random
-actions (``peers.highway_intersection``; ``--intersection-only`` runs just this part).
+actions (``peers.highway_intersection``; ``--intersection-only`` runs just this part, ``--worlds swarm`` just
+that world of the per-world part).
 
 Agent-steps count every body that acts (both teams), as MAgent2's figure does.
 Also measured: cost per agent-step at 40, 400 and 4000 agents at constant density,
@@ -32,6 +33,7 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -226,6 +228,44 @@ def _intersection(con: Console, batches: list[int], seconds: float) -> dict:
     return {"settings": INTERSECTION, "ours": runs, "best": top, "highway_env": hw, "ratio_highway_env": ratio}
 
 
+# the per-world part: each world against MAgent2's engine at the same settings where it has the game
+WORLD_PEERS = {"tiger": peers.magent2_tiger, "queue": None, "swarm": None}
+
+
+def _worlds(con: Console, names: list[str], batches: list[int], secs: float) -> dict:
+    """``{world: {"ours", "best", "magent2", "ratio_magent2"}}`` for each of ``names`` (keys of WORLD_PEERS)."""
+    worlds = {}
+    for world in names:
+        peer = WORLD_PEERS[world]
+        # the swarm at 1024+ envs (its issue's setting): its batches are the others' times four
+        runs, top = _sweep(con, [4 * b for b in batches] if world == "swarm" else batches, world)
+        w = worlds[world] = {"ours": runs, "best": top, "magent2": None, "ratio_magent2": None}
+        if peer is None:
+            w["magent2_note"] = NO_PEER[world]
+            con.print(f"  MAgent2 {world}: none ({NO_PEER[world]})")
+            continue
+        w["magent2"] = peer(seconds=secs)
+        w["ratio_magent2"] = top["agent_steps_per_s"] / w["magent2"]["agent_steps_per_s"]
+        con.print(f"  MAgent2 raw engine, {world}: {w['magent2']['agent_steps_per_s']:,.0f} agent-steps/s")
+    return worlds
+
+
+def _only_worlds(con: Console, names: list[str], batches: list[int], secs: float, machine: dict) -> dict:
+    """``--worlds``: those worlds measured, every other result kept from the last run (and said so)."""
+    previous = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    fresh = _worlds(con, names, batches, secs)
+    results = {"machine": machine, "worlds": {**previous.get("worlds", {}), **fresh}}
+    keep_skipped(results, RESULTS, {k: True for k in previous if k not in ("machine", "worlds",
+                                                                           "kept_from_previous_run")})
+    kept = previous.get("kept_from_previous_run", {})
+    for world in set(results["worlds"]) - set(fresh):  # measured in an earlier run
+        results.setdefault("kept_from_previous_run", {})[f"worlds.{world}"] = kept.get("worlds") or {
+            "machine": previous.get("machine")}
+    _write(results)
+    con.print(f"wrote {RESULTS}")
+    return results
+
+
 def _write(results: dict) -> None:
     write_json(RESULTS, results)
 
@@ -240,7 +280,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--intersection-batches", default="256,1024", help="batch sizes for the intersection")
     p.add_argument("--intersection-only", action="store_true",
                    help="only the intersection against highway-env; the other results are kept from the last run")
+    p.add_argument("--worlds", default=None, metavar="NAMES",
+                   help=f"only these of the per-world part ({','.join(WORLD_PEERS)}); the other results are kept "
+                        f"from the last run")
     args = p.parse_args(argv)
+    only = [w for w in (args.worlds or "").split(",") if w]
+    if set(only) - set(WORLD_PEERS):
+        p.error(f"--worlds: unknown {sorted(set(only) - set(WORLD_PEERS))}; choose from {', '.join(WORLD_PEERS)}")
     con = Console()
     batches = [int(b) for b in (args.batches or ("256" if args.quick else "256,512,1024,2048")).split(",")]
     secs = 2.0 if args.quick else args.seconds
@@ -249,6 +295,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     con.print(f"[bold]bench-env[/] on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
               f"jax {jax.__version__}, devices {jax.devices()}")
+    if only:
+        return _only_worlds(con, only, batches, secs, machine)
     crossing = _intersection(con, [int(b) for b in args.intersection_batches.split(",")], secs)
     if args.intersection_only:
         results = {"machine": machine, "intersection": crossing}
@@ -265,18 +313,7 @@ def main(argv: list[str] | None = None) -> dict:
     con.print(f"  MAgent2 raw engine: {mag['agent_steps_per_s']:,.0f} agent-steps/s")
     pz = peers.pettingzoo_sisl_pursuit(seconds=secs)
     con.print(f"  PettingZoo SISL {pz['version']}: {pz['agent_steps_per_s']:,.0f} agent-steps/s")
-    worlds = {}  # the other worlds, each against MAgent2's engine at the same settings where it has the game
-    for world, peer in (("tiger", peers.magent2_tiger), ("queue", None), ("swarm", None)):
-        # the swarm at 1024+ envs (its issue's setting): its batches are the others' times four
-        runs, top = _sweep(con, [4 * b for b in batches] if world == "swarm" else batches, world)
-        w = worlds[world] = {"ours": runs, "best": top, "magent2": None, "ratio_magent2": None}
-        if peer is None:
-            w["magent2_note"] = NO_PEER[world]
-            con.print(f"  MAgent2 {world}: none ({NO_PEER[world]})")
-            continue
-        w["magent2"] = peer(seconds=secs)
-        w["ratio_magent2"] = top["agent_steps_per_s"] / w["magent2"]["agent_steps_per_s"]
-        con.print(f"  MAgent2 raw engine, {world}: {w['magent2']['agent_steps_per_s']:,.0f} agent-steps/s")
+    worlds = _worlds(con, list(WORLD_PEERS), batches, secs)
 
     scaling = []
     if not args.quick:

@@ -350,6 +350,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--skip-poca", action="store_true", help="part a without MA-POCA on the swarm")
     common.add_part_args(p)
     args, _ = p.parse_known_args(argv)  # make bench-train passes bench_train's BENCH_ARGS to both modules
+    # a part not run this time keeps its last results (--torsos "" --skip-b: MA-POCA alone)
+    args.skip_more = {"pursuit": args.skip_a or not args.torsos.strip(","), "swarm": args.skip_a or args.skip_poca}
     note = common.memory_note("torso", "timed chunk")
     return common.bench_main(args, time_part_a, "bench-train (PPO)", note, RESULTS, _parts)
 

@@ -73,7 +73,7 @@ def setting_learner(algo: str, setting: str) -> dict:
 
 
 FULL = dict(total_steps=2_500_000)
-FAST = dict(total_steps=300_000)
+FAST = dict(total_steps=150_000)
 SMOKE = dict(total_steps=512, num_envs=4, rollout_len=16, minibatches=2, epochs=1, hidden=16, embed=8, heads=2,
              bc_epochs=1, bc_minibatches=1, bc_batch=8)
 
@@ -101,9 +101,9 @@ EXPERIMENT = Experiment(
         "full": Profile(name="full", seeds=4, settings={"poca": SETTINGS}, eval_episodes=200, budget_s=3600,
                         tests=("charge", "random"), gif_steps=600, world=WORLD, learner={"poca": FULL},
                         checkpoints=10),
-        "fast": Profile(name="fast", seeds=2, settings={"poca": SETTINGS}, eval_episodes=64, budget_s=300,
-                        tests=("charge",), gif_steps=300, world=WORLD, learner={"poca": FAST}, checkpoints=4,
-                        note="300K env-steps per seed: the start of the curves, not the paper's budget"),
+        "fast": Profile(name="fast", seeds=2, settings={"poca": SETTINGS}, eval_episodes=32, budget_s=300,
+                        tests=("charge",), gif_steps=300, world=WORLD, learner={"poca": FAST}, checkpoints=3,
+                        note="150K env-steps per seed: the start of the curves, not the paper's budget"),
         "smoke": Profile(name="smoke", seeds=2, settings={"poca": SETTINGS}, eval_episodes=2, budget_s=60,
                          tests=("charge",), gif_steps=10, world=dict(WORLD, max_steps=20), fast_compile=True,
                          checkpoints=2, learner={"poca": SMOKE},

@@ -67,6 +67,8 @@ def test_smoke_profile_runs_end_to_end(name, tmp_path):
         ref = [r for r in got if r["opponent"] == exp.checkpoints.test]
         assert len(ref) == len(trained) * smoke.seeds_of(algo) * smoke.checkpoints
         assert all(math.isfinite(float(r["value"])) for r in got) and "Through training" in table
+        # each snapshot plays the Checkpoints' episodes, at most the profile's test episodes
+        assert {int(r["episodes"]) for r in got} == {min(exp.checkpoints.episodes, smoke.eval_episodes)}
         assert (tmp_path / "checkpoints.png").stat().st_size > 0
         for first, second in (p for p in exp.checkpoints.head_to_head if set(p) <= trained):  # every side played
             pairs = [r for r in got if r["opponent"] == f"{second} (head to head)" and r["train"] == first]

@@ -101,14 +101,14 @@ def evaluate_checkpoints(exp: Experiment, runs: list[Run], profile: Profile, sto
         except (OSError, ValueError) as err:
             console.print(f"[yellow]{r.label}: no snapshots to evaluate ({type(err).__name__}: {err})[/]")
     rows: list[dict] = []
-    seed = exp.test(spec.test).seed
+    seed, episodes = exp.test(spec.test).seed, min(spec.episodes, profile.eval_episodes)
     for name, tree in snaps.items():
         r = done[name]
         flat = _flat(tree, r.seeds)
         with console.status(f"evaluating {r.label}'s snapshots on test {spec.test} ..."):
-            out, _ = evaluate(r.trainer, flat, world_of(r, spec.test, {}), spec.episodes, seed, profile.fast_compile,
+            out, _ = evaluate(r.trainer, flat, world_of(r, spec.test, {}), episodes, seed, profile.fast_compile,
                               per_episode=True)
-        rows += _rows(r, _values(exp, out), r.seeds, spec.test, -1, spec.episodes)
+        rows += _rows(r, _values(exp, out), r.seeds, spec.test, -1, episodes)
     for pair in (p for p in spec.head_to_head if all(t in snaps for t in p)):
         a, b = (done[t] for t in pair)
         seeds = min(a.seeds, b.seeds)
@@ -116,8 +116,8 @@ def evaluate_checkpoints(exp: Experiment, runs: list[Run], profile: Profile, sto
         for side, overrides in enumerate(spec.sides):
             with console.status(f"{a.label} against {b.label} through training, side {side} ..."):
                 out = play_matches(a.trainer, b.trainer, world_of(a, spec.test, dict(overrides)), pa, pb,
-                                   spec.episodes, seed + 1 + side, profile.fast_compile)
-            rows += _rows(a, _values(exp, out), seeds, f"{b.train} (head to head)", side, spec.episodes)
+                                   episodes, seed + 1 + side, profile.fast_compile)
+            rows += _rows(a, _values(exp, out), seeds, f"{b.train} (head to head)", side, episodes)
     return rows
 
 
@@ -153,7 +153,7 @@ def checkpoint_markdown(exp: Experiment, rows: list[dict], profile: Profile) -> 
     series = _series(rows)
     spec = exp.checkpoints
     out = [f"\n## Through training: {_label(exp)} of greedy snapshots\n",
-           f"{profile.checkpoints} snapshots per seed, evenly through training; each plays {spec.episodes} "
+           f"{profile.checkpoints} snapshots per seed, evenly through training; each plays {int(rows[0]['episodes'])} "
            f"episodes against each opponent (head to head: the first setting's snapshot against the second's of "
            f"the same seed and checkpoint, greedy both, {len(spec.sides)} side(s) averaged).\n"]
     fields = {"value": exp.table.metric, **{m: m for m in spec.metrics}}

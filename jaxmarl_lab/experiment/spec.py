@@ -130,7 +130,7 @@ class Checkpoints:
     test: str
     head_to_head: tuple[tuple[str, str], ...] = ()
     sides: tuple[Mapping[str, Any], ...] = ({},)
-    episodes: int = 32  # test episodes per snapshot (and per side of a head-to-head match)
+    episodes: int = 32  # test episodes per snapshot and per side of a match (at most the profile's eval_episodes)
     metrics: tuple[str, ...] = ()  # world metrics recorded beside the table's (e.g. "loss", "tie")
 
 

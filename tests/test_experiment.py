@@ -370,35 +370,36 @@ def test_other_test_episodes_evaluate_the_saved_runs_again_without_training(smok
 def test_more_seeds_train_only_the_missing_ones(smoke, tmp_path, monkeypatch):
     out, _ = smoke
     algo = CHEAP[-1]  # COMA's training program compiles fastest
+    more = SEEDS + 2  # SEEDS more seeds: the fixture's training program (in the compilation cache) with other keys
     name = NAMES[ALGOS.index(algo)]
     d = tmp_path / "more"
     _copy_runs(out, d, [name])
     calls = []
     real = engine.train_program
     monkeypatch.setattr(engine, "train_program", lambda *a: calls.append(a[1:3]) or real(*a))
-    summary, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{SEEDS + 1}", "--no-gif")
-    assert calls == [(1, SEEDS)] and f"1 more seed(s), {SEEDS}-{SEEDS}" in text  # seed SEEDS only
+    summary, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{more}", "--no-gif")
+    assert calls == [(SEEDS, SEEDS)] and f"{SEEDS} more seed(s), {SEEDS}-{more - 1}" in text  # the new seeds only
     meta = json.loads((d / "runs" / name / "run.json").read_text())
     old = json.loads((out / "runs" / name / "run.json").read_text())
-    assert meta["config"]["seeds"] == SEEDS + 1 and meta["timing"]["extended"]["from_seeds"] == SEEDS
+    assert meta["config"]["seeds"] == more and meta["timing"]["extended"]["from_seeds"] == SEEDS
     assert meta["timing"]["train_s"] > old["timing"]["train_s"]
     r = engine.plan_runs(EXP, [algo], SMOKE, None, {algo: {}})[0]
-    new = jax.tree.leaves(store.load_params(r, d / "runs" / name, SEEDS + 1))
+    new = jax.tree.leaves(store.load_params(r, d / "runs" / name, more))
     saved = jax.tree.leaves(store.load_params(r, out / "runs" / name, SEEDS))
-    assert all(a.shape[0] == SEEDS + 1 and np.array_equal(a[:SEEDS], b) for a, b in zip(new, saved, strict=True))
-    alone, _, _ = programs.train_seeds(r.trainer, 1, fast_compile=True, base_seed=SEEDS)  # seed SEEDS on its own
+    assert all(a.shape[0] == more and np.array_equal(a[:SEEDS], b) for a, b in zip(new, saved, strict=True))
+    alone, _, _ = programs.train_seeds(r.trainer, SEEDS, fast_compile=True, base_seed=SEEDS)  # the new seeds alone
     for a, x in zip(new, jax.tree.leaves(alone), strict=True):
         np.testing.assert_allclose(a[SEEDS:], np.asarray(x), rtol=1e-5, atol=1e-6)
     with np.load(d / "runs" / name / "metrics.npz") as m:
-        assert m["return"].shape[0] == SEEDS + 1
+        assert m["return"].shape[0] == more
     # every seed evaluated again on the same episodes: the saved seeds score what they scored
     key = lambda x: (x["test"], int(x["seed"]))  # noqa: E731
     now = {key(x): x["return"] for x in meta["results"]}
-    assert sorted({s for _, s in now}) == list(range(SEEDS + 1))
+    assert sorted({s for _, s in now}) == list(range(more))
     assert {k: v for k, v in now.items() if k[1] < SEEDS} == pytest.approx({key(x): x["return"]
                                                                              for x in old["results"]}, abs=1e-4)
     monkeypatch.setattr(engine, "train_program", _no_training)  # the same command again trains nothing
-    again, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{SEEDS + 1}", "--no-gif")
+    again, text = _run(d, "--algos", algo, "--seeds", f"{algo}:{more}", "--no-gif")
     assert again["reused"] == [name] and again["table"] == summary["table"]
     with pytest.raises(ValueError, match="seeds"):  # fewer seeds than saved: an error, as any other difference
         _run(d, "--algos", algo, "--seeds", str(SEEDS), "--no-gif")

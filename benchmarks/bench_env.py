@@ -258,9 +258,9 @@ def _only_worlds(con: Console, names: list[str], batches: list[int], secs: float
     keep_skipped(results, RESULTS, {k: True for k in previous if k not in ("machine", "worlds",
                                                                            "kept_from_previous_run")})
     kept = previous.get("kept_from_previous_run", {})
-    for world in set(results["worlds"]) - set(fresh):  # measured in an earlier run
-        results.setdefault("kept_from_previous_run", {})[f"worlds.{world}"] = kept.get("worlds") or {
-            "machine": previous.get("machine")}
+    for world in set(results["worlds"]) - set(fresh):  # measured in an earlier run: where that run said
+        results.setdefault("kept_from_previous_run", {})[f"worlds.{world}"] = (
+            kept.get(f"worlds.{world}") or kept.get("worlds") or {"machine": previous.get("machine")})
     _write(results)
     con.print(f"wrote {RESULTS}")
     return results

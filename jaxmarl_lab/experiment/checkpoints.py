@@ -64,11 +64,15 @@ def play_matches(trainer: Any, rival: Any, env: Any, params: Any, rival_params: 
     return jax.tree.map(np.asarray, jax.block_until_ready(out))
 
 
+def _fields(exp: Experiment) -> dict[str, str]:
+    """A row's value columns and the evaluation output each reads: ``value``, the table's metric (or the return),
+    and every metric of the experiment's :attr:`Checkpoints.metrics`."""
+    return {"value": exp.table.metric, **{m: m for m in exp.checkpoints.metrics}}
+
+
 def _values(exp: Experiment, out: dict) -> dict[str, np.ndarray]:
-    """Per model, the means over its episodes: ``value``, the table's metric (or the return), and every metric of
-    the experiment's :attr:`Checkpoints.metrics`."""
-    names = {"value": exp.table.metric, **{m: m for m in exp.checkpoints.metrics}}
-    return {k: np.asarray(out[m]).mean(-1) for k, m in names.items()}
+    """Per model, the means over its episodes of every column of :func:`_fields`."""
+    return {k: np.asarray(out[m]).mean(-1) for k, m in _fields(exp).items()}
 
 
 def _flat(tree: Any, seeds: int) -> Any:
@@ -156,7 +160,7 @@ def checkpoint_markdown(exp: Experiment, rows: list[dict], profile: Profile) -> 
            f"{profile.checkpoints} snapshots per seed, evenly through training; each plays {int(rows[0]['episodes'])} "
            f"episodes against each opponent (head to head: the first setting's snapshot against the second's of "
            f"the same seed and checkpoint, greedy both, {len(spec.sides)} side(s) averaged).\n"]
-    fields = {"value": exp.table.metric, **{m: m for m in spec.metrics}}
+    fields = _fields(exp)
     columns = {f: _series(rows, f) for f in fields}
     for opponent in dict.fromkeys(k[0] for k in series):
         keys = [k for k in series if k[0] == opponent]

@@ -24,13 +24,13 @@ import os
 #   speed: XLA's fast-compile preset, LLVM at -O0 without its expensive passes, XLA's older loop emitters, one
 #   LLVM module per program (not split for parallel codegen) and the plain scheduler (the timings: README).
 #   They are the same programs (the learning tests assert the same optima); only the machine code is slower.
-_FLAGS = ("--xla_cpu_multi_thread_eigen=false", "--xla_cpu_opt_preset=FAST_COMPILE",
-          "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
-          "--xla_cpu_use_fusion_emitters=false", "--xla_cpu_parallel_codegen_split_count=1",
-          "--xla_cpu_enable_concurrency_optimized_scheduler=false")
 os.environ["XLA_FLAGS"] = " ".join(
     [os.environ.get("XLA_FLAGS", "")]
-    + [flag for flag in _FLAGS if flag.partition("=")[0] not in os.environ.get("XLA_FLAGS", "")]).strip()
+    + [flag for flag in ("--xla_cpu_multi_thread_eigen=false", "--xla_cpu_opt_preset=FAST_COMPILE",
+                         "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+                         "--xla_cpu_use_fusion_emitters=false", "--xla_cpu_parallel_codegen_split_count=1",
+                         "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+       if flag.partition("=")[0] not in os.environ.get("XLA_FLAGS", "")]).strip()
 
 from pathlib import Path
 

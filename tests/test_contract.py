@@ -58,23 +58,25 @@ def zero_actions(env):
 
 @pytest.fixture(scope="module", params=[*envs_jax.list_envs(), *VARIANTS])
 def world(request, sample_actions):
+    """The world's jitted programs. Each step function compiles once, whatever the actions: the ``act_*``
+    steps (random valid actions from a mask) call the sampler's program and then the step's."""
     env = build(request.param)
-    sample_actions = spec_sampler(env, sample_actions)
+    sample = jax.jit(spec_sampler(env, sample_actions))
 
-    def act_step(env_step):
+    def act(step):
         def f(key, state, mask):
             k_act, k_step = jax.random.split(key)
-            return env_step(k_step, state, sample_actions(k_act, mask))
-        return jax.jit(f)
+            return step(k_step, state, sample(k_act, mask))
+        return f
 
     auto = AutoReset(env, final=True)
     stats = EpisodeStats(AutoReset(env))
+    step, auto_step, stats_step = (jax.jit(w.step) for w in (env, auto, stats))
     return SimpleNamespace(
-        name=VARIANTS.get(request.param, (request.param,))[0], env=env, sample=sample_actions,
-        reset=jax.jit(env.reset), step=jax.jit(env.step),
-        act_step=act_step(env.step), vreset=jax.jit(jax.vmap(env.reset)),
-        vstep=jax.jit(jax.vmap(env.step)), auto=auto, auto_step=act_step(auto.step),
-        stats=stats, stats_reset=jax.jit(stats.reset), stats_step=act_step(stats.step),
+        name=VARIANTS.get(request.param, (request.param,))[0], env=env, sample=sample,
+        reset=jax.jit(env.reset), step=step, act_step=act(step), vreset=jax.jit(jax.vmap(env.reset)),
+        auto_step=auto_step, auto_vstep=jax.jit(jax.vmap(auto.step)), auto_act=act(auto_step),
+        stats=stats, stats_reset=jax.jit(stats.reset), stats_step=act(stats_step),
     )
 
 
@@ -145,27 +147,31 @@ def test_shapes_and_dtypes(world):
     assert spec(env.info_spec()) == spec(ts2.info)
 
 
+def _row(tree, i: int):
+    """Row ``i`` of a batched pytree, as numpy (indexing on the host compiles nothing)."""
+    return jax.tree.map(lambda x: np.asarray(x)[i], tree)
+
+
 def test_vmap_matches_single(world, tree_equal):
-    sample_actions = world.sample
+    """vmap(reset) and vmap(step) give each env's own reset and step (the step is AutoReset's: the world's
+    step, and a reset wherever an episode ended)."""
     keys = jax.random.split(jax.random.PRNGKey(1), BATCH)
     states, ts = world.vreset(keys)
     assert ts.obs.shape == (BATCH, world.env.n_max, *world.env.obs_shape)
-    acts = jax.vmap(sample_actions)(jax.random.split(jax.random.PRNGKey(2), BATCH), ts.action_mask)
+    acts = jax.vmap(world.sample)(jax.random.split(jax.random.PRNGKey(2), BATCH), ts.action_mask)
     skeys = jax.random.split(jax.random.PRNGKey(3), BATCH)
-    states2, ts2 = world.vstep(skeys, states, acts)
-    check_timestep(world.env, jax.tree.map(lambda x: x[0], ts2))
+    states2, ts2 = world.auto_vstep(skeys, states, acts)
+    check_timestep(world.env, _row(ts2, 0))
     for i in range(3):
         s1, t1 = world.reset(keys[i])
-        assert tree_equal((s1, t1), jax.tree.map(lambda x, i=i: x[i], (states, ts)))
-        s2, t2 = world.step(skeys[i], s1, jax.tree.map(lambda a, i=i: a[i], acts))
-        assert tree_equal((s2, t2), jax.tree.map(lambda x, i=i: x[i], (states2, ts2)))
+        assert tree_equal((s1, t1), _row((states, ts), i))
+        s2, t2 = world.auto_step(skeys[i], s1, _row(acts, i))
+        assert tree_equal((s2, t2), _row((states2, ts2), i))
 
 
 def test_autoreset_vmap_matches_single(world, tree_equal):
     """Under vmap, AutoReset.step resets exactly the episodes of the batch that ended."""
-    env, auto, sample_actions = world.env, world.auto, world.sample
-    step1 = jax.jit(auto.step)
-    vstep = jax.jit(jax.vmap(auto.step))
+    env, step1, vstep, sample_actions = world.env, world.auto_step, world.auto_vstep, world.sample
     keys = jax.random.split(jax.random.PRNGKey(11), 4)
     # stagger the episodes: env i has already done i steps, so they end at different batch steps
     singles = []
@@ -181,9 +187,9 @@ def test_autoreset_vmap_matches_single(world, tree_equal):
         acts = jax.vmap(sample_actions)(jax.random.split(jax.random.PRNGKey(200 + k), 4), masks)
         skeys = jax.random.split(jax.random.PRNGKey(300 + k), 4)
         states, ts = vstep(skeys, states, acts)
-        singles = [step1(skeys[i], singles[i][0], jax.tree.map(lambda a, i=i: a[i], acts)) for i in range(4)]
+        singles = [step1(skeys[i], singles[i][0], _row(acts, i)) for i in range(4)]
         for i in range(4):
-            assert tree_equal(singles[i], jax.tree.map(lambda x, i=i: x[i], (states, ts))), (k, i)
+            assert tree_equal(singles[i], _row((states, ts), i)), (k, i)
         dones.append(np.asarray(ts.done).tolist())
     if not world.env.ends_early:
         assert dones == [[k + i + 1 == MAX_STEPS for i in range(4)] for k in range(MAX_STEPS + 1)]
@@ -288,7 +294,7 @@ def test_truncation_and_termination(world):
 
 
 def test_autoreset_restarts_every_max_steps(world):
-    steps = rollout(world.reset, world.auto_step, jax.random.PRNGKey(41), 3 * MAX_STEPS + 1)[1:]
+    steps = rollout(world.reset, world.auto_act, jax.random.PRNGKey(41), 3 * MAX_STEPS + 1)[1:]
     done = [bool(ts.done) for _, ts in steps]
     if not world.env.ends_early:
         assert done == [(k + 1) % MAX_STEPS == 0 for k in range(len(steps))]
@@ -306,7 +312,7 @@ def test_autoreset_restarts_every_max_steps(world):
 
 
 def test_autoreset_draws_a_new_episode(world):
-    steps = rollout(world.reset, world.auto_step, jax.random.PRNGKey(43), 2 * MAX_STEPS)
+    steps = rollout(world.reset, world.auto_act, jax.random.PRNGKey(43), 2 * MAX_STEPS)
     starts = [np.asarray(ts.obs) for _, ts in steps[1:] if bool(ts.done)]
     assert starts
     if not world.env.random_start:

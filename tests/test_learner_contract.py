@@ -1,7 +1,7 @@
 """The learner contract, for every registered algorithm (``jaxmarl_lab.learners.algorithms()``) on a tiny world
 whose action spec it declares it accepts: it is a :class:`~jaxmarl_lab.learners.protocol.Trainer`; training
 gives finite metrics; swept hyperparameters it does not trace are refused; greedy evaluation gives finite
-returns; checkpoints round-trip; ``vmap(train)`` over seeds is the single-seed runs; inactive slots'
+returns; checkpoints round-trip; ``vmap(train)`` over seeds is the single-seed runs and calls no LAPACK; inactive slots'
 observations and actions change nothing; ``info.slot_dependent`` is what the parameter shapes say; greedy
 acting is deterministic and keeps the carry's structure.
 
@@ -144,8 +144,14 @@ def test_checkpoints_round_trip(learner, tmp_path):
 
 
 def test_vmap_over_seeds_is_the_single_seed_runs(learner):
+    """``vmap(train)`` gives the single-seed runs, and its program calls no LAPACK: a batched LAPACK custom call
+    (flax's QR-based orthogonal initialiser under ``vmap`` over seeds) can deadlock XLA:CPU's thread pool
+    (:mod:`jaxmarl_lab.networks.init`). tests/test_no_lapack.py checks the recurrent variants."""
     keys = learner["keys"]
-    states, metrics = _compile(jax.vmap(learner["trainer"].train), keys)(keys)
+    lowered = jax.jit(jax.vmap(learner["trainer"].train)).lower(keys)
+    text = lowered.as_text().lower()
+    assert "lapack" not in text and "geqrf" not in text
+    states, metrics = lowered.compile()(keys)
     for i, (state, m) in enumerate(learner["runs"]):
         _close(jax.tree.map(lambda x, i=i: x[i], metrics), m)
         _close(jax.tree.map(lambda x, i=i: x[i], states.params), state.params)

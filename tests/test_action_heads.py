@@ -134,8 +134,8 @@ def reach_runs():
             key, episodes = jax.random.key(7), 256
             got = jax.jit(jax.vmap(lambda p: tr.greedy_returns(p, key, episodes)))(state.params)
             # the same episodes as greedy_returns draws: its first resets
-            starts, _ = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, episodes))
-            best = np.asarray(jax.vmap(env.optimal_return)(starts.inner)).mean()  # per-agent means, averaged
+            starts, _ = jax.jit(jax.vmap(EpisodeStats(AutoReset(env)).reset))(jax.random.split(key, episodes))
+            best = np.asarray(jax.jit(jax.vmap(env.optimal_return))(starts.inner)).mean()  # per-agent means, averaged
             cache[k] = (np.asarray(got).mean(1), float(best), np.asarray(metrics["return"])[:, 0])
         return cache[k]
 

@@ -109,7 +109,7 @@ def test_split_time_limit_off():
 def test_auto_reset(spread):
     env = EpisodeStats(AutoReset(spread, final=True))
     keys = jax.random.split(jax.random.key(3), 2)
-    state, ts = jax.vmap(env.reset)(keys)
+    state, ts = jax.jit(jax.vmap(env.reset))(keys)
     step = jax.jit(jax.vmap(env.step))
     for t in range(2 * (spread.jaxmarl_max_steps + 1)):
         state, ts = step(jax.random.split(jax.random.fold_in(keys[0], t), 2), state, jnp.zeros((2, 3), jnp.int32))

@@ -131,8 +131,8 @@ def test_the_shortest_walk_earns_the_optimum(transition, make_bodies):
 
 def test_n_sources_can_be_set_and_bad_layouts_are_refused():
     env = make("find_water", n_sources=2)
-    states = jax.vmap(env.init_state)(jax.random.split(jax.random.PRNGKey(0), 50))
-    water = jax.vmap(lambda k: env.grid.kind_cells(k, "water"))(states.bodies.kinds)
+    states = jax.jit(jax.vmap(env.init_state))(jax.random.split(jax.random.PRNGKey(0), 50))
+    water = jax.jit(jax.vmap(lambda k: env.grid.kind_cells(k, "water")))(states.bodies.kinds)
     assert (np.asarray(water).sum((1, 2)) == 2).all() and (np.asarray(states.n_sources) == 2).all()
     with pytest.raises(ValueError, match="leave no obstacle area"):
         make("find_water", start_rows=5, water_rows=4)
@@ -160,7 +160,7 @@ def test_episode_draws_are_the_counts_of_the_evaluated_episodes():
     env = make("find_water")
     key = jax.random.key(5)
     draws = episode_draws(env, key, 64, ("n_agents", "n_obstacles"))
-    states, ts = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, 64))
+    states, ts = jax.jit(jax.vmap(EpisodeStats(AutoReset(env)).reset))(jax.random.split(key, 64))
     assert np.asarray(draws["n_agents"]).tolist() == np.asarray(ts.active.sum(1)).tolist()
     assert np.asarray(draws["n_obstacles"]).tolist() == np.asarray(states.inner.n_obstacles).tolist()
     assert len(set(np.asarray(draws["n_obstacles"]).tolist())) > 5

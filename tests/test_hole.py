@@ -136,7 +136,7 @@ def test_the_view_is_the_board_masked_to_the_square_of_radius_v(env, make_bodies
 
 def test_drawn_episodes_put_nobody_on_a_ball_or_the_hole():
     env = make("hole", n_agents=(2, 6), n_balls=(5, 10))
-    states = jax.vmap(env.init_state)(jax.random.split(jax.random.PRNGKey(1), 64))
+    states = jax.jit(jax.vmap(env.init_state))(jax.random.split(jax.random.PRNGKey(1), 64))
     g = env.grid
     balls = np.asarray(jax.vmap(lambda k: g.kind_cells(k, "ball"))(states.bodies.kinds))
     n_balls = np.asarray(states.n_balls)

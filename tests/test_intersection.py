@@ -269,7 +269,7 @@ def test_destinations_follow_highway_envs_routes():
     st = envs_jax.make("intersection", destination="left").init_state(jax.random.PRNGKey(0))
     assert np.asarray(st.route).tolist() == [route(i, LEFT) for i in range(4)]
     e = envs_jax.make("intersection", destination="random")
-    routes = np.asarray(jax.vmap(e.init_state)(jax.random.split(jax.random.PRNGKey(0), 64)).route)
+    routes = np.asarray(jax.jit(jax.vmap(e.init_state))(jax.random.split(jax.random.PRNGKey(0), 64)).route)
     allowed = [[ROUTE_BY_GOAL[i, g].tolist() for g in (1, 2, 3)] for i in range(4)]
     assert all(routes[b, i].tolist() in allowed[i] for b in range(64) for i in range(4))
     assert len({routes[b, 0].tobytes() for b in range(64)}) == 3  # o1, o2, o3: left, straight, right
@@ -352,7 +352,7 @@ def test_pictures_draw_the_road_and_the_cars():
     s, _ = stats.reset(jax.random.PRNGKey(0))
     assert frame(stats, s).shape == img.shape  # wrapped worlds and their states too
     with pytest.raises(ValueError, match="batched"):
-        e.draw(jax.vmap(e.init_state)(jax.random.split(jax.random.PRNGKey(0), 2)))
+        e.draw(jax.jit(jax.vmap(e.init_state))(jax.random.split(jax.random.PRNGKey(0), 2)))
 
 
 @pytest.mark.parametrize("bad", [dict(destination="o4"), dict(policy_frequency=4), dict(order="random"),

@@ -133,8 +133,8 @@ def test_learns_the_goal_optimum():
     state, _ = jax.jit(tr.train)(jax.random.key(0))
     key = jax.random.key(5)
     got = tr.greedy_returns(state.params, key, 128)
-    start = jax.vmap(env.init_state)(jax.random.split(key, 128))
-    best = jax.vmap(env.optimal_return)(start)
+    start = jax.jit(jax.vmap(env.init_state))(jax.random.split(key, 128))
+    best = jax.jit(jax.vmap(env.optimal_return))(start)
     assert float(got.mean()) == pytest.approx(float(best.mean()), abs=0.02)
 
 

@@ -119,7 +119,7 @@ def test_inactive_slots_are_blank_and_ignore_actions(env, step):
 
 
 def test_reset_draws_starts_and_targets_in_the_square(env):
-    st, ts = jax.vmap(env.reset)(jax.random.split(jax.random.key(2), 256))
+    st, ts = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(2), 256))
     act = np.asarray(st.active)
     counts = act.sum(1)
     assert set(counts.tolist()) == {1, 2, 3}
@@ -155,8 +155,8 @@ def test_metadata(env):
 
 def test_greedy_policy_earns_the_optimal_return_and_nothing_beats_it(env):
     """From 64 random starts: the straight-to-target policy earns optimal_return; noisy ones earn less."""
-    starts, _ = jax.vmap(env.reset)(jax.random.split(jax.random.key(3), 64))
-    best = np.asarray(jax.vmap(env.optimal_return)(starts))  # [64], the mean over each episode's agents
+    starts, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 64))
+    best = np.asarray(jax.jit(jax.vmap(env.optimal_return))(starts))  # [64], the mean over each episode's agents
 
     def episode(st, key, noise):
         def body(carry, k):

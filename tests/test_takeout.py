@@ -193,7 +193,7 @@ def test_bumping_the_border_costs_and_a_full_cell_refuses(env, transition):
 def test_random_episodes_count_every_order(env):
     n = 8
     keys = jax.random.split(jax.random.PRNGKey(5), n)
-    state = jax.vmap(env.init_state)(keys)
+    state = jax.jit(jax.vmap(env.init_state))(keys)
     totals = {k: np.zeros(n) for k in ("ordered", "delivered", "completion", "picked")}
 
     @jax.jit

@@ -356,8 +356,8 @@ SIGNAL = dict(num_envs=32, rollout_len=1, total_steps=12_000, buffer_size=4_000,
 def test_udan_learns_to_communicate_where_independent_dqn_cannot():
     env = envs_jax.make("signal")
     key, episodes = jax.random.key(3), 512
-    starts, _ = jax.vmap(EpisodeStats(AutoReset(env)).reset)(jax.random.split(key, episodes))
-    independent = float(jax.vmap(env.independent_return)(starts.inner).mean())  # ~0.68 for 2-4 agents
+    starts, _ = jax.jit(jax.vmap(EpisodeStats(AutoReset(env)).reset))(jax.random.split(key, episodes))
+    independent = float(jax.jit(jax.vmap(env.independent_return))(starts.inner).mean())  # ~0.68 for 2-4 agents
     got, state_udan = {}, None
     for cfg in (UDANConfig(**SIGNAL, code=8, max_groups=2), ValueConfig(algo="dqn", **SIGNAL)):
         tr = make_train(cfg, env)

@@ -117,9 +117,9 @@ def test_goal_single_agent_dqn_walks_straight_to_the_goal():
     state, _ = jax.jit(tr.train)(jax.random.key(0))
     key, episodes = jax.random.key(7), 256
     got = np.asarray(jax.jit(lambda p, k: tr.greedy_returns(p, k, episodes))(state.params, key))
-    starts = jax.vmap(env.init_state)(jax.random.split(key, episodes))
+    starts = jax.jit(jax.vmap(env.init_state))(jax.random.split(key, episodes))
     assert (np.asarray(starts.n_agents) == 1).all()
-    best = np.asarray(jax.vmap(env.optimal_return)(starts))  # the per-agent mean (one agent)
+    best = np.asarray(jax.jit(jax.vmap(env.optimal_return))(starts))  # the per-agent mean (one agent)
     assert best.min() > 0.5 and len(np.unique(best)) > 3  # varied starts, all reachable in time
     hit = np.isclose(got, best, atol=1e-5)
     assert hit.mean() >= 0.95, f"greedy == optimal on only {hit.mean():.1%} of episodes"

@@ -92,7 +92,7 @@ def copy_state(env: Intersection, hw) -> tuple[object, list]:
         delta[i], yielding[i] = getattr(v, "DELTA", 4.0), getattr(v, "is_yielding", False)
         born[i] = hw.road.vehicles.index(v)
         assert lane_id(v.target_lane_index) == route[i, seg[i]]
-    st = env.init_state(jax.random.PRNGKey(0))
+    st = jax.jit(env.init_state)(jax.random.PRNGKey(0))  # one program, not op by op
     f = jnp.asarray
     st = st.replace(pos=f(pos, st.pos.dtype), heading=f(heading, st.pos.dtype), speed=f(speed, st.pos.dtype),
                     target_speed=f(target, st.pos.dtype), route=f(route), seg=f(seg), present=f(present),
@@ -113,26 +113,27 @@ def compare(env: Intersection, hw, seed: int, policy) -> dict:
     def observations(o):
         return np.stack(o) if isinstance(o, tuple) else np.asarray(o)[None]
 
-    worst["obs"] = float(np.abs(np.asarray(env.observe(st).obs[:agents]) - observations(obs_hw)).max())
+    worst["obs"] = float(np.abs(np.asarray(jax.jit(env.observe)(st).obs[:agents]) - observations(obs_hw)).max())
     for k in range(env.max_steps):
         a = policy(k)[:agents]
         obs_hw, _, terminated, truncated, info = hw.step(tuple(a) if agents > 1 else a[0])
         rewards_hw = info["agents_rewards"]
         acting = np.asarray(st.present)
         st, ts = step(jax.random.PRNGKey(k), st, jnp.asarray(a + [1] * (env.n_max - agents), jnp.int32))
+        now, out = jax.device_get((st, ts))  # read on the host: indexing device arrays compiles a program each
         for i, v in enumerate(slots):
             if v is None or not acting[i]:
                 continue
-            worst["pos"] = max(worst["pos"], float(np.abs(np.asarray(st.pos[i]) - v.position).max()))
-            worst["heading"] = max(worst["heading"], abs(float(st.heading[i]) - v.heading))
-            worst["speed"] = max(worst["speed"], abs(float(st.speed[i]) - v.speed))
+            worst["pos"] = max(worst["pos"], float(np.abs(now.pos[i] - v.position).max()))
+            worst["heading"] = max(worst["heading"], abs(float(now.heading[i]) - v.heading))
+            worst["speed"] = max(worst["speed"], abs(float(now.speed[i]) - v.speed))
             if i < agents:
-                worst["reward"] = max(worst["reward"], abs(float(ts.reward[i]) - rewards_hw[i]))
-                left = not bool(st.present[i])
+                worst["reward"] = max(worst["reward"], abs(float(out.reward[i]) - rewards_hw[i]))
+                left = not bool(now.present[i])
                 assert left == (v.crashed or hw.has_arrived(v)), (k, i)
-        if np.asarray(st.present[:agents]).all():
-            worst["obs"] = max(worst["obs"], float(np.abs(np.asarray(ts.obs[:agents]) - observations(obs_hw)).max()))
-        if terminated or truncated or not np.asarray(st.present[:agents]).any():
+        if now.present[:agents].all():
+            worst["obs"] = max(worst["obs"], float(np.abs(out.obs[:agents] - observations(obs_hw)).max()))
+        if terminated or truncated or not now.present[:agents].any():
             break
     return worst
 

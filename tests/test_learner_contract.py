@@ -1,9 +1,9 @@
 """The learner contract, for every registered algorithm (``jaxmarl_lab.learners.algorithms()``) on a tiny world
 whose action spec it declares it accepts: it is a :class:`~jaxmarl_lab.learners.protocol.Trainer`; training
 gives finite metrics; swept hyperparameters it does not trace are refused; greedy evaluation gives finite
-returns; checkpoints round-trip; ``vmap(train)`` over seeds is the single-seed runs and calls no LAPACK; inactive slots'
-observations and actions change nothing; ``info.slot_dependent`` is what the parameter shapes say; greedy
-acting is deterministic and keeps the carry's structure.
+returns; checkpoints round-trip; ``vmap(train)`` over seeds is the single-seed runs and calls no LAPACK;
+inactive slots' observations and actions change nothing; ``info.slot_dependent`` is what the parameter shapes
+say; greedy acting is deterministic and keeps the carry's structure.
 
 Worlds and configs are chosen from the learners' declared ``info`` and the config fields, never by name, so a
 newly registered learner is covered by being registered.

@@ -49,7 +49,7 @@ def enable_cache(directory: Path) -> None:
 
 # XLA:CPU compiler options for programs that run briefly (smoke profiles): XLA's fast-compile preset, LLVM at -O0
 # without its expensive passes, no fusion emitters, one LLVM module (no parallel codegen split) and the plain
-# scheduler: about a quarter of the default compile time, several times slower code (the suite's flags too)
+# scheduler: a fraction of the default compile time, several times slower code (the suite's flags too; timings: README)
 FAST_COMPILE = {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE", "xla_backend_optimization_level": 0,
                 "xla_llvm_disable_expensive_passes": True, "xla_cpu_use_fusion_emitters": False,
                 "xla_cpu_parallel_codegen_split_count": 1, "xla_cpu_enable_concurrency_optimized_scheduler": False}
@@ -58,7 +58,7 @@ FAST_COMPILE = {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE", "xla_backen
 class Compiler:
     """Lowers jitted programs on the calling thread and compiles them on ``workers`` threads at once.
 
-    ``fast=True`` compiles with :data:`FAST_COMPILE` (a quarter of the compile time, several times slower
+    ``fast=True`` compiles with :data:`FAST_COMPILE` (a fraction of the compile time, several times slower
     code: for tiny runs).
     """
 

@@ -169,7 +169,7 @@ class Profile:
     learner: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # per algo; keys a config lacks dropped
     world: Mapping[str, Any] = field(default_factory=dict)  # overrides of every world (train and test)
     variants: bool = True  # also run the experiment's variants
-    fast_compile: bool = False  # programs.FAST_COMPILE: about a quarter of the compile time, slower code
+    fast_compile: bool = False  # programs.FAST_COMPILE: a fraction of the compile time, slower code
     algo_seeds: Mapping[str, int] = field(default_factory=dict)
     note: str = ""  # said in table.md (e.g. "not the paper's setting")
     checkpoints: int = 0  # snapshots of every seed through training, for the experiment's Checkpoints (0: none)

@@ -594,6 +594,10 @@ class Grid:
             placed_map, pos, placed = self.place(key, jnp.where(outside, jnp.asarray(self.wall, m.dtype), m), active,
                                                  max_rounds)
             return jnp.where(outside, m, placed_map), pos, placed
+        return _place(self, key, m, active, max_rounds)
+
+    def _place(self, key: Array, m: Array, active: Array, max_rounds: int) -> tuple[Array, Array, Array]:
+        """``place`` on the whole map (traced through the jitted :data:`_place`)."""
         width = jnp.asarray(self.tables["width"])
         span = jnp.stack([self.width - 1 - width, self.height - 1 - width], -1)
 
@@ -818,3 +822,9 @@ class Grid:
         column = (span[0] == 0) & (span[1] == full)
         row = (span[1] == 0) & (span[0] == full)
         return (k < 2) | column | row
+
+
+# ``place`` traced once per grid and argument shapes (grids are hashable): a program traces a world's reset many
+# times (AutoReset's branches, every level of vmap), and batching the placement's loops was most of that tracing.
+# Inside a program the call is inlined, so the compiled program is the same.
+_place = jax.jit(Grid._place, static_argnums=(0, 4))

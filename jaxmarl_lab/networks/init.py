@@ -11,6 +11,7 @@ Gram-Schmidt written with matrix-vector products, which XLA compiles like any ot
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -38,13 +39,21 @@ def orthogonal(scale: float = 1.0, column_axis: int = -1):
     def init(key, shape, dtype=jnp.float32):
         if len(shape) < 2:
             raise ValueError(f"orthogonal initialisation needs at least 2 dimensions, got shape {shape}")
-        n_cols = shape[column_axis]
-        n_rows = math.prod(shape) // n_cols
-        tall = n_rows >= n_cols
-        a = jax.random.normal(key, (n_rows, n_cols) if tall else (n_cols, n_rows), jnp.float32)
-        q = orthonormal_columns(a)
-        q = q if tall else q.T
-        q = jnp.moveaxis(q.reshape(*np.delete(shape, column_axis), n_cols), -1, column_axis)
-        return (scale * q).astype(dtype)
+        return _orthogonal(key, tuple(shape), jnp.dtype(dtype), scale, column_axis)
 
     return init
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _orthogonal(key: jax.Array, shape: tuple[int, ...], dtype, scale: float, column_axis: int) -> jax.Array:
+    """``orthogonal(scale, column_axis)(key, shape, dtype)``, traced once per shape: flax re-checks every parameter's
+    shape on every ``apply`` by tracing its initialiser, and tracing Gram-Schmidt's loop every time was most of that.
+    Inside a program the call is inlined."""
+    n_cols = shape[column_axis]
+    n_rows = math.prod(shape) // n_cols
+    tall = n_rows >= n_cols
+    a = jax.random.normal(key, (n_rows, n_cols) if tall else (n_cols, n_rows), jnp.float32)
+    q = orthonormal_columns(a)
+    q = q if tall else q.T
+    q = jnp.moveaxis(q.reshape(*np.delete(shape, column_axis), n_cols), -1, column_axis)
+    return (scale * q).astype(dtype)

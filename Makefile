@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export XLA_FLAGS ?= --xla_force_host_platform_device_count=2
 
-.PHONY: install test lint bench bench-env bench-train gif exp-list exp-pursuit exp-queue exp-tiger exp-surround exp-findwater \
+.PHONY: install test lint bench bench-env bench-train bench-costs gif exp-list exp-pursuit exp-queue exp-tiger exp-surround exp-findwater \
 	exp-hole exp-takeout exp-intersection exp-swarm clean
 
 $(STAMP): pyproject.toml
@@ -23,7 +23,7 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-bench: bench-env bench-train
+bench: bench-env bench-train bench-costs
 
 bench-env: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_env
@@ -34,6 +34,10 @@ bench-train: $(STAMP)
 	$(BIN)/python -c "import jaxmarl, hydra, omegaconf, six, distrax" 2>/dev/null || $(BIN)/pip install -q -e ".[bench]"
 	$(BIN)/python -m benchmarks.bench_train $(BENCH_ARGS)
 	$(BIN)/python -m benchmarks.bench_ppo $(BENCH_ARGS) $(PPO_ARGS)
+
+# where one update of each learner spends its time: matrix FLOPs against the measured peak, top XLA ops
+bench-costs: $(STAMP)
+	$(BIN)/python -m benchmarks.bench_costs
 
 gif: $(STAMP)
 	$(BIN)/python -m envs_jax.render pursuit --out pursuit.gif

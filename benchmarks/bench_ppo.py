@@ -5,9 +5,11 @@ All in one run on this machine, with two host devices (one per CPU core):
 a. IPPO (:mod:`jaxmarl_lab.learners.ppo`, ``algo="ippo"``) on Cooperative Pursuit with 20
    wolves (``envs_jax.make("pursuit", n_wolves=20)``), 256 parallel envs per seed, the
    pursuit preset's PPO settings (4 epochs x 4 minibatches, lr 5e-4, agent ids) with
-   rollouts of ``--rollout`` (8) steps and the preset's MLP torso (``--torsos mlp,cnn`` adds
-   the CNN torso that :mod:`benchmarks.bench_train` gives the value learners: ~50x slower
-   and ~10 GB for PPO on 2 cores); one seed per host device, sharded over a ``"seed"`` mesh
+   rollouts of ``--rollout`` (8) steps and the preset's MLP torso (``--torsos mlp,cnn,cnn-s2`` adds
+   the default CNN torso that :mod:`benchmarks.bench_train` gives the value learners, two 3x3
+   convs at full resolution, ~40x slower than the MLP and ~10 GB for PPO on 2 cores, and
+   ``cnn-s2``, the CNN with a stride-2 first conv, ``torso="cnn:16x3s2,32x3"``, a quarter of
+   the convolutions' work); one seed per host device, sharded over a ``"seed"`` mesh
    as :mod:`jaxmarl_lab.runner` does. Each torso runs in its own child process so its peak
    RSS is its own. Reported as :func:`benchmarks.bench_train.time_learner` reports the value
    learners: agent-steps/s including learning (env-steps x active wolves / s, summed over
@@ -59,15 +61,17 @@ from jaxmarl_lab.config import learner_config  # noqa: E402
 from jaxmarl_lab.learners.ppo import PPOConfig, make_train  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "ppo.json"
-TORSOS = ("mlp", "cnn")
+# part a's rows: a name -> the IPPO torso it times
+TORSOS = {"mlp": "mlp", "cnn": "cnn", "cnn-s2": "cnn:16x3s2,32x3"}
 
 # ------------------------------------------------------------------------------------------ part a: pursuit
 
 
-def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chunk: int = 1, repeats: int = 2,
+def time_ippo(name: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chunk: int = 1, repeats: int = 2,
               seeds: int | None = None) -> dict:
-    """IPPO's throughput on pursuit with 20 wolves; ``repeats`` timed chunks of ``chunk`` updates (after one
-    untimed chunk)."""
+    """IPPO's throughput on pursuit with 20 wolves and the torso ``TORSOS[name]``; ``repeats`` timed chunks of
+    ``chunk`` updates (after one untimed chunk)."""
+    torso = TORSOS[name]
     seeds = jax.device_count() if seeds is None else seeds
     env = envs_jax.make("pursuit", n_wolves=20)
     cfg = learner_config("pursuit", "ippo", dict(num_envs=num_envs, rollout_len=rollout_len, torso=torso,
@@ -75,8 +79,8 @@ def time_ippo(torso: str = "mlp", num_envs: int = 256, rollout_len: int = 8, chu
     figures, metrics = common.time_trainer(make_train(cfg, env), seeds, chunk, repeats)
     for k in ("loss", "entropy"):
         if not np.isfinite(np.asarray(metrics[k])).all():
-            raise FloatingPointError(f"ippo/{torso}: non-finite {k} in the timed updates")
-    return {"learner": f"ippo-{torso}", "config": cfg.to_dict(), **figures,
+            raise FloatingPointError(f"ippo/{name}: non-finite {k} in the timed updates")
+    return {"learner": f"ippo-{name}", "config": cfg.to_dict(), **figures,
             "grad_steps_per_update": cfg.epochs * cfg.minibatches}
 
 
@@ -336,8 +340,8 @@ def _write(results: dict) -> None:
 def main(argv: list[str] | None = None) -> dict:
     """Run parts a and b, print the tables and ratios, write the JSON results."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
-    p.add_argument("--torsos", default="mlp", help="comma-separated part-a torsos (mlp, cnn; cnn takes ~10 min "
-                                                    "and ~10 GB)")
+    p.add_argument("--torsos", default="mlp", help="comma-separated part-a torsos (mlp, cnn, cnn-s2; cnn takes "
+                                                    "~5 min and ~10 GB)")
     p.add_argument("--rollout", type=int, default=8, help="part a: rollout length per update (default 8)")
     p.add_argument("--repeats", type=int, default=None, help="part a: timed updates (default 2, quick 1)")
     p.add_argument("--total-timesteps", type=int, default=None,

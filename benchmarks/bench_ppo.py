@@ -378,7 +378,7 @@ def _parts(con: Console, results: dict, args: Any) -> None:
 
     if not args.skip_a and not args.skip_poca:
         swarm = results["swarm"] = common.time_all(con, [POCA], (POCA,), "learner", lambda name: {
-            **time_ippo_in_child(name, repeats=repeats), "load_average": os.getloadavg()}, 3)
+            **time_ippo_in_child(name, repeats=repeats), "load_average": os.getloadavg()}, 3, world="swarm")
         _write(results)
         c = swarm[0]["config"]
         con.print(common.pursuit_table(

@@ -325,13 +325,14 @@ def compare(con: Console, out: dict, theirs: tuple[str, Callable[[], dict]] | No
 
 
 def time_all(con: Console, names: list[str], known: Any, kind: str, run: Callable[[str], dict], digits: int,
-             prefix: str = "") -> list[dict]:
-    """Part a: ``run(name)`` for each name (``SystemExit`` for one not in ``known``), printed as each ends."""
+             prefix: str = "", world: str = "pursuit") -> list[dict]:
+    """Part a: ``run(name)`` for each name (``SystemExit`` for one not in ``known``) on ``world``, printed as each
+    ends."""
     rows = []
     for name in names:
         if name not in known:
             raise SystemExit(f"unknown {kind} {name!r}; known: {', '.join(known)}")
-        con.print(f"  pursuit, {prefix}{name} ...")
+        con.print(f"  {world}, {prefix}{name} ...")
         r = run(name)
         rows.append(r)
         con.print(f"    {r['agent_steps_per_s']:,.0f} agent-steps/s, {r['updates_per_s']:.{digits}f} updates/s, "

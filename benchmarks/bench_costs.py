@@ -40,9 +40,9 @@ from jaxmarl_lab.learners import make_train
 from jaxmarl_lab.learners.common import run_updates
 
 RESULTS = Path(__file__).parent / "results" / "costs.json"
-# the rows: name -> (algorithm, the config fields over the pursuit preset's)
-ROWS = {**{f"ippo-{name}": ("ippo", {"torso": torso, "rollout_len": 8}) for name, torso in TORSOS.items()},
-        **{name: (LEARNERS[name]["algo"], {"torso": "cnn", "rollout_len": 4, "learning_starts": 0})
+# the rows: name -> the algorithm and the config fields over the pursuit preset's (the two benchmarks' settings)
+ROWS = {**{f"ippo-{name}": {"algo": "ippo", "torso": torso, "rollout_len": 8} for name, torso in TORSOS.items()},
+        **{name: {**LEARNERS[name], "torso": "cnn", "rollout_len": 4, "learning_starts": 0}
            for name in ("dqn", "qmix")}}
 CONTAINERS = ("ThunkExecutor", "while", "call", "conditional")  # profile events that hold other ops' time
 
@@ -120,13 +120,15 @@ def op_kinds(ops: list[dict[str, Any]]) -> dict[str, float]:
     ``concatenate``: the CNN's im2col, ``slice_select_fusion``/``pad_slice_fusion``: its gradient, ...)."""
     kinds: collections.Counter = collections.Counter()
     for o in ops:
-        kinds[o["op"].rsplit(".", 1)[0] if o["op"].rsplit(".", 1)[-1].isdigit() else o["op"]] += o["share"]
+        stem, _, n = o["op"].rpartition(".")
+        kinds[stem if stem and n.isdigit() else o["op"]] += o["share"]
     return dict(kinds.most_common())
 
 
 def update_costs(name: str, num_envs: int = 256, repeats: int = 2, n_ops: int = 8) -> dict[str, Any]:
     """Row ``name`` of :data:`ROWS`: one update's time, matrix FLOPs and top ops (one seed, one device)."""
-    algo, extra = ROWS[name]
+    extra = dict(ROWS[name])
+    algo = extra.pop("algo")
     env = envs_jax.make("pursuit", n_wolves=20)
     cfg = learner_config("pursuit", algo, dict(num_envs=num_envs, total_steps=num_envs * extra["rollout_len"] * 8,
                                                **extra))
@@ -136,8 +138,9 @@ def update_costs(name: str, num_envs: int = 256, repeats: int = 2, n_ops: int = 
     def one(s: Any) -> Any:
         return run_updates(trainer, s, 1)
 
-    flops = matmul_flops(jax.make_jaxpr(one)(state))
-    compiled = jax.jit(one).lower(state).compile()
+    traced = jax.jit(one).trace(state)  # one trace for the FLOP count and the program
+    flops = matmul_flops(traced.jaxpr)
+    compiled = traced.lower().compile()
     state, _ = jax.block_until_ready(compiled(state))  # untimed: a replay buffer fills past batch_size
     times = []
     for _ in range(repeats):
@@ -147,9 +150,10 @@ def update_costs(name: str, num_envs: int = 256, repeats: int = 2, n_ops: int = 
     if not np.isfinite(np.asarray(metrics["loss"])).all():
         raise FloatingPointError(f"{name}: non-finite loss in the timed updates")
     seconds = min(times)
+    active = float(np.asarray(state.ts.active).sum(-1).mean())  # agents acting per env-step
     ops = top_ops(compiled, state, None)
     return {"learner": name, "config": cfg.to_dict(), "update_s": seconds,
-            "agent_steps_per_s": trainer.steps_per_update * 20 / seconds, "matmul_gflop": flops / 1e9,
+            "agent_steps_per_s": trainer.steps_per_update * active / seconds, "matmul_gflop": flops / 1e9,
             "matmul_gflops": flops / seconds / 1e9, "top_ops": ops[:n_ops], "op_kinds": op_kinds(ops)}
 
 

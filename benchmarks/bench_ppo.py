@@ -7,9 +7,9 @@ a. IPPO (:mod:`jaxmarl_lab.learners.ppo`, ``algo="ippo"``) on Cooperative Pursui
    pursuit preset's PPO settings (4 epochs x 4 minibatches, lr 5e-4, agent ids) with
    rollouts of ``--rollout`` (8) steps and the preset's MLP torso (``--torsos mlp,cnn,cnn-s2`` adds
    the default CNN torso that :mod:`benchmarks.bench_train` gives the value learners, two 3x3
-   convs at full resolution, ~40x slower than the MLP and ~10 GB for PPO on 2 cores, and
-   ``cnn-s2``, the CNN with a stride-2 first conv, ``torso="cnn:16x3s2,32x3"``, a quarter of
-   the convolutions' work); one seed per host device, sharded over a ``"seed"`` mesh
+   convs at full resolution (its speed and memory: the README's Speed section), and ``cnn-s2``,
+   the CNN with a stride-2 first conv, ``torso="cnn:16x3s2,32x3"``, a quarter of the
+   convolutions' work); one seed per host device, sharded over a ``"seed"`` mesh
    as :mod:`jaxmarl_lab.runner` does. Each torso runs in its own child process so its peak
    RSS is its own. Reported as :func:`benchmarks.bench_train.time_learner` reports the value
    learners: agent-steps/s including learning (env-steps x active wolves / s, summed over
@@ -340,8 +340,8 @@ def _write(results: dict) -> None:
 def main(argv: list[str] | None = None) -> dict:
     """Run parts a and b, print the tables and ratios, write the JSON results."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
-    p.add_argument("--torsos", default="mlp", help="comma-separated part-a torsos (mlp, cnn, cnn-s2; cnn takes "
-                                                    "~5 min and ~10 GB)")
+    p.add_argument("--torsos", default="mlp", help="comma-separated part-a torsos (mlp, cnn, cnn-s2; cnn is the "
+                                                    "slowest and needs the most memory, README: Speed)")
     p.add_argument("--rollout", type=int, default=8, help="part a: rollout length per update (default 8)")
     p.add_argument("--repeats", type=int, default=None, help="part a: timed updates (default 2, quick 1)")
     p.add_argument("--total-timesteps", type=int, default=None,

@@ -35,7 +35,7 @@ bench-train: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_train $(BENCH_ARGS)
 	$(BIN)/python -m benchmarks.bench_ppo $(BENCH_ARGS) $(PPO_ARGS)
 
-# where one update of each learner spends its time: matrix FLOPs against the measured peak, top XLA ops
+# where one update of each learner spends its time: FLOPs and bytes against the measured peaks, top XLA ops
 bench-costs: $(STAMP)
 	$(BIN)/python -m benchmarks.bench_costs
 

@@ -3,12 +3,14 @@
 For IPPO (the MLP, the default CNN and the stride-2 CNN torsos of :mod:`benchmarks.bench_ppo`) and the value
 learners DQN and QMIX (the CNN torso of :mod:`benchmarks.bench_train`) on pursuit with 20 wolves, one seed on one
 device with both cores (XLA's own threads), the benchmarks' sizes: the wall time of one update, its matrix
-FLOPs, the rate they run at as a fraction of this machine's measured fp32 matmul peak, and the update's top XLA
-ops by time (from a :mod:`jax.profiler` trace).
+FLOPs, the rate they run at as a fraction of this machine's measured fp32 matmul peak, the bytes it moves and
+their rate as a fraction of the measured memory bandwidth, and the update's top XLA ops by time (from a
+:mod:`jax.profiler` trace).
 
-The FLOPs are counted from the update's jaxpr (:func:`matmul_flops`: every ``dot_general`` and convolution, a
-scan's body times its length), not from XLA's ``cost_analysis()``, which counts a loop's body once. Elementwise
-work is not counted. The peak is a 2048 x 2048 fp32 matmul timed here, the bandwidth a 256 MB copy-and-add.
+The matrix FLOPs are counted from the update's jaxpr (:func:`matmul_flops`: every ``dot_general`` and
+convolution, a scan's body times its length). XLA's ``cost_analysis()`` counts a loop's body once, so its FLOPs
+(elementwise work included) and bytes accessed are taken with every scan counted as often as it runs
+(:func:`xla_costs`). The peak is a 2048 x 2048 fp32 matmul timed here, the bandwidth a 256 MB copy-and-add.
 
 Results go to ``benchmarks/results/costs.json`` (written atomically).
 """
@@ -72,6 +74,44 @@ def matmul_flops(jaxpr: Any) -> float:
                                                                              | jax.extend.core.Jaxpr))
             total += inner * (eqn.params["length"] if name == "scan" else 1)
     return total
+
+
+def _xla_cost(closed: Any) -> dict[str, float]:
+    """XLA's ``cost_analysis()`` (FLOPs and bytes accessed) of ``closed`` (a ``ClosedJaxpr``) compiled alone."""
+    avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in closed.in_avals]
+    cost = jax.jit(jax.extend.core.jaxpr_as_fun(closed)).lower(*avals).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return {"flops": float(cost.get("flops", 0.0)), "bytes": float(cost.get("bytes accessed", 0.0))}
+
+
+def _loops_beyond_once(jaxpr: Any) -> dict[str, float]:
+    """What XLA's cost analysis of a program holding ``jaxpr`` leaves out: every scan body's runs after its first
+    (compiled alone, times ``length - 1``), and the same for the scans inside it, recursively."""
+    extra = {"flops": 0.0, "bytes": 0.0}
+    for eqn in getattr(jaxpr, "jaxpr", jaxpr).eqns:
+        if eqn.primitive.name == "scan":
+            body, length = eqn.params["jaxpr"], eqn.params["length"]
+            once = _xla_cost(body) if length > 1 else {"flops": 0.0, "bytes": 0.0}
+            inner = _loops_beyond_once(body)
+            parts = {k: (length - 1) * once[k] + length * inner[k] for k in extra}
+        elif eqn.primitive.name == "cond":
+            branches = [_loops_beyond_once(b) for b in eqn.params["branches"]]
+            parts = {k: max(b[k] for b in branches) for k in extra}
+        else:
+            subs = [_loops_beyond_once(v) for v in eqn.params.values()
+                    if isinstance(v, jax.extend.core.ClosedJaxpr | jax.extend.core.Jaxpr)]
+            parts = {k: sum(s[k] for s in subs) for k in extra}
+        extra = {k: extra[k] + parts[k] for k in extra}
+    return extra
+
+
+def xla_costs(closed: Any) -> dict[str, float]:
+    """XLA's FLOPs (every op, elementwise included) and bytes accessed of ``closed`` (a ``ClosedJaxpr``) with every
+    scan counted ``length`` times: the whole program's ``cost_analysis()``, which counts a loop's body once, plus
+    each scan body compiled alone times its remaining runs. A ``while`` body stays counted once, a ``cond`` adds
+    its costliest branch's loops. Compiled alone, a body may fuse a little differently than inside the program."""
+    total, extra = _xla_cost(closed), _loops_beyond_once(closed)
+    return {k: total[k] + extra[k] for k in total}
 
 
 def machine_limits(size: int = 2048, mb: int = 256) -> dict[str, float]:
@@ -138,8 +178,8 @@ def update_costs(name: str, num_envs: int = 256, repeats: int = 2, n_ops: int = 
     def one(s: Any) -> Any:
         return run_updates(trainer, s, 1)
 
-    traced = jax.jit(one).trace(state)  # one trace for the FLOP count and the program
-    flops = matmul_flops(traced.jaxpr)
+    traced = jax.jit(one).trace(state)  # one trace for the FLOP counts and the program
+    flops, xla = matmul_flops(traced.jaxpr), xla_costs(traced.jaxpr)
     compiled = traced.lower().compile()
     state, _ = jax.block_until_ready(compiled(state))  # untimed: a replay buffer fills past batch_size
     times = []
@@ -154,7 +194,8 @@ def update_costs(name: str, num_envs: int = 256, repeats: int = 2, n_ops: int = 
     ops = top_ops(compiled, state, None)
     return {"learner": name, "config": cfg.to_dict(), "update_s": seconds,
             "agent_steps_per_s": trainer.steps_per_update * active / seconds, "matmul_gflop": flops / 1e9,
-            "matmul_gflops": flops / seconds / 1e9, "top_ops": ops[:n_ops], "op_kinds": op_kinds(ops)}
+            "matmul_gflops": flops / seconds / 1e9, "xla_gflop": xla["flops"] / 1e9, "xla_gbytes": xla["bytes"] / 1e9,
+            "gbytes_per_s": xla["bytes"] / seconds / 1e9, "top_ops": ops[:n_ops], "op_kinds": op_kinds(ops)}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -176,21 +217,25 @@ def main(argv: list[str] | None = None) -> dict:
         con.print(f"  {name} ...")
         r = update_costs(name, args.num_envs)
         r["fraction_of_peak"] = r["matmul_gflops"] / limits["matmul_gflops"]
+        r["fraction_of_bandwidth"] = r["gbytes_per_s"] / limits["bandwidth_gbs"]
         rows.append(r)
     t = Table(title=f"One update on pursuit, 20 wolves, {args.num_envs} envs, one seed on one device")
-    for col in ("learner", "update s", "agent-steps/s", "matmul GFLOP", "GFLOP/s", "of peak", "op kinds (share)"):
+    for col in ("learner", "update s", "agent-steps/s", "matmul GFLOP", "GFLOP/s", "of peak", "XLA GFLOP", "GB moved",
+                "GB/s", "of bandwidth", "op kinds (share)"):
         t.add_column(col, justify="right" if col != "op kinds (share)" else "left")
     for r in rows:
         ops = ", ".join(f"{k} {v:.0%}" for k, v in list(r["op_kinds"].items())[:4])
         t.add_row(r["learner"], f"{r['update_s']:.3f}", f"{r['agent_steps_per_s']:,.0f}", f"{r['matmul_gflop']:.1f}",
-                  f"{r['matmul_gflops']:.1f}", f"{r['fraction_of_peak']:.1%}", ops)
+                  f"{r['matmul_gflops']:.1f}", f"{r['fraction_of_peak']:.1%}", f"{r['xla_gflop']:.1f}",
+                  f"{r['xla_gbytes']:.1f}", f"{r['gbytes_per_s']:.1f}", f"{r['fraction_of_bandwidth']:.1%}", ops)
     con.print(t)
     results = {"machine": {"cores": os.cpu_count(), "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
                            "load_average": os.getloadavg(), **limits},
-               "note": "matmul FLOPs counted from the jaxpr (scans times their lengths); top ops from a jax.profiler "
-                       "trace of one update (share of all XLA ops' time), op_kinds the same summed by op name without "
-                       "its .N suffix. Bytes moved are not given: XLA's cost_analysis() counts a loop's body once, "
-                       "and every update is loops", "rows": rows}
+               "note": "matmul FLOPs counted from the jaxpr (scans times their lengths); xla_gflop (every op) and "
+                       "xla_gbytes (bytes accessed) from XLA's cost_analysis() of the update plus every scan body "
+                       "compiled alone times its remaining runs (XLA counts a loop's body once); top ops from a "
+                       "jax.profiler trace of one update (share of all XLA ops' time), op_kinds the same summed by op "
+                       "name without its .N suffix", "rows": rows}
     common.write_json(RESULTS, results)
     return results
 

@@ -1,12 +1,13 @@
 """``benchmarks.bench_costs.matmul_flops`` counts a jaxpr's matrix FLOPs exactly: products and convolutions, a
-scan's body times its length, a cond's costliest branch, nested jits and gradients."""
+scan's body times its length, a cond's costliest branch, nested jits and gradients; ``xla_costs`` counts XLA's
+FLOPs and bytes with every scan run as often as it runs."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-from benchmarks.bench_costs import matmul_flops
+from benchmarks.bench_costs import matmul_flops, xla_costs
 
 
 def _flops(fn, *args) -> float:
@@ -38,3 +39,14 @@ def test_a_gradient_counts_its_backward_products_and_a_convolution_its_windows()
     x, k = jnp.ones((2, 6, 6, 3)), jnp.ones((3, 3, 3, 8))  # NHWC input, HWIO kernel, SAME: 6 x 6 outputs
     conv = lambda x, k: jax.lax.conv_general_dilated(x, k, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
     assert _flops(conv, x, k) == 2 * (2 * 6 * 6 * 8) * (3 * 3 * 3)
+
+
+def test_xla_costs_count_every_run_of_a_scan_and_of_nested_scans():
+    x = jnp.ones((250, 1000))  # 1 MB: one pass of sin(c) * 2 reads 1 MB and writes 1 MB, 250K FLOPs
+    step = lambda c, _: (jnp.sin(c) * 2.0, None)  # noqa: E731
+    flat = xla_costs(jax.make_jaxpr(lambda x: jax.lax.scan(step, x, None, length=10)[0])(x))
+    nested = xla_costs(jax.make_jaxpr(
+        lambda x: jax.lax.scan(lambda c, _: (jax.lax.scan(step, c, None, length=5)[0], None), x, None, length=3)[0])(x))
+    for cost, runs in ((flat, 10), (nested, 15)):
+        assert runs * 2e6 <= cost["bytes"] <= runs * 2e6 * 1.3  # XLA alone counts each body once: 2-3 passes
+        assert runs * 2.5e5 <= cost["flops"] <= runs * 2.5e5 * 1.01

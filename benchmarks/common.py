@@ -211,7 +211,7 @@ def time_trainer(trainer: Any, seeds: int, chunk: int, repeats: int) -> tuple[di
     env_steps = updates * trainer.steps_per_update * seeds
     figures = {"seeds": seeds, "devices": jax.device_count(), "sharded": mesh is not None,
                "timed_updates_per_seed": updates, "compile_s": compile_s, "first_chunk_s": first_s,
-               "seconds": wall, "cpu_over_wall": cpu / wall, "active_wolves": active,
+               "seconds": wall, "cpu_over_wall": cpu / wall, "active_agents": active,
                "env_steps_per_s": env_steps / wall, "agent_steps_per_s": env_steps * active / wall,
                "agent_steps_per_cpu_s": env_steps * active / cpu, "updates_per_s": updates / wall,
                "xla_argument_mb": mem.argument_size_in_bytes / 2**20, "xla_temp_mb": mem.temp_size_in_bytes / 2**20,

@@ -63,11 +63,11 @@ def test_time_trainer_gives_every_shared_figure_of_a_tiny_trainer():
     seeds = jax.device_count()
     figures, metrics = time_trainer(make_train(cfg, envs_jax.make("pursuit", n_wolves=2)), seeds, chunk=1, repeats=2)
     assert set(figures) == {"seeds", "devices", "sharded", "timed_updates_per_seed", "compile_s", "first_chunk_s",
-                            "seconds", "cpu_over_wall", "active_wolves", "env_steps_per_s", "agent_steps_per_s",
+                            "seconds", "cpu_over_wall", "active_agents", "env_steps_per_s", "agent_steps_per_s",
                             "agent_steps_per_cpu_s", "updates_per_s", "xla_argument_mb", "xla_temp_mb",
                             "peak_rss_mb"}
     assert figures["seeds"] == seeds and figures["sharded"] and figures["timed_updates_per_seed"] == 2
-    assert figures["active_wolves"] == 2.0
+    assert figures["active_agents"] == 2.0
     assert figures["agent_steps_per_s"] == 2.0 * figures["env_steps_per_s"]
     for k in ("compile_s", "first_chunk_s", "seconds", "env_steps_per_s", "agent_steps_per_cpu_s", "updates_per_s",
               "xla_argument_mb", "peak_rss_mb"):

@@ -23,8 +23,9 @@ b. JaxMARL's own ``baselines/IPPO/ippo_ff_mpe.py`` (from a checkout given with
    hydra as ``ippo_ff_mpe.py TOTAL_TIMESTEPS=N NUM_SEEDS=S`` would, calls the script's
    ``make_train``, times compile and run apart), against our IPPO with the same
    hyperparameters mapped onto :class:`PPOConfig`, on :class:`envs_jax.adapters.JaxMARLEnv`,
-   ``--seeds`` (2) seeds each: JaxMARL vmaps them on one device as its ``main`` does, ours
-   shards them over the host devices. Each compiled training runs ``--runs`` (2) times with
+   ``--seeds`` (2) seeds each: JaxMARL vmaps them on one device as its ``main`` does; ours runs
+   them sharded over the host devices and again on one device (``ours_one_device``, ratios
+   ``same_devices``: the like for like headline). Each compiled training runs ``--runs`` (2) times with
    the same keys and the fastest is reported (the machine is shared: noise only adds). The
    same metric for both: the team return (sum over the agents of their episode returns,
    which is what JaxMARL's ``MPELogWrapper`` reports per agent) averaged over the training
@@ -154,6 +155,10 @@ ippo_ff_mpe.LogWrapper = CountingLogWrapper
 with initialize_config_dir(config_dir=os.path.join(repo, "baselines", "IPPO", "config"), version_base=None):
     cfg = compose(config_name="ippo_ff_mpe", overrides=overrides)
 config = OmegaConf.to_container(cfg)
+if config["NUM_SEEDS"] > 1:  # its orthogonal init vmapped is a batched LAPACK QR: see jaxmarl_lab/networks/init.py
+    from jaxmarl_lab.networks.init import lapack_free_qr
+
+    lapack_free_qr()
 rngs = jax.random.split(jax.random.PRNGKey(config["SEED"]), config["NUM_SEEDS"])
 t0 = time.perf_counter()
 train = jax.jit(jax.vmap(ippo_ff_mpe.make_train(config))).lower(rngs).compile()  # as main(): vmap(jit(make_train))
@@ -247,7 +252,7 @@ def mapped_config(jm: dict, total: int) -> tuple[PPOConfig, list[str]]:
         "of one env together (the same 1536 agent-samples per minibatch)",
         f"SEED={jm['SEED']}, NUM_SEEDS={jm['NUM_SEEDS']}, TOTAL_TIMESTEPS={jm['TOTAL_TIMESTEPS']:g}: the budget and "
         "seed count are the benchmark's (--total-timesteps, --seeds) for both; JaxMARL vmaps its seeds on one "
-        "device, ours shards them over the host devices",
+        "device, ours shards them over the host devices (ours_one_device: on one device too)",
     ]
     if jm.get("ENV_KWARGS"):
         gaps.append(f"ENV_KWARGS={jm['ENV_KWARGS']} are not passed to our JaxMARLEnv")
@@ -264,10 +269,11 @@ def run_jaxmarl(repo: Path, total: int, seeds: int, extra: tuple[str, ...] = (),
                                      [str(common.GREEDY_EPISODES), str(repeats)], overrides, common.LAST)
 
 
-def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1) -> dict:
+def run_ours(cfg: PPOConfig, seeds: int, repeats: int = 1, devices: int | None = None) -> dict:
     """Our IPPO on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart; the
-    fastest of ``repeats`` runs (same keys, the same result each time)."""
-    return common.run_on_mpe(make_train, cfg, seeds, repeats, "IPPO")
+    fastest of ``repeats`` runs (same keys, the same result each time); the seeds over ``devices`` host devices
+    (default all)."""
+    return common.run_on_mpe(make_train, cfg, seeds, repeats, "IPPO", devices)
 
 
 def profile_epochs(con: Console, repo: Path | None, cfg: PPOConfig, total: int, epochs: tuple[int, int] = (1, 4),
@@ -321,7 +327,8 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int, profile: int
                                      f"{common.GREEDY_EPISODES} greedy (argmax) episodes at the end"}
     theirs = None if repo is None else (f"ippo_ff_mpe.py, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s)",
                                         lambda: run_jaxmarl(repo, total, seeds, repeats=repeats))
-    common.compare(con, out, theirs, (f"IPPO on JaxMARLEnv({common.MPE})", lambda: run_ours(cfg, seeds, repeats)))
+    common.compare(con, out, theirs, (f"IPPO on JaxMARLEnv({common.MPE})", lambda: run_ours(cfg, seeds, repeats)),
+                   lambda: run_ours(cfg, seeds, repeats, devices=1))
     if "jaxmarl" in out:
         out["return_diff"] = out["ours"]["train_return"] - out["jaxmarl"]["train_return"]
     if profile:

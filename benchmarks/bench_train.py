@@ -22,9 +22,13 @@ b. JaxMARL's own ``baselines/QLearning/qmix_rnn.py`` (from a checkout given with
    (sum over the agents of their episode returns, which is what JaxMARL's
    ``MPELogWrapper`` reports) of the training episodes of the last 5% of updates, and of
    512 greedy episodes at the end. Things JaxMARL's config uses that our config space
-   lacks are listed in the results. ``--seeds`` (default 2): JaxMARL vmaps them on one
-   device, ours shards them over the host devices; with more than one seed the runner gives
-   JaxMARL's orthogonal init a LAPACK-free QR (a batched LAPACK QR deadlocks XLA:CPU here);
+   lacks are listed in the results. JaxMARL's in-training evaluation is off
+   (``alg.TEST_DURING_TRAINING=False``: ours has none in its timed run). ``--seeds`` (default 2):
+   JaxMARL vmaps them on one device; ours runs twice, sharding them over the host devices and
+   with all of them on one device (``ours_one_device``, its ratios ``same_devices``: the like for
+   like headline); with more than one seed the runner gives JaxMARL's orthogonal init a
+   LAPACK-free QR (:func:`jaxmarl_lab.networks.init.lapack_free_qr`: a batched LAPACK QR
+   deadlocks XLA:CPU here);
 c. JaxMARL's ``qmix_rnn.py`` again, unmodified, on our pursuit (4 wolves, 20 x 20, 26-step
    episodes) through :mod:`envs_jax.adapters.as_jaxmarl` (the runner points the script's ``make``
    at the bridge), beside our QMIX-GRU with the same mapped hyperparameters on the same world.
@@ -124,18 +128,9 @@ env, env_name = qmix_rnn.env_from_config(copy.deepcopy(config))
 if config["NUM_SEEDS"] > 1:
     # vmapped over seeds, flax's orthogonal init is a batched LAPACK QR, which deadlocks XLA:CPU here (see
     # jaxmarl_lab/networks/init.py); the script's init gets the same Q (diag(R) > 0) from Gram-Schmidt instead
-    import jax._src.numpy.linalg as jnp_linalg  # what jax.random.orthogonal calls
-    from jaxmarl_lab.networks.init import orthonormal_columns
+    from jaxmarl_lab.networks.init import lapack_free_qr
 
-    _qr = jnp_linalg.qr
-
-    def _qr_lapack_free(a, mode="reduced"):
-        if a.ndim != 2 or mode != "reduced" or a.shape[0] < a.shape[1]:
-            return _qr(a, mode=mode)
-        q = orthonormal_columns(a)
-        return q, q.T @ a
-
-    jnp_linalg.qr = _qr_lapack_free
+    lapack_free_qr()
 rngs = jax.random.split(jax.random.PRNGKey(config["SEED"]), config["NUM_SEEDS"])
 t0 = time.perf_counter()
 train = jax.jit(jax.vmap(qmix_rnn.make_train(config, env))).lower(rngs).compile()
@@ -207,8 +202,8 @@ def mapped_config(jm: dict, total: int) -> tuple[ValueConfig, list[str]]:
         "Q_tot[1:]); ours keeps it and bootstraps it from its final observation (truncated)",
         f"LR_LINEAR_DECAY: JaxMARL's schedule counts gradient steps (from LEARNING_STARTS) to 1e-10; anneal_lr "
         f"counts updates to 0 (lr {100 * int(jm['LEARNING_STARTS']) / max(total, 1):.0f}% of LR lower throughout)",
-        "TEST_DURING_TRAINING: JaxMARL evaluates 512 greedy episodes every 5% of updates inside its timed run "
-        "(~20 x 512 x 30 forward-only env-steps); ours evaluates once after training, untimed",
+        "TEST_DURING_TRAINING=False: JaxMARL's in-training evaluation (512 greedy episodes every 5% of updates) "
+        "is off, so it reports no greedy return; ours evaluates once after training, untimed",
         "equivalent on MPE, not a gap: JaxMARL resets every env at the start of each update, ours keeps the envs "
         "running (auto-reset), which with rollout_len = episode length also starts every rollout at a reset; "
         "JaxMARL averages the loss over all steps, ours over active agents (all active in MPE)",
@@ -222,8 +217,9 @@ def run_jaxmarl(repo: Path, total: int, seeds: int, world: dict | None = None) -
     """JaxMARL's qmix_rnn.py with ql_rnn_mpe and TOTAL_TIMESTEPS=total, as a subprocess; its timings and returns.
     With ``world`` (``{"name", "kwargs"}``), on that world of ours through :mod:`envs_jax.adapters.as_jaxmarl`."""
     env_name = common.MPE if world is None else f"envs_jax_{world['name']}"
+    # its in-training evaluation off (ours has none inside the timed run)
     overrides = ["+alg=ql_rnn_mpe", f"alg.TOTAL_TIMESTEPS={total}", f"alg.ENV_NAME={env_name}", "WANDB_MODE=disabled",
-                 f"NUM_SEEDS={seeds}", "SEED=0"]
+                 f"NUM_SEEDS={seeds}", "SEED=0", "alg.TEST_DURING_TRAINING=False"]
     os.environ["ENVS_JAX_WORLD"] = json.dumps(world)
     try:
         return common.run_jaxmarl_script(_JAXMARL_RUNNER, "qmix_rnn.py", repo, [], overrides, common.LAST)
@@ -231,9 +227,10 @@ def run_jaxmarl(repo: Path, total: int, seeds: int, world: dict | None = None) -
         del os.environ["ENVS_JAX_WORLD"]
 
 
-def run_ours(cfg: ValueConfig, seeds: int) -> dict:
-    """Our QMIX-GRU on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart."""
-    r = common.run_on_mpe(make_train, cfg, seeds, 1, "QMIX")
+def run_ours(cfg: ValueConfig, seeds: int, devices: int | None = None) -> dict:
+    """Our QMIX-GRU on JaxMARLEnv(MPE): the whole run of every seed in one jitted call, compile timed apart (the seeds
+    over ``devices`` host devices, default all)."""
+    r = common.run_on_mpe(make_train, cfg, seeds, 1, "QMIX", devices)
     del r["runs"]  # one run: train.json has never carried the list
     return r
 
@@ -307,7 +304,8 @@ def part_b(con: Console, repo: Path | None, total: int, seeds: int) -> dict:
     theirs = None if repo is None else (f"qmix_rnn.py, ql_rnn_mpe, TOTAL_TIMESTEPS={total:,}, {seeds} seed(s)",
                                         lambda: with_load(lambda: run_jaxmarl(repo, total, seeds)))
     common.compare(con, out, theirs,
-                   (f"QMIX-GRU on JaxMARLEnv({common.MPE})", lambda: with_load(lambda: run_ours(cfg, seeds))))
+                   (f"QMIX-GRU on JaxMARLEnv({common.MPE})", lambda: with_load(lambda: run_ours(cfg, seeds))),
+                   lambda: with_load(lambda: run_ours(cfg, seeds, devices=1)))
     return out
 
 

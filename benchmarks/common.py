@@ -135,7 +135,8 @@ def add_part_args(p: Any) -> None:
     p.add_argument("--jaxmarl-repo", type=Path, default=None, help="a checkout of github.com/FLAIROx/JaxMARL")
     p.add_argument("--quick", action="store_true", help="fewer timed updates and a short JaxMARL comparison")
     p.add_argument("--seeds", type=int, default=2, help="part b: seeds of each run (JaxMARL vmaps them on one "
-                                                         "device, ours shards them over the host devices)")
+                                                         "device; ours runs sharded over the host devices, then on "
+                                                         "one device)")
     p.add_argument("--skip-a", action="store_true", help="part b only")
     p.add_argument("--skip-b", action="store_true", help="part a only")
     p.add_argument("--child", help=argparse.SUPPRESS)
@@ -219,17 +220,21 @@ def time_trainer(trainer: Any, seeds: int, chunk: int, repeats: int) -> tuple[di
     return figures, metrics
 
 
-def run_on_mpe(make_train: Callable[[Any, Any], Any], cfg: Any, seeds: int, repeats: int, what: str) -> dict:
-    """``make_train(cfg, JaxMARLEnv(MPE))``'s whole run of every seed in one jitted call, the fastest of ``repeats``."""
+def run_on_mpe(make_train: Callable[[Any, Any], Any], cfg: Any, seeds: int, repeats: int, what: str,
+               devices: int | None = None) -> dict:
+    """``make_train(cfg, JaxMARLEnv(MPE))``'s whole run of every seed in one jitted call, the fastest of ``repeats``
+    (``devices``: as :func:`run_learner`)."""
     from envs_jax.adapters import JaxMARLEnv
 
-    return run_learner(make_train, cfg, JaxMARLEnv(MPE), seeds, repeats, what)
+    return run_learner(make_train, cfg, JaxMARLEnv(MPE), seeds, repeats, what, devices)
 
 
 def run_learner(make_train: Callable[[Any, Any], Any], cfg: Any, env: Any, seeds: int, repeats: int,
-                what: str) -> dict:
+                what: str, devices: int | None = None) -> dict:
     """``make_train(cfg, env)``'s whole run of every seed in one jitted call, the fastest of ``repeats``; returns
-    as team returns (the per-agent mean times ``n_max``: every slot active, as in MPE and part c's pursuit)."""
+    as team returns (the per-agent mean times ``n_max``: every slot active, as in MPE and part c's pursuit). The
+    seeds are sharded over the first ``devices`` host devices (default: all; 1: vmapped on one device, as
+    JaxMARL's scripts run theirs)."""
     import jax
     import numpy as np
 
@@ -239,7 +244,7 @@ def run_learner(make_train: Callable[[Any, Any], Any], cfg: Any, env: Any, seeds
     trainer = make_train(cfg, env)
     with warnings.catch_warnings():  # a seed count that does not divide runs unsharded, as JaxMARL's does
         warnings.simplefilter("ignore")
-        mesh = seed_mesh(seeds)
+        mesh = seed_mesh(seeds, jax.devices()[:devices] if devices else None)
     keys = shard_seeds(seed_keys(seeds), mesh)
     t0 = time.perf_counter()
     compiled = seed_jit(trainer.train, mesh).lower(keys).compile()
@@ -259,7 +264,8 @@ def run_learner(make_train: Callable[[Any, Any], Any], cfg: Any, env: Any, seeds
         state.params, jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
     greedy = env.n_max * np.asarray(greedy).mean(-1)
     steps = trainer.num_updates * trainer.steps_per_update * seeds
-    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": mesh is not None, "compile_s": compile_s,
+    return {"config": cfg.to_dict(), "seeds": seeds, "sharded": mesh is not None,
+            "devices": 1 if mesh is None else mesh.size, "compile_s": compile_s,
             "run_s": run_s, "runs": times, "cpu_s": cpu_s, "cpu_over_wall": cpu_s / run_s,
             "num_updates": trainer.num_updates, "steps_per_update": trainer.steps_per_update, "last_updates": last,
             "env_steps": steps, "env_steps_per_s": steps / run_s, "env_steps_per_cpu_s": steps / cpu_s,
@@ -302,8 +308,10 @@ def summary(r: dict) -> str:
 
 
 def compare(con: Console, out: dict, theirs: tuple[str, Callable[[], dict]] | None,
-            ours: tuple[str, Callable[[], dict]]) -> None:
-    """Part b's ``(label, run)`` sides into ``out``: ``jaxmarl`` (or ``jaxmarl_error``), ``ours``, the ratios."""
+            ours: tuple[str, Callable[[], dict]], ours_one_device: Callable[[], dict] | None = None) -> None:
+    """Part b's ``(label, run)`` sides into ``out``: ``jaxmarl`` (or ``jaxmarl_error``), ``ours``, the ratios; with
+    ``ours_one_device`` also our run with every seed on one device as JaxMARL's are (``ours_one_device``) and the
+    ratios on the same devices (``same_devices``: the headline, per CPU-second)."""
     if theirs is not None:
         con.print(f"  JaxMARL {theirs[0]} ...")
         try:
@@ -316,12 +324,24 @@ def compare(con: Console, out: dict, theirs: tuple[str, Callable[[], dict]] | No
     con.print(f"  ours {ours[0]}, same budget ...")
     out["ours"] = r = ours[1]()
     con.print(summary(r))
+    if ours_one_device is not None:
+        con.print("  ours again, every seed on one device (as JaxMARL's) ...")
+        out["ours_one_device"] = one = ours_one_device()
+        con.print(summary(one))
     if "jaxmarl" in out:
-        theirs_r = out["jaxmarl"]
-        out["speed_ratio"] = r["env_steps_per_s"] / theirs_r["env_steps_per_s"]
-        out["speed_ratio_per_cpu_s"] = r["env_steps_per_cpu_s"] / theirs_r["env_steps_per_cpu_s"]
-        out["wall_ratio_incl_compile"] = ((theirs_r["run_s"] + theirs_r["compile_s"]) /
-                                          (r["run_s"] + r["compile_s"]))
+        out.update(ratios(r, out["jaxmarl"]))
+        if ours_one_device is not None:
+            out["same_devices"] = same = ratios(one, out["jaxmarl"])
+            con.print(f"  [bold]same devices: ours {same['speed_ratio_per_cpu_s']:.2f}x JaxMARL per CPU-second[/] "
+                      f"({same['speed_ratio']:.2f}x wall; seeds over {r['devices']} devices: "
+                      f"{out['speed_ratio']:.2f}x wall, {out['speed_ratio_per_cpu_s']:.2f}x per CPU-second)")
+
+
+def ratios(ours: dict, theirs: dict) -> dict[str, float]:
+    """Our run's speed over JaxMARL's: env-steps per wall second, per CPU-second, and wall time with compile."""
+    return {"speed_ratio": ours["env_steps_per_s"] / theirs["env_steps_per_s"],
+            "speed_ratio_per_cpu_s": ours["env_steps_per_cpu_s"] / theirs["env_steps_per_cpu_s"],
+            "wall_ratio_incl_compile": (theirs["run_s"] + theirs["compile_s"]) / (ours["run_s"] + ours["compile_s"])}
 
 
 def time_all(con: Console, names: list[str], known: Any, kind: str, run: Callable[[str], dict], digits: int,

@@ -57,3 +57,22 @@ def _orthogonal(key: jax.Array, shape: tuple[int, ...], dtype, scale: float, col
     q = q if tall else q.T
     q = jnp.moveaxis(q.reshape(*np.delete(shape, column_axis), n_cols), -1, column_axis)
     return (scale * q).astype(dtype)
+
+
+def lapack_free_qr() -> None:
+    """Point jax's QR (what ``jax.random.orthogonal``, and so flax's ``orthogonal``, calls) at
+    :func:`orthonormal_columns` for tall 2-D matrices in reduced mode: the same ``Q`` (``diag(R) > 0``) up to
+    rounding, and no LAPACK call. For running code we do not own (JaxMARL's baselines, vmapped over seeds)
+    without changing it; other shapes and modes keep jax's QR."""
+    import jax._src.numpy.linalg as jnp_linalg
+
+    lapack_qr = getattr(jnp_linalg.qr, "lapack_qr", jnp_linalg.qr)
+
+    def qr(a, mode="reduced"):
+        if a.ndim != 2 or mode != "reduced" or a.shape[0] < a.shape[1]:
+            return lapack_qr(a, mode=mode)
+        q = orthonormal_columns(a)
+        return q, q.T @ a
+
+    qr.lapack_qr = lapack_qr
+    jnp_linalg.qr = qr

@@ -250,6 +250,8 @@ def mapped_config(jm: dict, total: int) -> tuple[PPOConfig, list[str]]:
         "last observation",
         "minibatches: JaxMARL shuffles (step, env, agent) samples; ours shuffles (step, env) samples with the agents "
         "of one env together (the same 1536 agent-samples per minibatch)",
+        "host round trips: JaxMARL's script sends every update's metrics to the host (jax.experimental.io_callback "
+        "to wandb.log, a no-op here) inside its timed run; ours returns its metrics with the run's result",
         f"SEED={jm['SEED']}, NUM_SEEDS={jm['NUM_SEEDS']}, TOTAL_TIMESTEPS={jm['TOTAL_TIMESTEPS']:g}: the budget and "
         "seed count are the benchmark's (--total-timesteps, --seeds) for both; JaxMARL vmaps its seeds on one "
         "device, ours shards them over the host devices (ours_one_device: on one device too)",

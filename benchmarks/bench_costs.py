@@ -70,10 +70,14 @@ def matmul_flops(jaxpr: Any) -> float:
         elif name == "cond":
             total += max(matmul_flops(b) for b in eqn.params["branches"])
         else:
-            inner = sum(matmul_flops(v) for v in eqn.params.values() if isinstance(v, jax.extend.core.ClosedJaxpr
-                                                                             | jax.extend.core.Jaxpr))
+            inner = sum(matmul_flops(v) for v in _sub_jaxprs(eqn))
             total += inner * (eqn.params["length"] if name == "scan" else 1)
     return total
+
+
+def _sub_jaxprs(eqn: Any) -> list[Any]:
+    """The jaxprs an equation holds in its params (a scan's body, a nested jit's, a gradient's ...)."""
+    return [v for v in eqn.params.values() if isinstance(v, jax.extend.core.ClosedJaxpr | jax.extend.core.Jaxpr)]
 
 
 def _xla_cost(closed: Any) -> dict[str, float]:
@@ -98,8 +102,7 @@ def _loops_beyond_once(jaxpr: Any) -> dict[str, float]:
             branches = [_loops_beyond_once(b) for b in eqn.params["branches"]]
             parts = {k: max(b[k] for b in branches) for k in extra}
         else:
-            subs = [_loops_beyond_once(v) for v in eqn.params.values()
-                    if isinstance(v, jax.extend.core.ClosedJaxpr | jax.extend.core.Jaxpr)]
+            subs = [_loops_beyond_once(v) for v in _sub_jaxprs(eqn)]
             parts = {k: sum(s[k] for s in subs) for k in extra}
         extra = {k: extra[k] + parts[k] for k in extra}
     return extra
